@@ -1,0 +1,6 @@
+"""mpitof: acquisition driver, FPGA emulator and multi-path decomposition for a
+multi-frequency time-of-flight camera."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"

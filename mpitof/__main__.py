@@ -1,0 +1,5 @@
+import sys
+
+from mpitof.cli.main import main
+
+sys.exit(main())

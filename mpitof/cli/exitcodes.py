@@ -1,0 +1,15 @@
+"""Exit codes of the ``mpitof`` command (documented in the README)."""
+
+OK = 0
+#: Unexpected internal error (a bug: please report the traceback printed with --debug).
+FAILURE = 1
+#: Bad command line, bad config or bad setting.
+USAGE = 2
+#: The device could not be reached or failed during the run.
+DEVICE = 3
+#: A file could not be written or read.
+STORAGE = 4
+#: The solver could not decompose the data.
+SOLVER = 5
+#: The capture was interrupted by SIGINT/SIGTERM; the file is marked ``aborted``.
+INTERRUPTED = 130

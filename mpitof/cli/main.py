@@ -1,0 +1,82 @@
+"""Entry point of the ``mpitof`` command.
+
+Each subcommand lives in its own module ``mpitof.cli.<name>`` that provides
+``register(subparsers)``; the parser it adds sets ``func`` to a callable taking the
+parsed arguments and returning an exit code.  Errors from the :mod:`mpitof.errors`
+tree are printed as one line on stderr and mapped to the exit codes of
+:mod:`mpitof.cli.exitcodes`; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from mpitof import __version__, errors
+from mpitof.cli import exitcodes
+
+#: Subcommand modules, in the order ``--help`` lists them.
+COMMANDS = ("capture", "info", "inspect", "solve", "plot", "emulate")
+
+_EXIT_FOR = (
+    (errors.CaptureInterrupted, exitcodes.INTERRUPTED),
+    (errors.ConfigError, exitcodes.USAGE),
+    (errors.SettingError, exitcodes.USAGE),
+    (errors.DeviceError, exitcodes.DEVICE),
+    (errors.StorageError, exitcodes.STORAGE),
+    (errors.SolverError, exitcodes.SOLVER),
+    (errors.MpitofError, exitcodes.FAILURE),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mpitof",
+        description="Multi-frequency time-of-flight camera: capture sweeps, "
+        "emulate the board, decompose multi-path interference.",
+    )
+    parser.add_argument("--version", action="version", version=f"mpitof {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"mpitof.cli.{name}")
+        except ModuleNotFoundError as exc:  # command not built in this tree
+            if exc.name != f"mpitof.cli.{name}":
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def exit_code_for(exc: BaseException) -> int:
+    """Return the exit code that the CLI uses for ``exc``."""
+    for cls, code in _EXIT_FOR:
+        if isinstance(exc, cls):
+            return code
+    return exitcodes.FAILURE
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return exitcodes.USAGE
+    try:
+        return int(args.func(args) or 0)
+    except errors.MpitofError as exc:
+        if args.debug:
+            raise
+        print(f"mpitof {args.command}: error: {exc}", file=sys.stderr)
+        return exit_code_for(exc)
+    except KeyboardInterrupt:
+        print(f"mpitof {args.command}: interrupted", file=sys.stderr)
+        return exitcodes.INTERRUPTED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

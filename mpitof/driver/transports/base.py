@@ -1,0 +1,63 @@
+"""The transport interface: a byte stream between the host and one board.
+
+A transport moves bytes and nothing else: framing, CRCs and retries live in
+:mod:`mpitof.protocol` and :class:`mpitof.driver.camera.Camera`.  Only the modules
+in this package import ``serial`` or ``usb``.
+"""
+
+from __future__ import annotations
+
+import abc
+
+
+class Transport(abc.ABC):
+    """A bidirectional byte stream to one board.
+
+    Implementations: :mod:`.serial_port` (pyserial: ttys, ptys, ``socket://``),
+    :mod:`.usb_bulk` (pyusb bulk endpoints), :mod:`.inprocess` (direct link to an
+    emulator object).
+    """
+
+    #: The URL this transport was opened from, for messages and file metadata.
+    url: str = ""
+
+    @abc.abstractmethod
+    def write(self, data: bytes) -> None:
+        """Send all of ``data`` or raise :class:`~mpitof.errors.TransportError`."""
+
+    @abc.abstractmethod
+    def read_exact(self, n: int, timeout_s: float) -> bytes:
+        """Return exactly ``n`` bytes.
+
+        Raises
+        ------
+        TransportTimeout
+            If fewer than ``n`` bytes arrived within ``timeout_s`` seconds.  The bytes
+            that did arrive are discarded, never returned as data.
+        TransportError
+            If the link failed.
+        """
+
+    @abc.abstractmethod
+    def discard_input(self) -> int:
+        """Drop every byte already received and not yet read; return how many."""
+
+    def reconnect(self) -> None:
+        """Re-open the link after a disconnect (USB re-enumeration, port re-open).
+
+        Raises :class:`~mpitof.errors.DeviceNotFound` if the device is still gone.
+        The default cannot reconnect and raises :class:`~mpitof.errors.TransportError`.
+        """
+        from mpitof.errors import TransportError
+
+        raise TransportError(f"{self.url}: this transport cannot reconnect")
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the port or device.  Idempotent."""
+
+    def __enter__(self) -> "Transport":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,124 @@
+"""The single error tree of mpitof.
+
+Every error the package raises on purpose derives from :class:`MpitofError`, so a
+script can catch one class, and the CLI turns any of them into one line on stderr
+with a distinct exit code.  The tree::
+
+    MpitofError
+    ├── DeviceError
+    │   ├── DeviceNotFound
+    │   ├── DevicePermissionError
+    │   ├── TransportError
+    │   │   └── TransportTimeout
+    │   │       └── BoardNotResponding
+    │   ├── ProtocolError
+    │   │   ├── IncompatibleFirmware
+    │   │   └── BoardError
+    │   └── FrameLostError
+    ├── SettingError
+    ├── ConfigError
+    ├── StorageError
+    ├── SolverError
+    └── CaptureInterrupted
+"""
+
+from __future__ import annotations
+
+
+class MpitofError(Exception):
+    """Base of every error mpitof raises on purpose."""
+
+
+class DeviceError(MpitofError):
+    """Raised when the camera (board or emulator) cannot be reached or used."""
+
+
+class DeviceNotFound(DeviceError):
+    """Raised when no device answers at the URL: no such port, USB ID or scheme."""
+
+
+class DevicePermissionError(DeviceError):
+    """Raised when the device exists but the operating system refuses access to it.
+
+    On Linux this usually means the udev rule from ``configs/`` is not installed.
+    """
+
+
+class TransportError(DeviceError):
+    """Raised when the byte link fails: the port vanished, a USB transfer failed.
+
+    Attributes
+    ----------
+    backend_error_code : int or None
+        The error code of the layer below (errno, libusb code), when there is one.
+    """
+
+    def __init__(self, message: str, *, backend_error_code: int | None = None):
+        super().__init__(message)
+        self.backend_error_code = backend_error_code
+
+
+class TransportTimeout(TransportError):
+    """Raised when fewer bytes than required arrived before the timeout.
+
+    A short read is never passed on as data: it becomes this error.
+    """
+
+
+class BoardNotResponding(TransportTimeout):
+    """Raised when the board gave no valid reply after every retry."""
+
+
+class ProtocolError(DeviceError):
+    """Raised when bytes arrived but do not form a valid reply (bad CRC, bad framing,
+    unexpected packet type or sequence number) and retries could not mend it."""
+
+
+class IncompatibleFirmware(ProtocolError):
+    """Raised when the board speaks a protocol version this driver does not support."""
+
+
+class BoardError(ProtocolError):
+    """Raised when the board answers a command with an error code.
+
+    Attributes
+    ----------
+    code : int
+        The protocol's error code (see ``docs/protocol.md``).
+    """
+
+    def __init__(self, message: str, *, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+class FrameLostError(DeviceError):
+    """Raised when a frame could not be recovered intact; the message says which."""
+
+
+class SettingError(MpitofError, ValueError):
+    """Raised when a setting is outside what the board allows; names the allowed range.
+
+    Nothing is ever clamped silently: an out-of-range value is this error.
+    """
+
+
+class ConfigError(MpitofError):
+    """Raised for a bad configuration file, environment variable or flag.
+
+    The message names the file, the field and what is wrong.
+    """
+
+
+class StorageError(MpitofError):
+    """Raised when a sweep file cannot be written or read (full disk, bad path,
+    not an mpitof file).  Frames already written stay readable."""
+
+
+class SolverError(MpitofError, ValueError):
+    """Raised for solver input that cannot be decomposed (too few frequencies for the
+    requested components, frequencies off the n*f0 grid, bad dtype or shape)."""
+
+
+class CaptureInterrupted(MpitofError):
+    """Raised when a capture stops on SIGINT/SIGTERM; the file is marked ``aborted``."""
