@@ -1,0 +1,424 @@
+"""Sensor physics of the emulated camera: a scene in, 16-bit ADC counts out.
+
+:class:`SensorModel` renders one raw frame, the four correlation buckets of one
+modulation frequency, from a :class:`~mpitof.emulator.scene.Scene`.  The output
+depends only on the scene, the settings, the seed and the request, so a
+retransmitted or re-triggered frame is bit-identical.
+
+Notes
+-----
+For pixel ``(y, x)``, frequency ``f`` and bucket ``q = 0..3`` the mean number of
+photo-electrons is
+
+.. math::
+
+    \\lambda_q = r\\,t\\,\\Bigl[\\sum_k \\Gamma_k + b
+        + \\frac{s_0^2}{2} \\sum_k \\Gamma_k\\, c(f)
+          \\cos\\bigl(q\\tfrac{\\pi}{2} + \\tfrac{4\\pi f d_k}{c_0} + \\phi_{sys}(f)\\bigr)\\Bigr]
+
+with ``r = signal_rate_e_per_s``, ``t`` the integration time, ``b`` the scene's
+ambient level, ``s0 = modulation_depth`` and ``h(f) = c(f) exp(j phi_sys(f))`` the
+:class:`~mpitof.emulator.response.SystemResponse`.  The first two terms are the DC
+level ``C0`` (each return brings its own unmodulated part, plus the ambient light).
+The count is
+
+.. math::
+
+    m_q = \\operatorname{clip}_{[0, 65535]}
+          \\operatorname{round}\\bigl(o + N_q / g + \\sigma_r \\xi_q\\bigr),
+    \\qquad N_q \\sim \\operatorname{Poisson}(\\lambda_q),\\ \\xi_q \\sim \\mathcal N(0, 1)
+
+with ``o = offset_counts``, ``g = gain_e_per_count`` and ``sigma_r =
+read_noise_counts``.
+
+**Bucket phase sign.**  Write ``psi_k = 4 pi f d_k / c0 + phi_sys(f)`` and
+``A_k = r t (s0^2/2) Gamma_k c(f)``.  With the ``+ q pi/2`` sign above,
+``cos(0 + psi) = cos psi``, ``cos(pi/2 + psi) = -sin psi``, ``cos(pi + psi) = -cos psi``
+and ``cos(3pi/2 + psi) = sin psi``, so the DC cancels in the differences and
+
+.. math::
+
+    (\\lambda_0 - \\lambda_2) + j(\\lambda_3 - \\lambda_1)
+      = \\sum_k 2 A_k (\\cos\\psi_k + j \\sin\\psi_k)
+      = r\\,t\\,s_0^2\\; h(f) \\sum_k \\Gamma_k\\, e^{+j 4\\pi f d_k / c_0}.
+
+In counts the mean phasor ``z = (m0 - m2) + j (m3 - m1)`` is therefore
+``kappa h(f) sum_k Gamma_k exp(+j 4 pi f d_k / c0)`` with the positive scale
+``kappa = r t s0^2 / g`` (:meth:`SensorModel.phasor_scale`), exactly the project's
+phasor convention (paper eq. 4 and 8).  A ``- q pi/2`` sign would conjugate it.
+
+**Noise of the phasor.**  ``m0 - m2`` and ``m3 - m1`` use disjoint buckets, so their
+noises are independent, with equal variance
+``(lambda_0 + lambda_2) / g^2 + 2 sigma_r^2 + 2/12`` counts², where
+``lambda_0 + lambda_2 = 2 r t (sum_k Gamma_k + b)`` does not depend on the
+frequency and ``1/12`` is the rounding variance of each bucket.
+
+**Defaults.**  ``signal_rate_e_per_s = 5.6e6``, ``gain_e_per_count = 6``,
+``offset_counts = 1000``, ``read_noise_counts = 4``, ``modulation_depth = 1``.  At the
+paper's 47 ms the brightest pixel of the paper scene peaks near 47,000 counts (about
+72 % of the range, nothing saturates) and its weakest return, the wall's lettering
+seen through both sheets, keeps a per-frequency SNR ``|a|^2 / E|n|^2`` above 26 dB
+at 61 MHz.  The ADC range (65535 counts x 6 e-/count = 393,000 e-) is taken to be
+below the pixel's full well, so the ADC is what saturates: from about 1.4 times the
+paper's integration time (66 ms) the brightest buckets of the paper scene reach 65535.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from mpitof.constants import (
+    BUCKETS,
+    MAX_INTEGRATION_TIME_US,
+    MIN_INTEGRATION_TIME_US,
+    SPEED_OF_LIGHT_M_S,
+)
+from mpitof.emulator.response import MAX_RESPONSE_FREQUENCY_HZ, SystemResponse
+from mpitof.errors import SettingError
+
+if TYPE_CHECKING:
+    from mpitof.emulator.scene import Scene
+
+#: Largest value of the 16-bit ADC.
+ADC_MAX_COUNTS = 65535
+
+
+class SensorSettings(BaseModel):
+    """Photometric and electronic settings of the emulated PMD pixel array.
+
+    See the module Notes for the model and the reasons behind the defaults.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    signal_rate_e_per_s: float = Field(default=5.6e6, gt=0.0, le=1.0e12)
+    """Photo-electrons per second in each bucket's DC level from a return of Gamma = 1."""
+    modulation_depth: float = Field(default=1.0, gt=0.0, le=1.0)
+    """Modulation amplitude s0 of the light and the demodulation (1 = full)."""
+    gain_e_per_count: float = Field(default=6.0, gt=0.0, le=1000.0)
+    """Conversion gain of the readout, photo-electrons per ADC count."""
+    offset_counts: float = Field(default=1000.0, ge=0.0, le=30000.0)
+    """Black level added to every bucket, ADC counts."""
+    read_noise_counts: float = Field(default=4.0, ge=0.0, le=1000.0)
+    """Standard deviation of the Gaussian read noise, ADC counts."""
+
+
+class SensorModel:
+    """Turns a scene into raw 4-bucket frames of 16-bit counts.
+
+    Parameters
+    ----------
+    scene : Scene or str
+        The scene, or the name or path of a scene file (see
+        :meth:`~mpitof.emulator.scene.Scene.load`).
+    seed : int, optional
+        Seed of the noise; with the request it fixes every frame bit for bit.
+    response : SystemResponse, optional
+        System response to apply.  Defaults to the scene's ``response`` section, or
+        else to ``SystemResponse()`` (18.56 m cable offset, roll-off, PLL errors).
+        Pass ``SystemResponse.none()`` for an ideal camera.
+    settings : SensorSettings, optional
+        Photometric settings.  Defaults to the scene's ``sensor`` section, or else to
+        ``SensorSettings()``.
+
+    Attributes
+    ----------
+    width, height : int
+        Frame size in pixels.
+    scene : Scene
+    response : SystemResponse
+    settings : SensorSettings
+    depth_m : (K,) float64 ndarray
+        Layer depths, ascending.
+
+    Raises
+    ------
+    SettingError
+        If ``seed`` is negative or not an integer.
+    ConfigError
+        If ``scene`` names a scene file that cannot be loaded.
+    """
+
+    def __init__(
+        self,
+        scene: Scene | str,
+        *,
+        seed: int = 0,
+        response: SystemResponse | None = None,
+        settings: SensorSettings | None = None,
+    ) -> None:
+        from mpitof.emulator.scene import Scene
+
+        if isinstance(scene, str):
+            scene = Scene.load(scene)
+        _check_count("seed", seed)
+        self.scene: Scene = scene
+        self.seed = int(seed)
+        self.response: SystemResponse = response or scene.response or SystemResponse()
+        self.settings: SensorSettings = settings or scene.sensor or SensorSettings()
+        self.width = scene.width
+        self.height = scene.height
+        depth, gamma, covered = scene.layer_returns()
+        self.depth_m = depth
+        self._gamma = gamma
+        self._covered = covered
+        k_count = depth.size
+        self._gamma_flat = np.ascontiguousarray(gamma.reshape(k_count, -1))
+        self._dc_relative = gamma.sum(axis=0).reshape(-1) + scene.ambient
+
+    # -- public API ----------------------------------------------------------------
+
+    def render(
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        *,
+        frequency_index: int,
+        exposure_number: int = 0,
+    ) -> np.ndarray:
+        """One raw frame: the four buckets at one modulation frequency.
+
+        Parameters
+        ----------
+        frequency_hz : float
+            Modulation frequency the board actually synthesized, Hz, in (0, 1e9].
+        integration_time_us : float
+            Integration time, microseconds, in [1, 1e6].
+        frequency_index : int
+            Index of the frequency in the sweep (>= 0); it seeds the noise.
+        exposure_number : int, optional
+            Count of earlier exposures at this request (>= 0); a re-triggered
+            exposure passes a new number to get new noise.
+
+        Returns
+        -------
+        buckets : (4, height, width) uint16 ndarray
+            Counts ``m_q``, saturating at 65535 (see module Notes).  The noise is
+            drawn from ``default_rng([seed, frequency_index, exposure_number,
+            round(integration_time_us * 1000)])``.
+
+        Raises
+        ------
+        SettingError
+            If an argument is out of its range.
+        """
+        _check_frequency(frequency_hz)
+        _check_integration(integration_time_us)
+        _check_count("frequency_index", frequency_index)
+        _check_count("exposure_number", exposure_number)
+        return self._render(
+            float(frequency_hz), float(integration_time_us), int(frequency_index), int(exposure_number)
+        )
+
+    def expected_counts(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
+        """Noise-free mean of :meth:`render`.
+
+        Parameters
+        ----------
+        frequency_hz : float
+            Modulation frequency, Hz, in (0, 1e9].
+        integration_time_us : float
+            Integration time, microseconds, in [1, 1e6].
+
+        Returns
+        -------
+        counts : (4, height, width) float64 ndarray
+            ``offset + lambda_q / gain``, before rounding and before saturation (a
+            value above 65535 shows how far over range the request is).
+
+        Raises
+        ------
+        SettingError
+            If an argument is out of its range.
+        """
+        _check_frequency(frequency_hz)
+        _check_integration(integration_time_us)
+        electrons = self._mean_electrons(float(frequency_hz), float(integration_time_us))
+        counts = self.settings.offset_counts + electrons / self.settings.gain_e_per_count
+        return counts.reshape(BUCKETS, self.height, self.width)
+
+    def true_components(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of every pixel: the depth and return amplitude of each layer.
+
+        Returns
+        -------
+        depth_m : (height, width, K) float64 ndarray
+            Depth of layer ``k`` (sorted by depth), NaN where it does not cover.
+        amplitude : (height, width, K) float64 ndarray
+            Return amplitude ``Gamma_k`` (dimensionless), 0 where it does not cover.
+            In counts the phasor of component k is ``phasor_scale(t) * Gamma_k`` times
+            ``h(f)``.
+        """
+        depth = np.where(self._covered, self.depth_m[:, None, None], np.nan)
+        return np.moveaxis(depth, 0, -1).copy(), np.moveaxis(self._gamma, 0, -1).copy()
+
+    def phasor_scale(self, integration_time_us: float) -> float:
+        """Counts of phasor magnitude per unit of ``Gamma`` (with ``h = 1``).
+
+        Returns ``kappa = signal_rate * t * modulation_depth**2 / gain``.
+
+        Raises
+        ------
+        SettingError
+            If the integration time is outside [1, 1e6] us.
+        """
+        _check_integration(integration_time_us)
+        return self._phasor_scale(float(integration_time_us))
+
+    def ideal_phasors(
+        self,
+        frequency_hz: np.ndarray,
+        integration_time_us: float,
+        *,
+        with_response: bool = True,
+    ) -> np.ndarray:
+        """Noise-free phasors ``(m0 - m2) + 1j (m3 - m1)`` the solver should see.
+
+        Parameters
+        ----------
+        frequency_hz : (F,) float ndarray
+            Modulation frequencies, Hz, each in (0, 1e9].
+        integration_time_us : float
+            Integration time, microseconds, in [1, 1e6].
+        with_response : bool, optional
+            Apply the system response ``h(f)`` (the raw camera's view, default) or
+            not (the view after a perfect calibration).
+
+        Returns
+        -------
+        z : (height, width, F) complex128 ndarray
+            ``kappa * h(f) * sum_k Gamma_k exp(+1j 4 pi f d_k / c)`` in counts
+            (module Notes); saturation is not modelled here.
+
+        Raises
+        ------
+        SettingError
+            If an argument is out of its range or ``frequency_hz`` is not 1-D.
+        """
+        f = np.asarray(frequency_hz, dtype=np.float64)
+        if f.ndim != 1:
+            raise SettingError(f"frequency_hz must be a 1-D array, got shape {f.shape}")
+        for value in f:
+            _check_frequency(value)
+        _check_integration(integration_time_us)
+        steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(self.depth_m, f))
+        z = self._gamma_flat.T @ steering  # (H*W, F)
+        z *= self._phasor_scale(float(integration_time_us))
+        if with_response:
+            z *= self.response.h(f)[None, :]
+        return z.reshape(self.height, self.width, f.size)
+
+    def noise_sigma(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
+        """Standard deviation of the real (and of the imaginary) part of the phasor noise.
+
+        Parameters
+        ----------
+        frequency_hz : float
+            Modulation frequency, Hz, in (0, 1e9].  The shot noise of a phasor
+            component comes from the DC level only, so the result does not depend
+            on it; it is taken for symmetry with the other methods.
+        integration_time_us : float
+            Integration time, microseconds, in [1, 1e6].
+
+        Returns
+        -------
+        sigma : (height, width) float64 ndarray
+            ``sqrt(2 r t (sum_k Gamma_k + b) / g^2 + 2 sigma_r^2 + 2/12)`` counts: shot,
+            read and rounding noise (module Notes); valid below saturation.
+
+        Raises
+        ------
+        SettingError
+            If an argument is out of its range.
+        """
+        _check_frequency(frequency_hz)
+        _check_integration(integration_time_us)
+        s = self.settings
+        dc_e = self._dc_relative * s.signal_rate_e_per_s * float(integration_time_us) * 1e-6
+        variance = 2.0 * dc_e / s.gain_e_per_count**2 + 2.0 * s.read_noise_counts**2 + 2.0 / 12.0
+        return np.sqrt(variance).reshape(self.height, self.width)
+
+    # -- private: act without checking ------------------------------------------------
+
+    def _phasor_scale(self, integration_time_us: float) -> float:
+        s = self.settings
+        return (
+            s.signal_rate_e_per_s
+            * integration_time_us
+            * 1e-6
+            * s.modulation_depth**2
+            / s.gain_e_per_count
+        )
+
+    def _mean_electrons(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
+        """(4, H*W) float64 mean photo-electrons of each bucket."""
+        s = self.settings
+        scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
+        phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_m
+        mixture = np.exp(1j * phase) @ self._gamma_flat  # (H*W,) complex
+        h = complex(self.response.h(frequency_hz))
+        w = (0.5 * s.modulation_depth**2 * scale * h) * mixture
+        dc = scale * self._dc_relative
+        electrons = np.empty((BUCKETS, dc.size), dtype=np.float64)
+        # cos(q pi/2 + psi) for q = 0..3 is cos, -sin, -cos, sin (module Notes).
+        np.add(dc, w.real, out=electrons[0])
+        np.subtract(dc, w.imag, out=electrons[1])
+        np.subtract(dc, w.real, out=electrons[2])
+        np.add(dc, w.imag, out=electrons[3])
+        # |w| <= dc always (s0 <= 1, c(f) <= 1); guard the last ulp for Poisson.
+        np.maximum(electrons, 0.0, out=electrons)
+        return electrons
+
+    def _render(
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        frequency_index: int,
+        exposure_number: int,
+    ) -> np.ndarray:
+        s = self.settings
+        rng = np.random.default_rng(
+            [self.seed, frequency_index, exposure_number, round(integration_time_us * 1000)]
+        )
+        electrons = rng.poisson(self._mean_electrons(frequency_hz, integration_time_us))
+        counts = electrons * (1.0 / s.gain_e_per_count)
+        counts += s.offset_counts
+        if s.read_noise_counts > 0.0:
+            counts += rng.normal(0.0, s.read_noise_counts, size=counts.shape)
+        np.rint(counts, out=counts)
+        np.clip(counts, 0.0, ADC_MAX_COUNTS, out=counts)
+        return counts.astype(np.uint16).reshape(BUCKETS, self.height, self.width)
+
+
+def _check_frequency(frequency_hz: float) -> None:
+    try:
+        value = float(frequency_hz)
+    except (TypeError, ValueError):
+        raise SettingError(f"frequency_hz must be a number, got {frequency_hz!r}") from None
+    if not (math.isfinite(value) and 0.0 < value <= MAX_RESPONSE_FREQUENCY_HZ):
+        raise SettingError(
+            f"frequency_hz must be in (0, {MAX_RESPONSE_FREQUENCY_HZ:g}] Hz, got {frequency_hz!r}"
+        )
+
+
+def _check_integration(integration_time_us: float) -> None:
+    try:
+        value = float(integration_time_us)
+    except (TypeError, ValueError):
+        raise SettingError(
+            f"integration_time_us must be a number, got {integration_time_us!r}"
+        ) from None
+    if not (math.isfinite(value) and MIN_INTEGRATION_TIME_US <= value <= MAX_INTEGRATION_TIME_US):
+        raise SettingError(
+            f"integration_time_us must be in [{MIN_INTEGRATION_TIME_US:g}, "
+            f"{MAX_INTEGRATION_TIME_US:g}] us, got {integration_time_us!r}"
+        )
+
+
+def _check_count(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise SettingError(f"{name} must be an integer >= 0, got {value!r}")
