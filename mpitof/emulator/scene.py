@@ -213,7 +213,7 @@ class Scene(BaseModel):
     layers: list[Layer] = Field(min_length=1, max_length=16)
     """The layers, in any order (they are sorted by depth)."""
     parameters: dict[str, str] = Field(default_factory=dict)
-    """Short override names mapped to dotted field paths, e.g. ``distance_m = "layers.0.depth_m"``."""
+    """Short override names mapped to dotted field paths (``distance_m = "layers.0.depth_m"``)."""
     sensor: SensorSettings | None = None
     """Sensor settings for this scene; ``None`` keeps the sensor defaults."""
     response: SystemResponse | None = None

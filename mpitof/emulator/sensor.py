@@ -211,7 +211,10 @@ class SensorModel:
         _check_count("frequency_index", frequency_index)
         _check_count("exposure_number", exposure_number)
         return self._render(
-            float(frequency_hz), float(integration_time_us), int(frequency_index), int(exposure_number)
+            float(frequency_hz),
+            float(integration_time_us),
+            int(frequency_index),
+            int(exposure_number),
         )
 
     def expected_counts(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
