@@ -1,0 +1,74 @@
+"""Choosing where a new sweep file goes."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from pathlib import Path
+
+from mpitof.errors import StorageError
+
+#: Highest auto-increment number tried before giving up.
+MAX_AUTO_NUMBER = 99_999
+
+
+def prepare_directory(directory: Path) -> Path:
+    """Create ``directory`` if needed and check that it is writable.
+
+    Raises
+    ------
+    StorageError
+        If it cannot be created or written to.
+    """
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StorageError(f"cannot create output directory {directory}: {exc.strerror}") from None
+    if not directory.is_dir():
+        raise StorageError(f"output directory {directory} is not a directory")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise StorageError(f"output directory {directory} is not writable")
+    return directory
+
+
+def next_sweep_path(directory: Path, template: str, *, start: int = 1) -> Path:
+    """Return the first path ``directory / template.format(n=..., date=...)`` that does
+    not exist, counting ``n`` up from ``start``.
+
+    The caller creates the file exclusively, so two captures racing for one name
+    cannot both win; the loser asks again with a higher ``start``.
+    """
+    directory = prepare_directory(directory)
+    date = _dt.date.today().strftime("%Y%m%d")
+    for n in range(start, MAX_AUTO_NUMBER + 1):
+        candidate = directory / template.format(n=n, date=date)
+        if not candidate.exists():
+            return candidate
+        if template.format(n=n, date=date) == template.format(n=n + 1, date=date):
+            break
+    raise StorageError(f"no free file name for {template!r} in {directory}")
+
+
+def resolve_output(
+    output: str | os.PathLike | None, directory: Path, template: str
+) -> tuple[Path, bool]:
+    """Return ``(path, explicit)`` for ``-o PATH``, or the next auto-numbered file.
+
+    ``-o`` naming an existing directory or ending in ``/`` means "a new
+    auto-numbered file in there"; anything else is the file name itself.
+    """
+    if output is None:
+        return next_sweep_path(directory, template), False
+    out = Path(output)
+    if out.is_dir() or str(output).endswith(os.sep):
+        return next_sweep_path(out, template), False
+    if out.suffix == "":
+        out = out.with_suffix(".h5")
+    prepare_directory(out.parent if str(out.parent) else Path("."))
+    if out.exists():
+        raise StorageError(
+            f"{out} already exists; sweeps are never overwritten (choose another -o, "
+            f"or use --resume {out} to finish an incomplete one)"
+        )
+    return out, True

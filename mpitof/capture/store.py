@@ -1,0 +1,512 @@
+"""Crash-safe HDF5 sweep files (layout in ``docs/file-format.md``).
+
+How nothing gets lost
+---------------------
+* Every dataset, attribute and NeXus group of a sweep is created first, at its full
+  size (one slot per planned frequency), and only then is the file switched to SWMR
+  mode.  Nothing new is created while frames arrive, which is what SWMR requires.
+* Each frame is written into its slot and flushed, and only then is its
+  ``captured`` flag set and flushed.  A ``kill -9`` at any moment leaves a file that
+  opens with ``h5py.File(path, "r", swmr=True)`` (and with :func:`open_sweep_file`),
+  holding every frame whose flag is set.
+* Changes after the capture (status, end time, decomposition) never touch the live
+  file: the file is copied object by object into a temporary file beside it, the copy
+  is changed, synced, and atomically renamed over the original
+  (:func:`rewrite_sweep_file`).  A crash during that step leaves the original intact.
+* A file left behind by a killed writer still carries HDF5's "open for write" flags;
+  :func:`rewrite_sweep_file` (used by resume) produces a clean file from it.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import errno
+import json
+import os
+import re
+import socket
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from mpitof import __version__
+from mpitof.errors import StorageError
+
+#: Values of the ``/entry@status`` attribute.
+STATUS_IN_PROGRESS = "in_progress"
+STATUS_COMPLETE = "complete"
+STATUS_ABORTED = "aborted"
+STATUSES = (STATUS_IN_PROGRESS, STATUS_COMPLETE, STATUS_ABORTED)
+
+#: Format version of the layout written by this module (``/entry@file_format``).
+FILE_FORMAT_VERSION = 1
+
+#: Per-frame metadata datasets under ``/entry/sweep``: name -> (dtype, fill value).
+FRAME_FIELDS: dict[str, tuple[str, Any]] = {
+    "frequency_hz": ("f8", np.nan),
+    "integration_time_us": ("f8", np.nan),
+    "frame_counter": ("i8", -1),
+    "timestamp": ("f8", np.nan),
+    "temperature_c": ("f8", np.nan),
+    "host_time": ("f8", np.nan),
+}
+
+
+def now_iso() -> str:
+    """The current time as an ISO 8601 string with the UTC offset."""
+    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
+
+
+def _storage_error(action: str, path: Path | str, exc: BaseException) -> StorageError:
+    err = getattr(exc, "errno", None)
+    if err is None:  # HDF5 puts the errno in its message
+        found = re.search(r"errno = (\d+)", str(exc))
+        err = int(found.group(1)) if found else None
+    if err == errno.ENOSPC or "No space" in str(exc):
+        why = "the disk is full"
+    elif err == errno.EFBIG or "File too large" in str(exc):
+        why = "the file size limit was reached"
+    elif err in (errno.EACCES, errno.EPERM) or "ermission" in str(exc):
+        why = "permission denied"
+    elif err == errno.EROFS:
+        why = "the file system is read-only"
+    else:
+        why = str(exc) or type(exc).__name__
+    return StorageError(f"cannot {action} {path}: {why}")
+
+
+def _json(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+class SweepWriter:
+    """Writes one sweep file, frame by frame, in SWMR mode.
+
+    Use :meth:`create` for a new sweep or :meth:`resume` to continue one.  Call
+    :meth:`write_frame` for each frame as it arrives and :meth:`finish` at the end.
+
+    Parameters are keyword-only; see :meth:`create`.
+    """
+
+    def __init__(self, path: Path, h5: h5py.File, indices: np.ndarray):
+        self.path = path
+        self._h5 = h5
+        self.indices = indices
+        self._position = {int(n): i for i, n in enumerate(indices)}
+        sweep = h5["entry/sweep"]
+        self._raw = sweep["raw"]
+        self._captured = sweep["captured"]
+        self._fields = {name: sweep[name] for name in FRAME_FIELDS}
+        self.captured = np.asarray(self._captured[...], dtype=bool)
+
+    # ------------------------------------------------------------------ creation
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        *,
+        frequency_indices: Sequence[int],
+        integration_time_us: float,
+        height: int,
+        width: int,
+        buckets: int = 4,
+        source: str,
+        device: dict[str, Any],
+        config: dict[str, Any],
+        compression_level: int = 4,
+    ) -> "SweepWriter":
+        """Create a new sweep file and return its writer.
+
+        Parameters
+        ----------
+        path : path-like
+            The new file; it must not exist yet (never overwritten).
+        frequency_indices : sequence of int
+            The planned indices n, in capture order; one slot each.
+        integration_time_us : float
+            The planned integration time.
+        height, width, buckets : int
+            Frame geometry; raw frames are (buckets, height, width) uint16.
+        source : {"emulator", "hardware"}
+            Where the frames come from.
+        device, config : dict
+            JSON-serialisable descriptions stored as ``/entry@device`` and
+            ``/entry@config``.
+
+        Raises
+        ------
+        StorageError
+            If the file exists or cannot be created.
+        """
+        if source not in ("emulator", "hardware"):
+            raise ValueError(f"source must be 'emulator' or 'hardware', not {source!r}")
+        path = Path(path)
+        indices = np.asarray(list(frequency_indices), dtype=np.int32)
+        if indices.ndim != 1 or indices.size == 0:
+            raise ValueError("frequency_indices must be a non-empty sequence")
+        if path.exists():
+            raise StorageError(f"{path} already exists; sweeps are never overwritten")
+        try:
+            h5 = h5py.File(path, "w-", libver="latest")
+        except (OSError, ValueError) as exc:
+            if path.parent.exists() and not os.access(path.parent, os.W_OK):
+                raise StorageError(f"cannot create {path}: directory {path.parent} is not writable") from None
+            raise _storage_error("create", path, exc) from None
+        try:
+            _build_layout(
+                h5,
+                indices=indices,
+                integration_time_us=float(integration_time_us),
+                shape=(int(buckets), int(height), int(width)),
+                source=source,
+                device=device,
+                config=config,
+                compression_level=compression_level,
+            )
+            h5.flush()
+            h5.swmr_mode = True
+        except Exception as exc:
+            h5.close()
+            path.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                raise _storage_error("create", path, exc) from None
+            raise
+        return cls(path, h5, indices)
+
+    @classmethod
+    def resume(cls, path: str | os.PathLike) -> "SweepWriter":
+        """Reopen an incomplete or aborted sweep to capture its missing frames.
+
+        The file is first rewritten into a clean copy (this also clears the flags a
+        killed writer leaves), then reopened in SWMR mode.  ``/entry@status`` goes
+        back to ``in_progress`` and ``/entry@resumed`` lists the resume times.
+
+        Raises
+        ------
+        StorageError
+            If the file is not an mpitof sweep, is already complete, or cannot be
+            written.
+        """
+        path = Path(path)
+        status = read_status(path)
+        if status == STATUS_COMPLETE:
+            raise StorageError(f"{path} is already complete; nothing to resume")
+
+        def reopen(h5: h5py.File) -> None:
+            entry = h5["entry"]
+            entry.attrs["status"] = STATUS_IN_PROGRESS
+            previous = [str(t) for t in entry.attrs.get("resumed", [])]
+            entry.attrs["resumed"] = np.array(previous + [now_iso()], dtype=h5py.string_dtype())
+            entry.attrs["writer_pid"] = os.getpid()
+            entry.attrs["writer_host"] = socket.gethostname()
+
+        rewrite_sweep_file(path, reopen)
+        try:
+            h5 = h5py.File(path, "r+", libver="latest")
+            h5.swmr_mode = True
+        except OSError as exc:
+            raise _storage_error("reopen", path, exc) from None
+        indices = np.asarray(h5["entry/sweep/frequency_index"][...], dtype=np.int32)
+        return cls(path, h5, indices)
+
+    # ------------------------------------------------------------------ frames
+
+    @property
+    def missing_indices(self) -> list[int]:
+        """Planned indices whose frame is not on disk yet, in plan order."""
+        return [int(n) for n, done in zip(self.indices, self.captured) if not done]
+
+    def write_frame(self, frame: Any) -> None:
+        """Write one frame into its slot and flush it to disk.
+
+        ``frame`` has ``buckets`` (B, H, W) uint16 and the header attributes
+        ``frequency_index``, ``frequency_hz``, ``integration_time_us``,
+        ``frame_counter``, ``timestamp_s`` and ``temperature_c``.
+
+        Raises
+        ------
+        StorageError
+            On a write error (full disk...).  Frames written before stay readable.
+        ValueError
+            If the frame's index is not in the plan or its shape is wrong.
+        """
+        index = int(frame.frequency_index)
+        pos = self._position.get(index)
+        if pos is None:
+            raise ValueError(f"frequency index {index} is not in this sweep's plan")
+        buckets = np.asarray(frame.buckets)
+        if buckets.shape != self._raw.shape[1:] or buckets.dtype != np.uint16:
+            raise ValueError(
+                f"frame has shape {buckets.shape} {buckets.dtype}, expected {self._raw.shape[1:]} uint16"
+            )
+        values = {
+            "frequency_hz": frame.frequency_hz,
+            "integration_time_us": frame.integration_time_us,
+            "frame_counter": frame.frame_counter,
+            "timestamp": frame.timestamp_s,
+            "temperature_c": frame.temperature_c,
+            "host_time": _dt.datetime.now().timestamp(),
+        }
+        try:
+            self._raw[pos] = buckets
+            self._raw.flush()
+            for name, value in values.items():
+                ds = self._fields[name]
+                ds[pos] = value
+                ds.flush()
+            self._captured[pos] = 1
+            self._captured.flush()
+        except (OSError, RuntimeError) as exc:  # h5py reports failed flushes as RuntimeError
+            done = int(self.captured.sum())
+            err = _storage_error("write frame n=%d to" % index, self.path, exc)
+            raise StorageError(
+                f"{err}; the {done} frame(s) written before are safe in the file; "
+                f"free space and run: mpitof capture --resume {self.path}"
+            ) from None
+        self.captured[pos] = True
+
+    # ------------------------------------------------------------------ closing
+
+    def close(self) -> None:
+        """Close the file without changing its status (for error paths)."""
+        try:
+            self._h5.close()
+        except Exception:  # noqa: BLE001 - closing after a write error may fail again
+            pass
+
+    def finish(self, status: str) -> None:
+        """Close the SWMR writer and set ``/entry@status`` and ``@end_time``.
+
+        Parameters
+        ----------
+        status : {"complete", "aborted", "in_progress"}
+            ``complete`` is refused while frames are missing.
+        """
+        if status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}")
+        if status == STATUS_COMPLETE and not self.captured.all():
+            raise StorageError(
+                f"{self.path}: cannot mark complete, frames {self.missing_indices} are missing"
+            )
+        self._h5.close()
+
+        def mark(h5: h5py.File) -> None:
+            h5["entry"].attrs["status"] = status
+            h5["entry"].attrs["end_time"] = now_iso()
+
+        rewrite_sweep_file(self.path, mark)
+
+    def __enter__(self) -> "SweepWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _build_layout(
+    h5: h5py.File,
+    *,
+    indices: np.ndarray,
+    integration_time_us: float,
+    shape: tuple[int, int, int],
+    source: str,
+    device: dict[str, Any],
+    config: dict[str, Any],
+    compression_level: int,
+) -> None:
+    n_freq = int(indices.size)
+    h5.attrs["NX_class"] = "NXroot"
+    h5.attrs["default"] = "entry"
+    h5.attrs["creator"] = f"mpitof {__version__}"
+    h5.attrs["file_time"] = now_iso()
+
+    entry = h5.create_group("entry")
+    entry.attrs["NX_class"] = "NXentry"
+    entry.attrs["default"] = "raw_frames"
+    entry.attrs["status"] = STATUS_IN_PROGRESS
+    entry.attrs["source"] = source
+    entry.attrs["mpitof_version"] = __version__
+    entry.attrs["file_format"] = FILE_FORMAT_VERSION
+    entry.attrs["config"] = _json(config)
+    entry.attrs["device"] = _json(device)
+    entry.attrs["start_time"] = now_iso()
+    entry.attrs["end_time"] = ""
+    entry.attrs["planned_integration_time_us"] = integration_time_us
+    entry.attrs["writer_pid"] = os.getpid()
+    entry.attrs["writer_host"] = socket.gethostname()
+    entry.attrs["resumed"] = np.array([], dtype=h5py.string_dtype())
+
+    sweep = entry.create_group("sweep")
+    sweep.attrs["NX_class"] = "NXcollection"
+    raw = sweep.create_dataset(
+        "raw",
+        shape=(n_freq, *shape),
+        dtype="u2",
+        chunks=(1, *shape),
+        compression="gzip",
+        compression_opts=compression_level,
+        shuffle=True,
+        fillvalue=0,
+    )
+    raw.attrs["units"] = "counts"
+    raw.attrs["long_name"] = "raw 4-bucket ADC counts (frequency, bucket, y, x)"
+    # Small per-frame datasets are chunked too: contiguous storage is allocated late,
+    # which a SWMR writer must not do after the switch.
+    fi = sweep.create_dataset("frequency_index", data=indices, chunks=(n_freq,))
+    fi.attrs["long_name"] = "frequency index n (f = n * f0)"
+    sweep.create_dataset("captured", shape=(n_freq,), dtype="u1", fillvalue=0, chunks=(n_freq,))
+    for name, (dtype, fill) in FRAME_FIELDS.items():
+        ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
+        ds.attrs["units"] = {
+            "frequency_hz": "Hz",
+            "integration_time_us": "us",
+            "timestamp": "s",
+            "temperature_c": "degC",
+            "host_time": "s",
+        }.get(name, "")
+    for axis, size in (("bucket", shape[0]), ("y", shape[1]), ("x", shape[2])):
+        sweep.create_dataset(axis, data=np.arange(size, dtype=np.int32))
+
+    # NeXus view of the raw frames, so that silx view / h5web show a picture.
+    frames = entry.create_group("raw_frames")
+    frames.attrs["NX_class"] = "NXdata"
+    frames.attrs["signal"] = "raw"
+    frames.attrs["axes"] = ["frequency_index", "bucket", "y", "x"]
+    for name in ("raw", "frequency_index", "bucket", "y", "x"):
+        frames[name] = sweep[name]
+
+
+# ---------------------------------------------------------------------- reading
+
+
+def open_sweep_file(path: str | os.PathLike) -> h5py.File:
+    """Open a sweep file read-only, whether it is closed, being written, or was left
+    by a writer that was killed.
+
+    Raises
+    ------
+    StorageError
+        If the file is missing or is not an HDF5 mpitof sweep.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"{path}: no such file")
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError:
+        try:
+            h5 = h5py.File(path, "r", swmr=True)
+        except OSError as exc:
+            raise StorageError(f"{path}: not a readable HDF5 file ({exc})") from None
+    if "entry/sweep/raw" not in h5:
+        h5.close()
+        raise StorageError(f"{path}: not an mpitof sweep file (no /entry/sweep/raw)")
+    return h5
+
+
+def read_status(path: str | os.PathLike) -> str:
+    """Return ``/entry@status`` of a sweep file."""
+    with open_sweep_file(path) as h5:
+        return str(h5["entry"].attrs.get("status", ""))
+
+
+def _copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:
+    for key, value in src.items():
+        dst[key] = value
+
+
+def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], None]) -> None:
+    """Apply ``change`` to a sweep file without ever putting the original at risk.
+
+    The file is copied object by object (HDF5 object copy: compressed chunks are
+    copied as they are) into ``<name>.tmp-<pid>`` beside it, ``change(h5)`` is called
+    on the copy opened read-write, the copy is fsynced, and it replaces the original
+    by an atomic rename.  Works on files left by a killed SWMR writer, and the
+    result is a clean, normally closed file.
+
+    Raises
+    ------
+    StorageError
+        If reading the original or writing the copy fails; the original is left
+        untouched and the temporary file removed.
+    """
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        with open_sweep_file(path) as src, h5py.File(tmp, "w", libver="latest") as dst:
+            _copy_attrs(src.attrs, dst.attrs)
+            for name in src:
+                # One copy call per top-level group keeps hard links inside it
+                # (the NXdata views) pointing at one shared copy.
+                src.copy(src[name], dst, name=name)
+            change(dst)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except (OSError, RuntimeError) as exc:
+        tmp.unlink(missing_ok=True)
+        raise _storage_error("update", path, exc) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+
+def write_decomposition(
+    path: str | os.PathLike,
+    arrays: dict[str, np.ndarray],
+    attrs: dict[str, Any],
+) -> None:
+    """Store a decomposition as ``/entry/decomposition`` (replacing any earlier one).
+
+    Parameters
+    ----------
+    path : path-like
+        A sweep file.  It is changed through :func:`rewrite_sweep_file`, so a crash
+        meanwhile leaves the original intact.
+    arrays : dict
+        ``depth`` and ``amplitude`` (K, H, W), ``count`` (H, W) and optionally
+        ``depth_std`` (K, H, W) and ``residual`` (H, W).
+    attrs : dict
+        Scalars describing the run (method, max_components, noise_sigma,
+        calibration, solve_time_s...), stored as attributes of the group.
+    """
+    dtypes = {"count": "u1"}
+
+    def add(h5: h5py.File) -> None:
+        entry = h5["entry"]
+        if "decomposition" in entry:
+            del entry["decomposition"]
+        group = entry.create_group("decomposition")
+        group.attrs["NX_class"] = "NXdata"
+        group.attrs["signal"] = "depth"
+        group.attrs["auxiliary_signals"] = [n for n in ("amplitude", "depth_std") if n in arrays]
+        group.attrs["axes"] = ["component", "y", "x"]
+        k = int(np.asarray(arrays["depth"]).shape[0])
+        group.create_dataset("component", data=np.arange(k, dtype=np.int32))
+        group["y"] = entry["sweep/y"]
+        group["x"] = entry["sweep/x"]
+        units = {"depth": "m", "depth_std": "m", "amplitude": "counts", "residual": "counts^2"}
+        for name, value in arrays.items():
+            data = np.asarray(value, dtype=dtypes.get(name, "f4"))
+            ds = group.create_dataset(name, data=data, compression="gzip", shuffle=True)
+            if name in units:
+                ds.attrs["units"] = units[name]
+        for key, value in attrs.items():
+            group.attrs[key] = "" if value is None else value
+        group.attrs["solved_time"] = now_iso()
+        entry.attrs["default"] = "decomposition"
+
+    rewrite_sweep_file(path, add)

@@ -1,0 +1,371 @@
+"""Sweeps: capturing a frequency plan into memory and a crash-safe file, and
+loading it back.
+
+A :class:`Sweep` is what a capture returns and what :func:`load_sweep` reads: the
+raw stack of the frames that were captured, their read-back headers, and the file's
+metadata.  :func:`run_sweep` drives a :class:`~mpitof.driver.Camera` through a plan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpitof.capture.store import (
+    STATUS_ABORTED,
+    STATUS_COMPLETE,
+    STATUS_IN_PROGRESS,
+    SweepWriter,
+    open_sweep_file,
+)
+from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepProgress:
+    """What a progress callback receives after each frame.
+
+    Attributes
+    ----------
+    done, total : int
+        Frames captured so far in this run, and frames this run will capture.
+    frame : Frame
+        The frame just captured.
+    path : Path or None
+        The file being written.
+    """
+
+    done: int
+    total: int
+    frame: Any
+    path: Path | None
+
+
+ProgressCallback = Callable[[SweepProgress], None]
+
+
+@dataclasses.dataclass
+class Sweep:
+    """A captured (possibly partial) sweep.
+
+    Attributes
+    ----------
+    raw : (F, 4, H, W) uint16 ndarray
+        Raw 4-bucket counts of the captured frames, ordered as planned.
+    frequency_index : (F,) int ndarray
+        Index n of each frame.
+    frequency_hz : (F,) float64 ndarray
+        Modulation frequency read back from the board for each frame.
+    integration_time_us, frame_counter, timestamp_s, temperature_c : (F,) ndarray
+        The rest of each frame's header.
+    metadata : dict
+        ``status``, ``source``, ``device``, ``config``, ``start_time``,
+        ``end_time``, ``mpitof_version``, ``missing_indices`` (planned but not
+        captured) and, for a file, ``path``.
+    path : Path or None
+        The sweep file, when there is one.
+    decomposition : dict of ndarray or None
+        ``depth``, ``amplitude``, ``count``... from ``/entry/decomposition`` when the
+        file has been solved.
+    """
+
+    raw: np.ndarray
+    frequency_index: np.ndarray
+    frequency_hz: np.ndarray
+    integration_time_us: np.ndarray
+    frame_counter: np.ndarray
+    timestamp_s: np.ndarray
+    temperature_c: np.ndarray
+    metadata: dict[str, Any]
+    path: Path | None = None
+    decomposition: dict[str, np.ndarray] | None = None
+
+    @property
+    def status(self) -> str:
+        """``complete``, ``in_progress`` or ``aborted``."""
+        return str(self.metadata.get("status", ""))
+
+    @property
+    def complete(self) -> bool:
+        """Whether every planned frequency was captured."""
+        return self.status == STATUS_COMPLETE and not self.metadata.get("missing_indices")
+
+    def phasors(self) -> np.ndarray:
+        """Complex phasors z of shape (H, W, F) by the paper's eq. 4,
+        ``z = (m0 - m2) + 1j*(m3 - m1)``."""
+        from mpitof.solver import phasors
+
+        return phasors(self.raw)
+
+    def __len__(self) -> int:
+        return int(self.raw.shape[0])
+
+
+def _frames_to_sweep(frames: list[Any], metadata: dict[str, Any], path: Path | None) -> Sweep:
+    if frames:
+        raw = np.stack([np.asarray(f.buckets) for f in frames])
+    else:
+        raw = np.zeros((0, 4, 0, 0), dtype=np.uint16)
+
+    def col(attr: str, dtype: str) -> np.ndarray:
+        return np.array([getattr(f, attr) for f in frames], dtype=dtype)
+
+    return Sweep(
+        raw=raw,
+        frequency_index=col("frequency_index", "i4"),
+        frequency_hz=col("frequency_hz", "f8"),
+        integration_time_us=col("integration_time_us", "f8"),
+        frame_counter=col("frame_counter", "i8"),
+        timestamp_s=col("timestamp_s", "f8"),
+        temperature_c=col("temperature_c", "f8"),
+        metadata=metadata,
+        path=path,
+    )
+
+
+def check_plan(camera: Any, indices: Sequence[int], integration_time_us: float) -> None:
+    """Check a plan against the board's limits before anything is captured.
+
+    Raises
+    ------
+    SettingError
+        Naming the allowed range, for any index or integration time out of range.
+    """
+    info = camera.info
+    top = int(info.max_frequency_index)
+    if not indices:
+        raise SettingError("the sweep has no frequencies")
+    bad = [int(n) for n in indices if not 1 <= int(n) <= top]
+    if bad:
+        raise SettingError(
+            f"frequency index {bad[0]} is outside the board's range 1..{top}"
+        )
+    lo, hi = float(info.min_integration_time_us), float(info.max_integration_time_us)
+    if not lo <= float(integration_time_us) <= hi:
+        raise SettingError(
+            f"integration time {integration_time_us:g} us is outside the board's range "
+            f"{lo:g}..{hi:g} us"
+        )
+
+
+def _device_metadata(camera: Any) -> dict[str, Any]:
+    meta = getattr(camera, "device_metadata", None)
+    if callable(meta):
+        return dict(meta())
+    info = camera.info
+    return json.loads(info.model_dump_json()) if hasattr(info, "model_dump_json") else {}
+
+
+def run_sweep(
+    camera: Any,
+    frequencies: Sequence[int],
+    integration_time_us: float,
+    *,
+    path: str | Path | None = None,
+    writer: SweepWriter | None = None,
+    config: dict[str, Any] | None = None,
+    progress: ProgressCallback | None = None,
+    stop: threading.Event | None = None,
+) -> Sweep:
+    """Capture one frame per frequency index, writing each to disk as it arrives.
+
+    Parameters
+    ----------
+    camera : Camera
+        An open camera.
+    frequencies : sequence of int
+        Frequency indices n to capture, in order.
+    integration_time_us : float
+        Integration time for every frame.
+    path : path-like, optional
+        A new sweep file to write (never overwritten).  Without it (and without
+        ``writer``) the sweep stays in memory only.
+    writer : SweepWriter, optional
+        An already open writer (used by resume); ``frequencies`` must be the
+        writer's missing indices.
+    config : dict, optional
+        The effective configuration, stored in the file.
+    progress : callable, optional
+        Called with a :class:`SweepProgress` after each frame.
+    stop : threading.Event, optional
+        When set (e.g. by a signal handler), the frame in flight is finished and
+        written, the file is marked ``aborted``, and :class:`CaptureInterrupted`
+        is raised.
+
+    Returns
+    -------
+    Sweep
+        The frames captured in this run (for a resumed file: load it with
+        :func:`load_sweep` to get all of them).
+
+    Raises
+    ------
+    SettingError
+        If the plan is outside the board's limits (checked before capturing).
+    CaptureInterrupted
+        If ``stop`` was set; the file keeps every frame captured and is ``aborted``.
+    DeviceError, StorageError
+        On device or disk failure; the file keeps every frame captured before, and
+        is marked ``aborted`` where the disk still allows it.
+    """
+    indices = [int(n) for n in frequencies]
+    check_plan(camera, indices, integration_time_us)
+    device = _device_metadata(camera)
+    source = "emulator" if device.get("source") == "emulator" else "hardware"
+    info = camera.info
+    if writer is None and path is not None:
+        writer = SweepWriter.create(
+            path,
+            frequency_indices=indices,
+            integration_time_us=integration_time_us,
+            height=int(info.height),
+            width=int(info.width),
+            buckets=int(getattr(info, "buckets", 4)),
+            source=source,
+            device=device,
+            config=config or {},
+        )
+    frames: list[Any] = []
+    status = STATUS_ABORTED
+    try:
+        stream = camera.frames(indices, integration_time_us)
+        try:
+            for frame in stream:
+                if writer is not None:
+                    writer.write_frame(frame)
+                frames.append(frame)
+                if progress is not None:
+                    progress(SweepProgress(len(frames), len(indices), frame, writer.path if writer else None))
+                if stop is not None and stop.is_set() and len(frames) < len(indices):
+                    break
+        finally:
+            close = getattr(stream, "close", None)
+            if close is not None:
+                close()
+        if len(frames) == len(indices):
+            status = STATUS_COMPLETE if writer is None or writer.captured.all() else STATUS_IN_PROGRESS
+    finally:
+        if writer is not None:
+            try:
+                writer.finish(status)
+            except StorageError:
+                writer.close()
+                if status == STATUS_COMPLETE:
+                    raise
+    metadata = {
+        "status": status,
+        "source": source,
+        "device": device,
+        "config": config or {},
+        "missing_indices": [] if status == STATUS_COMPLETE else indices[len(frames):],
+    }
+    sweep = _frames_to_sweep(frames, metadata, writer.path if writer else None)
+    if status != STATUS_COMPLETE:
+        where = f"; resume with: mpitof capture --resume {writer.path}" if writer else ""
+        raise CaptureInterrupted(
+            f"capture interrupted after {len(frames)} of {len(indices)} frames{where}"
+        )
+    return sweep
+
+
+def resume_sweep(
+    camera: Any,
+    path: str | Path,
+    *,
+    progress: ProgressCallback | None = None,
+    stop: threading.Event | None = None,
+) -> Sweep:
+    """Capture only the frequencies an aborted or incomplete sweep file lacks.
+
+    The integration time is the one the file was planned with.  The device must be
+    of the same kind (emulator or hardware) as the one that started the file.
+
+    Returns
+    -------
+    Sweep
+        The whole sweep, loaded from the completed file.
+    """
+    path = Path(path)
+    with open_sweep_file(path) as h5:
+        entry = h5["entry"]
+        integration = float(entry.attrs["planned_integration_time_us"])
+        source = str(entry.attrs.get("source", ""))
+    device = _device_metadata(camera)
+    now_source = "emulator" if device.get("source") == "emulator" else "hardware"
+    if now_source != source:
+        raise StorageError(
+            f"{path} was captured from {source}, but the device now is {now_source}; "
+            "resume it with the same kind of device"
+        )
+    writer = SweepWriter.resume(path)
+    missing = writer.missing_indices
+    try:
+        check_plan(camera, missing, integration)
+    except MpitofError:
+        writer.finish(STATUS_ABORTED)
+        raise
+    run_sweep(camera, missing, integration, writer=writer, progress=progress, stop=stop)
+    return load_sweep(path)
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Load a sweep file: its captured frames, headers, metadata and decomposition.
+
+    Works on complete files, files being written and files left by a killed writer.
+
+    Raises
+    ------
+    StorageError
+        If the file is missing or not an mpitof sweep.
+    """
+    path = Path(path)
+    with open_sweep_file(path) as h5:
+        entry = h5["entry"]
+        sweep = entry["sweep"]
+        captured = np.asarray(sweep["captured"][...], dtype=bool)
+        positions = np.flatnonzero(captured)
+        raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
+        indices = np.asarray(sweep["frequency_index"][...])
+
+        def col(name: str, dtype: str) -> np.ndarray:
+            return np.asarray(sweep[name][...], dtype=dtype)[positions]
+
+        metadata: dict[str, Any] = {}
+        for key, value in entry.attrs.items():
+            if isinstance(value, bytes):
+                value = value.decode()
+            if key in ("config", "device"):
+                try:
+                    value = json.loads(value)
+                except (TypeError, ValueError):
+                    pass
+            elif isinstance(value, np.ndarray):
+                value = value.tolist()
+            elif isinstance(value, np.generic):
+                value = value.item()
+            metadata[key] = value
+        metadata["missing_indices"] = [int(n) for n in indices[~captured]]
+        metadata["path"] = str(path)
+        decomposition = None
+        if "decomposition" in entry:
+            group = entry["decomposition"]
+            decomposition = {name: group[name][...] for name in group if isinstance(group[name], type(sweep["raw"]))}
+            decomposition["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in group.attrs.items()}
+        return Sweep(
+            raw=np.asarray(raw),
+            frequency_index=indices[positions].astype("i4"),
+            frequency_hz=col("frequency_hz", "f8"),
+            integration_time_us=col("integration_time_us", "f8"),
+            frame_counter=col("frame_counter", "i8"),
+            timestamp_s=col("timestamp", "f8"),
+            temperature_c=col("temperature_c", "f8"),
+            metadata=metadata,
+            path=path,
+            decomposition=decomposition,
+        )
