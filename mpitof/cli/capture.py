@@ -1,0 +1,149 @@
+"""``mpitof capture``: sweep the modulation frequencies into a crash-safe HDF5 file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mpitof.cli.common import add_config_flags, announce_device, config_from_args, stop_on_signals
+from mpitof.config import parse_frequencies
+
+EPILOG = """\
+examples:
+  mpitof capture --frequencies 77                 # the paper's sweep, 1..77
+  mpitof capture -f 3:40 -t 10ms -o scan.h5       # a range, 10 ms frames
+  mpitof capture -f 1,2,5,9 --device usb://1209:0001
+  mpitof capture --resume captures/sweep-20261213-0003.h5
+
+exit codes: 0 done, 2 bad flags/config/settings, 3 device error, 4 file error,
+5 solver error, 130 interrupted (the file is kept and marked aborted).
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "capture",
+        help="capture a frequency sweep to an HDF5 file",
+        description="Capture one 4-bucket frame per modulation frequency n*f0 and write "
+        "each frame to an HDF5 sweep file as it arrives; then decompose the sweep.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_config_flags(p, sweep=True)
+    p.add_argument("-o", "--output", metavar="PATH", help="output file, or a directory for an auto-numbered file")
+    p.add_argument("--resume", metavar="FILE", help="finish an aborted or incomplete sweep file")
+    p.add_argument("--no-solve", action="store_true", help="do not decompose the sweep after capture")
+    p.add_argument("--max-components", type=int, metavar="K", help="most paths per pixel (default 3)")
+    p.add_argument("--method", choices=("auto", "omp"), help="decomposition method (default auto)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+class _Progress:
+    """A tqdm bar on a terminal; a line every ~10% otherwise (quiet mode: nothing)."""
+
+    def __init__(self, total: int, *, quiet: bool, desc: str):
+        self.total = total
+        self.quiet = quiet
+        self.bar = None
+        self.start = time.perf_counter()
+        self._next_report = 0.1
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+    def __call__(self, event) -> None:
+        frame = event.frame
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"n={frame.frequency_index} f={frame.frequency_hz / 1e6:.4f} MHz")
+            self.bar.update(1)
+        elif not self.quiet and event.done / self.total >= self._next_report:
+            elapsed = time.perf_counter() - self.start
+            rate = event.done / elapsed if elapsed > 0 else 0.0
+            eta = (self.total - event.done) / rate if rate > 0 else 0.0
+            print(
+                f"  {event.done}/{self.total} frames, n={frame.frequency_index} "
+                f"({frame.frequency_hz / 1e6:.4f} MHz), {rate:.1f} frames/s, ETA {eta:.1f} s",
+                file=sys.stderr,
+            )
+            self._next_report += 0.1
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    import mpitof
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.capture.output import resolve_output
+    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
+
+    config = config_from_args(args)
+    announce_device(config)
+    with mpitof.open_camera(config.device_url) as cam:
+        info = cam.info
+        if args.resume:
+            path = Path(args.resume)
+            before = load_sweep(path)
+            missing = before.metadata["missing_indices"]
+            progress = _Progress(len(missing), quiet=args.quiet, desc="resume")
+            start = time.perf_counter()
+            try:
+                with stop_on_signals() as stop:
+                    sweep = resume_sweep(cam, path, progress=progress, stop=stop)
+            finally:
+                progress.close()
+            captured_now = len(missing)
+        else:
+            indices = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
+            path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
+            progress = _Progress(len(indices), quiet=args.quiet, desc="capture")
+            start = time.perf_counter()
+            try:
+                with stop_on_signals() as stop:
+                    run_sweep(
+                        cam,
+                        indices,
+                        config.sweep.integration_time_us,
+                        path=path,
+                        config=config.model_dump(mode="json"),
+                        progress=progress,
+                        stop=stop,
+                    )
+            finally:
+                progress.close()
+            sweep = load_sweep(path)
+            captured_now = len(indices)
+        elapsed = time.perf_counter() - start
+        stats = getattr(cam, "stats", None)
+
+    f_mhz = sweep.frequency_hz / 1e6
+    print(str(path))
+    print(
+        f"captured {captured_now} frame(s) in {elapsed:.2f} s ({captured_now / max(elapsed, 1e-9):.1f} frames/s); "
+        f"sweep: {len(sweep)} frequencies, n={sweep.frequency_index.min()}..{sweep.frequency_index.max()} "
+        f"({f_mhz.min():.4f}..{f_mhz.max():.4f} MHz), "
+        f"integration {sweep.integration_time_us[0] / 1000:g} ms, source={sweep.metadata.get('source')}, "
+        f"status={sweep.status}"
+    )
+    if stats is not None:
+        print("link: " + _format_stats(stats))
+    if config.solver.enabled and not args.no_solve:
+        summary = decompose_file(
+            path,
+            max_components=config.solver.max_components,
+            method=config.solver.method,
+            noise_sigma=config.solver.noise_sigma,
+        )
+        for line in summary.lines():
+            print(line)
+    return 0
+
+
+def _format_stats(stats) -> str:
+    data = stats.model_dump() if hasattr(stats, "model_dump") else vars(stats)
+    return ", ".join(f"{k}={v}" for k, v in data.items())

@@ -1,0 +1,98 @@
+"""Pieces shared by the CLI commands: config flags, device resolution, signals."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+from mpitof.config import Config, load_config, parse_duration_us
+
+
+def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) -> None:
+    """Add ``--config`` and ``--device`` (and with ``sweep``, the sweep flags)."""
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="config file (default: $MPITOF_CONFIG, ./mpitof.toml, "
+        "~/.config/mpitof/config.toml, /etc/mpitof/config.toml)",
+    )
+    parser.add_argument(
+        "--device",
+        metavar="URL",
+        help="device URL, e.g. usb://1209:0001, serial:///dev/ttyUSB0, "
+        "emulator://paper (default: config, $MPITOF_DEVICE, else the emulator)",
+    )
+    if sweep:
+        parser.add_argument(
+            "--frequencies",
+            "-f",
+            metavar="SPEC",
+            help="frequency indices n (f = n*f0): a count N (1..N), a range 3:40 or a list 1,2,5,9",
+        )
+        parser.add_argument(
+            "--integration-time",
+            "-t",
+            metavar="TIME",
+            help="integration time per frame, e.g. 47ms, 47000us, 0.047s (bare number: us)",
+        )
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """Load the effective config, with flags taking precedence over everything."""
+    overrides: dict[str, dict[str, Any]] = {}
+    if getattr(args, "device", None):
+        overrides.setdefault("device", {})["url"] = args.device
+    if getattr(args, "frequencies", None):
+        overrides.setdefault("sweep", {})["frequencies"] = args.frequencies
+    if getattr(args, "integration_time", None):
+        overrides.setdefault("sweep", {})["integration_time_us"] = parse_duration_us(args.integration_time)
+    if getattr(args, "max_components", None) is not None:
+        overrides.setdefault("solver", {})["max_components"] = args.max_components
+    if getattr(args, "noise_sigma", None) is not None:
+        overrides.setdefault("solver", {})["noise_sigma"] = args.noise_sigma
+    if getattr(args, "method", None):
+        overrides.setdefault("solver", {})["method"] = args.method
+    return load_config(getattr(args, "config", None), overrides=overrides)
+
+
+def announce_device(config: Config, *, quiet: bool = False) -> None:
+    """Say plainly when the emulator stands in because no device is configured."""
+    if not config.device_configured and not quiet:
+        print(
+            f"mpitof: no device configured; using the built-in emulator ({config.device_url}). "
+            "Files will record source=emulator. Use --device URL or [device] url for the board.",
+            file=sys.stderr,
+        )
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """Turn SIGINT and SIGTERM into a stop request for the duration of the block.
+
+    The first signal sets the returned event (the capture finishes the frame in
+    flight, then stops cleanly); a second one raises KeyboardInterrupt at once.
+    """
+    stop = threading.Event()
+    previous: dict[int, Any] = {}
+
+    def handler(signum: int, _frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print(
+            f"\nmpitof: {signal.Signals(signum).name} received; finishing the frame in flight...",
+            file=sys.stderr,
+        )
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

@@ -1,0 +1,127 @@
+"""``mpitof inspect FILE``: summarise a sweep file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "inspect",
+        help="summarise a sweep file",
+        description="Print a sweep file's status, source, device, frequencies and, "
+        "when it has been solved, its decomposition.",
+    )
+    p.add_argument("file", metavar="FILE", help="an HDF5 sweep file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def summary(path: str) -> dict:
+    """The facts ``mpitof inspect`` prints, as a JSON-serialisable dict."""
+    from mpitof.capture.decompose import summarise
+    from mpitof.capture.sweep import load_sweep
+
+    sweep = load_sweep(path)
+    meta = sweep.metadata
+    planned = len(sweep) + len(meta["missing_indices"])
+    device = meta.get("device") or {}
+    out = {
+        "path": str(path),
+        "status": meta.get("status"),
+        "source": meta.get("source"),
+        "mpitof_version": meta.get("mpitof_version"),
+        "start_time": meta.get("start_time"),
+        "end_time": meta.get("end_time") or None,
+        "resumed": meta.get("resumed") or [],
+        "device": device,
+        "frames_captured": len(sweep),
+        "frames_planned": planned,
+        "missing_indices": meta["missing_indices"],
+        "frequency_index": sweep.frequency_index.tolist(),
+        "frequency_hz_min": float(sweep.frequency_hz.min()) if len(sweep) else None,
+        "frequency_hz_max": float(sweep.frequency_hz.max()) if len(sweep) else None,
+        "integration_time_us": sorted(set(sweep.integration_time_us.tolist())),
+        "temperature_c": [float(np.nanmin(sweep.temperature_c)), float(np.nanmax(sweep.temperature_c))]
+        if len(sweep)
+        else None,
+        "shape": list(sweep.raw.shape),
+        "saturated_samples": int((sweep.raw == 65535).sum()),
+    }
+    if sweep.decomposition is not None:
+        dec = sweep.decomposition
+        depth = np.moveaxis(dec["depth"], 0, -1)
+        amplitude = np.moveaxis(dec["amplitude"], 0, -1)
+        out["decomposition"] = {
+            "attrs": {k: (v.item() if isinstance(v, np.generic) else v) for k, v in dec["attrs"].items() if k != "NX_class"},
+            "components": [c.__dict__ for c in summarise(depth, amplitude, dec["count"])],
+            "count_histogram": {int(k): int(v) for k, v in zip(*np.unique(dec["count"], return_counts=True))},
+        }
+    return out
+
+
+def _fmt_range(indices: list[int]) -> str:
+    if not indices:
+        return "none"
+    runs, start, prev = [], indices[0], indices[0]
+    for n in indices[1:] + [None]:
+        if n is not None and n == prev + 1:
+            prev = n
+            continue
+        runs.append(f"{start}" if start == prev else f"{start}..{prev}")
+        if n is not None:
+            start = prev = n
+    return ",".join(runs)
+
+
+def run(args: argparse.Namespace) -> int:
+    info = summary(args.file)
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+        return 0
+    dev = info["device"]
+    print(f"file:        {info['path']}")
+    status = info["status"]
+    if status == "in_progress":
+        status += " (being written, or the writer was killed: mpitof capture --resume FILE finishes it)"
+    print(f"status:      {status}")
+    print(f"source:      {info['source']}" + ("  (EMULATED DATA, not from the camera)" if info["source"] == "emulator" else ""))
+    if dev:
+        keys = [k for k in ("url", "serial_number", "firmware_version", "protocol_version") if k in dev]
+        print("device:      " + ", ".join(f"{k}={dev[k]}" for k in keys))
+    print(f"started:     {info['start_time']}" + (f", ended {info['end_time']}" if info["end_time"] else ""))
+    if info["resumed"]:
+        print(f"resumed:     {', '.join(info['resumed'])}")
+    print(f"frames:      {info['frames_captured']} of {info['frames_planned']} captured; raw {tuple(info['shape'])} uint16")
+    print(f"frequencies: n = {_fmt_range(info['frequency_index'])}")
+    if info["frequency_hz_min"] is not None:
+        print(f"             {info['frequency_hz_min'] / 1e6:.4f} .. {info['frequency_hz_max'] / 1e6:.4f} MHz (read back)")
+    if info["missing_indices"]:
+        print(f"missing:     n = {_fmt_range(info['missing_indices'])}")
+    print(f"integration: {', '.join(f'{t:g} us' for t in info['integration_time_us'])}")
+    if info["temperature_c"]:
+        print(f"temperature: {info['temperature_c'][0]:.2f} .. {info['temperature_c'][1]:.2f} C")
+    if info["saturated_samples"]:
+        print(f"saturated:   {info['saturated_samples']} samples at full scale")
+    dec = info.get("decomposition")
+    if dec is None:
+        print("decomposition: none (run: mpitof solve FILE)")
+    else:
+        a = dec["attrs"]
+        print(
+            f"decomposition: method={a.get('method')}, K<={a.get('max_components')}, "
+            f"solved {a.get('solved_time')}; pixels by path count: "
+            + ", ".join(f"{k}: {v}" for k, v in sorted(dec["count_histogram"].items()))
+        )
+        for c in dec["components"]:
+            if c["pixels"]:
+                print(
+                    f"  component {c['component'] + 1}: median depth {c['median_depth_m']:.3f} m "
+                    f"over {c['pixels']} pixels"
+                )
+            else:
+                print(f"  component {c['component'] + 1}: none found")
+    return 0

@@ -1,0 +1,41 @@
+"""``mpitof solve FILE``: decompose a sweep file into per-pixel paths."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "solve",
+        help="decompose a sweep file into per-pixel depths",
+        description="Decompose every pixel of a complete sweep into up to K "
+        "depth/amplitude paths and write /entry/decomposition into the file.",
+    )
+    p.add_argument("file", metavar="FILE", help="a complete HDF5 sweep file")
+    p.add_argument("--config", metavar="FILE", help="config file ([solver] section)")
+    p.add_argument("--max-components", "-k", type=int, metavar="K", help="most paths per pixel (default 3)")
+    p.add_argument(
+        "--method",
+        choices=("auto", "omp"),
+        help="auto: off-grid refinement at the CRB (default); omp: the paper's grid OMP (slow)",
+    )
+    p.add_argument("--noise-sigma", type=float, metavar="COUNTS", help="phasor noise sigma (default: estimated)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.cli.common import config_from_args
+
+    config = config_from_args(args)
+    summary = decompose_file(
+        args.file,
+        max_components=config.solver.max_components,
+        method=config.solver.method,
+        noise_sigma=config.solver.noise_sigma,
+    )
+    print(args.file)
+    for line in summary.lines():
+        print(line)
+    return 0
