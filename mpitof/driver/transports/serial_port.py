@@ -246,10 +246,7 @@ class SerialTransport(Transport):
             If it reappeared but cannot be opened.
         """
         self._check_open()
-        try:
-            self._serial.close()
-        except (serial.SerialException, OSError):
-            pass  # the old port is gone anyway
+        self._close_port()
         deadline = time.monotonic() + self._reconnect_timeout_s
         while True:
             try:
@@ -266,11 +263,20 @@ class SerialTransport(Transport):
             return
         self._closed = True
         try:
-            self._serial.close()
-        except (serial.SerialException, OSError):
-            pass
+            self._close_port()
         finally:
             self._run_on_close()
+
+    def _close_port(self) -> None:
+        # pyserial's socket:// handler skips closing its socket when shutdown()
+        # fails, which it does once the peer has gone; close it here in that case.
+        sock = getattr(self._serial, "_socket", None)
+        try:
+            self._serial.close()
+        except (serial.SerialException, OSError):
+            pass  # the port is gone anyway
+        if sock is not None and sock.fileno() != -1:
+            sock.close()
 
     def _run_on_close(self) -> None:
         callbacks, self._on_close = self._on_close, []
