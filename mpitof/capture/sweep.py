@@ -369,3 +369,43 @@ def load_sweep(path: str | Path) -> Sweep:
             path=path,
             decomposition=decomposition,
         )
+
+
+def camera_sweep(
+    camera: Any,
+    frequencies: int | str | Sequence[int] = 77,
+    integration_time_us: float | None = None,
+    *,
+    path: str | Path | None = None,
+    progress: ProgressCallback | None = None,
+    stop: threading.Event | None = None,
+    config: dict[str, Any] | None = None,
+) -> Sweep:
+    """The body of :meth:`Camera.sweep <mpitof.driver.Camera.sweep>`.
+
+    Parameters
+    ----------
+    frequencies : int, str or sequence of int
+        A count N (indices 1..N), a specification string (``"3:40"``,
+        ``"1,2,5,9"``) or explicit indices.
+    integration_time_us : float, optional
+        Default: the paper's 47 ms.
+    path : path-like, optional
+        Write a crash-safe sweep file there (it must not exist).
+    progress : callable, optional
+        Called with a :class:`SweepProgress` after each frame.
+    """
+    from mpitof.config import parse_frequencies
+    from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
+    from mpitof.errors import ConfigError
+
+    top = int(camera.info.max_frequency_index)
+    try:
+        if isinstance(frequencies, (int, str)) and not isinstance(frequencies, bool):
+            indices = parse_frequencies(str(frequencies), max_index=top)
+        else:
+            indices = [int(n) for n in frequencies]
+    except ConfigError as exc:
+        raise SettingError(str(exc)) from None
+    t_us = DEFAULT_INTEGRATION_TIME_US if integration_time_us is None else float(integration_time_us)
+    return run_sweep(camera, indices, t_us, path=path, progress=progress, stop=stop, config=config)
