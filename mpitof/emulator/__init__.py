@@ -1,0 +1,181 @@
+"""The emulated camera: a byte-level FPGA board with a sensor-physics model behind it.
+
+:func:`make_board` builds one from a URL's host part and query string, e.g.
+``emulator://paper?seed=1&realtime=1&faults=flip:0.01,reset_at:30``.
+
+Options (all given as text, as in a URL query):
+
+``seed``
+    integer >= 0 (default 0): seeds the sensor noise and the board's boot
+    identifiers; the fault positions too unless ``fault_seed`` is given.
+``realtime``
+    ``0`` (default: a simulated clock, exposures cost no wall-clock time) or ``1``
+    (a 47 ms exposure takes 47 ms).
+``faults``
+    a fault spec, ``kind:value,...`` (see :mod:`mpitof.emulator.faults`).
+``fault_seed``
+    integer >= 0: seed of the fault positions (default: ``seed``).
+``serial``
+    the serial number IDENTIFY reports (ASCII, at most 16 characters; default
+    ``EMU-00000001``).  Emulator serial numbers start with ``EMU``.
+``response``
+    ``none`` for an ideal camera (no cable offset, no roll-off, no PLL phase
+    errors), ``default`` for the scene's (or the default) system response.
+``chunk_bytes``
+    frame bytes per READ_CHUNK reply, even, 1024..61428 (default 19200).
+``firmware``
+    the firmware version IDENTIFY reports, ``MAJOR.MINOR.PATCH`` (default 1.0.0).
+
+Every other option is a scene override, passed to
+:meth:`mpitof.emulator.scene.Scene.load`: a name from the scene's ``[parameters]``
+table (the paper scene has ``sheet_distance_m``, ``left_sheet_distance_m``,
+``wall_distance_m``) or a dotted path into the scene such as ``ambient`` or
+``layers.0.depth_m``.
+"""
+
+from __future__ import annotations
+
+from mpitof.emulator.board import Board
+from mpitof.emulator.clock import RealTimeClock, SimulatedClock
+from mpitof.emulator.faults import FaultPlan, FaultyLink
+from mpitof.errors import ConfigError, SettingError
+
+__all__ = [
+    "BOARD_OPTIONS",
+    "Board",
+    "FaultPlan",
+    "FaultyLink",
+    "RealTimeClock",
+    "SimulatedClock",
+    "make_board",
+]
+
+#: The options :func:`make_board` understands besides scene overrides.
+BOARD_OPTIONS = (
+    "seed",
+    "realtime",
+    "faults",
+    "fault_seed",
+    "serial",
+    "response",
+    "chunk_bytes",
+    "firmware",
+)
+
+
+def make_board(
+    scene: str = "paper",
+    options: dict[str, str] | None = None,
+    *,
+    disconnect_capable: bool = False,
+) -> Board | FaultyLink:
+    """Build an emulated board from a scene name and URL-style options.
+
+    Parameters
+    ----------
+    scene : str
+        Name of a shipped scene (``configs/scenes/<name>.toml``) or a path to one.
+    options : dict of str to str, optional
+        The options of the module docstring.
+    disconnect_capable : bool, optional
+        True when the caller's transport sets ``on_disconnect`` on the returned
+        link (the emulator+usb path); only then is a ``disconnect_at`` fault allowed.
+
+    Returns
+    -------
+    Board or FaultyLink
+        The board, or a :class:`FaultyLink` in front of it when ``faults`` asks
+        for any.
+
+    Raises
+    ------
+    ConfigError
+        If an option is unknown (the message names it and lists the valid ones), a
+        value is malformed or out of range, the scene cannot be loaded, or a
+        disconnect fault is asked for without ``disconnect_capable``.
+    """
+    from mpitof.emulator.response import SystemResponse
+    from mpitof.emulator.scene import Scene
+    from mpitof.emulator.sensor import SensorModel
+
+    options = dict(options or {})
+    ours = {key: options.pop(key) for key in BOARD_OPTIONS if key in options}
+    base = Scene.load(scene)
+    unknown = [key for key in options if not _is_scene_key(base, key)]
+    if unknown:
+        parameters = ", ".join(sorted(base.parameters)) or "(none)"
+        raise ConfigError(
+            f"unknown emulator option{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(repr(k) for k in unknown)}; valid options: {', '.join(BOARD_OPTIONS)}, "
+            f"or a scene override: one of this scene's parameters ({parameters}) or a "
+            "dotted path such as layers.0.depth_m"
+        )
+    loaded = Scene.load(scene, options) if options else base
+
+    seed = _integer(ours, "seed", 0)
+    fault_seed = _integer(ours, "fault_seed", seed)
+    chunk_bytes = _integer(ours, "chunk_bytes", 19_200)
+    realtime = _choice(ours, "realtime", ("0", "1"), "0") == "1"
+    response_choice = _choice(ours, "response", ("default", "none"), "default")
+    response = SystemResponse.none() if response_choice == "none" else None
+    firmware = _firmware(ours.get("firmware", "1.0.0"))
+    serial = ours.get("serial", "EMU-00000001")
+
+    try:
+        sensor = SensorModel(loaded, seed=seed, response=response)
+        board = Board(
+            sensor,
+            clock=RealTimeClock() if realtime else SimulatedClock(),
+            seed=seed,
+            serial_number=serial,
+            firmware_version=firmware,
+            chunk_size_bytes=chunk_bytes,
+        )
+    except SettingError as exc:
+        raise ConfigError(f"emulator options: {exc}") from exc
+    plan = FaultPlan.parse(ours.get("faults", ""))
+    if plan == FaultPlan():
+        return board
+    return FaultyLink(board, plan, fault_seed, disconnect_capable=disconnect_capable)
+
+
+def _is_scene_key(scene, key: str) -> bool:  # noqa: ANN001 - a Scene
+    if key in scene.parameters:
+        return True
+    head = key.split(".", 1)[0]
+    return head in type(scene).model_fields and head != "parameters"
+
+
+def _integer(options: dict[str, str], key: str, default: int) -> int:
+    if key not in options:
+        return default
+    text = options[key].strip()
+    try:
+        value = int(text, 10)
+    except ValueError:
+        raise ConfigError(f"emulator option {key}={text!r}: expected an integer") from None
+    if value < 0:
+        raise ConfigError(f"emulator option {key}={value}: must be >= 0")
+    return value
+
+
+def _choice(options: dict[str, str], key: str, allowed: tuple[str, ...], default: str) -> str:
+    value = options.get(key, default).strip().lower()
+    if value not in allowed:
+        raise ConfigError(
+            f"emulator option {key}={options[key]!r}: expected one of {', '.join(allowed)}"
+        )
+    return value
+
+
+def _firmware(text: str) -> tuple[int, int, int]:
+    parts = text.strip().split(".")
+    try:
+        numbers = tuple(int(p, 10) for p in parts)
+    except ValueError:
+        numbers = ()
+    if len(numbers) != 3 or not all(0 <= n <= 255 for n in numbers):
+        raise ConfigError(
+            f"emulator option firmware={text!r}: expected MAJOR.MINOR.PATCH, each 0..255"
+        )
+    return numbers  # type: ignore[return-value]
