@@ -19,6 +19,7 @@ with a distinct exit code.  The tree::
     ├── ConfigError
     ├── StorageError
     ├── SolverError
+    ├── CalibrationError
     └── CaptureInterrupted
 """
 
@@ -118,6 +119,12 @@ class StorageError(MpitofError):
 class SolverError(MpitofError, ValueError):
     """Raised for solver input that cannot be decomposed (too few frequencies for the
     requested components, frequencies off the n*f0 grid, bad dtype or shape)."""
+
+
+class CalibrationError(MpitofError):
+    """Raised when a calibration cannot be made or used: the target is too dark or
+    not a single flat surface, or the calibration file belongs to another board
+    serial number or another frequency set.  The message says which and why."""
 
 
 class CaptureInterrupted(MpitofError):
