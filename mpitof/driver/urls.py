@@ -178,7 +178,10 @@ def _open_emulator(url: str, scheme: str, parts: urllib.parse.SplitResult) -> Tr
     if parts.path not in ("", "/"):
         raise ConfigError(f"{url}: expected {scheme}://SCENE?OPTIONS, e.g. {SCHEMES[scheme][0]}")
     scene = parts.netloc or DEFAULT_SCENE
-    board = make_board(scene, query_options(url, parts.query))
+    # The in-process and USB paths can unplug the device (``on_disconnect``); a
+    # pty or a TCP port cannot.
+    unpluggable = scheme in ("emulator", "emulator+usb")
+    board = make_board(scene, query_options(url, parts.query), disconnect_capable=unpluggable)
     if scheme == "emulator":
         from mpitof.driver.transports.inprocess import InProcessTransport
 
@@ -187,7 +190,7 @@ def _open_emulator(url: str, scheme: str, parts: urllib.parse.SplitResult) -> Tr
         from mpitof.driver.transports.usb_bulk import UsbTransport
         from mpitof.emulator.usb_backend import PRODUCT_ID, VENDOR_ID, EmulatedUsbBackend
 
-        backend = EmulatedUsbBackend(board)
+        backend = EmulatedUsbBackend(board, serial_number=board.serial_number)
         return UsbTransport(VENDOR_ID, PRODUCT_ID, backend=backend, url=url)
 
     from mpitof.driver.transports.serial_port import SerialTransport
