@@ -4,7 +4,7 @@ Precedence, highest first:
 
 1. command-line flags;
 2. environment variables (``MPITOF_DEVICE``, ``MPITOF_FREQUENCIES``,
-   ``MPITOF_INTEGRATION_TIME``, ``MPITOF_OUTPUT_DIR``);
+   ``MPITOF_INTEGRATION_TIME``, ``MPITOF_OUTPUT_DIR``, ``MPITOF_CALIBRATION``);
 3. the config file: ``--config FILE``, else ``$MPITOF_CONFIG``, else the first that
    exists of ``./mpitof.toml``, ``$XDG_CONFIG_HOME/mpitof/config.toml`` (default
    ``~/.config/mpitof/config.toml``) and ``/etc/mpitof/config.toml``;
@@ -111,6 +111,8 @@ class SolverConfig(_Model):
     """``auto``: off-grid refinement at the CRB; ``omp``: the paper's grid OMP."""
     noise_sigma: float | None = Field(None, gt=0)
     """Phasor noise sigma in counts; unset means estimated from the data."""
+    calibration: Path | None = None
+    """Calibration file (``mpitof calibrate``) applied before decomposing; unset means none."""
 
 
 class Config(_Model):
@@ -301,6 +303,7 @@ _ENV_FIELDS: dict[str, tuple[str, str]] = {
     "FREQUENCIES": ("sweep", "frequencies"),
     "INTEGRATION_TIME": ("sweep", "integration_time_us"),
     "OUTPUT_DIR": ("output", "directory"),
+    "CALIBRATION": ("solver", "calibration"),
 }
 
 

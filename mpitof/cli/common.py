@@ -57,6 +57,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("solver", {})["noise_sigma"] = args.noise_sigma
     if getattr(args, "method", None):
         overrides.setdefault("solver", {})["method"] = args.method
+    if getattr(args, "calibration", None):
+        overrides.setdefault("solver", {})["calibration"] = args.calibration
     return load_config(getattr(args, "config", None), overrides=overrides)
 
 
