@@ -211,6 +211,8 @@ class Board:
         #: name, ``cache_hits``, ``frames_rendered``, ``resets``.
         self.counters: Counter[str] = Counter()
         self.boot_count = 0
+        #: Exposures started since the board was built, across resets.
+        self.exposures_started = 0
         self._lock = threading.RLock()
         self._out = bytearray()
         self._power_on(keep_output=False)
@@ -581,6 +583,7 @@ class Board:
             exposure_number=number,
         )
         self._next_frame_counter += 1
+        self.exposures_started += 1
         self._exposure = exposure
         return exposure
 

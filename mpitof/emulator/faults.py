@@ -22,11 +22,11 @@ Fault kinds (probabilities are per packet, 0..1):
     out and retried; it then arrives late, before the reply to the retry;
 ``flip_up``, ``drop_up``, ``dup_up``
     the same damage to the packets the host sends;
-``reset_at`` (frame counter)
-    the board power-cycles right after starting the exposure with this counter
-    (once), so that frame and the one before it, not yet read, are lost;
-``disconnect_at`` (frame counter), ``disconnect_s`` (seconds, default 1)
-    right after the board starts that exposure, the link drops every byte in
+``reset_at`` (exposure number N, from 1)
+    the board power-cycles right after starting its N-th exposure since it was
+    built (once), so that frame and the one before it, not yet read, are lost;
+``disconnect_at`` (exposure number N), ``disconnect_s`` (seconds, default 1)
+    right after the board starts its N-th exposure, the link drops every byte in
     flight and calls ``on_disconnect(disconnect_s)``; the USB emulator backend sets
     that hook and makes the device vanish for that long.  The board itself keeps
     running (it has its own supply).
@@ -70,9 +70,9 @@ class FaultPlan(BaseModel):
     dup_up: float = Field(default=0.0, ge=0.0, le=1.0)
     """Probability that a host-to-board packet has one byte duplicated."""
     reset_at: int | None = Field(default=None, ge=1)
-    """Frame counter at whose trigger the board power-cycles (once)."""
+    """The board power-cycles right after starting its N-th exposure (once)."""
     disconnect_at: int | None = Field(default=None, ge=1)
-    """Frame counter at whose trigger the USB device is unplugged (once)."""
+    """The USB device is unplugged right after the board starts its N-th exposure (once)."""
     disconnect_s: float = Field(default=1.0, ge=0.0, le=60.0)
     """How long the device stays unplugged, seconds."""
 
@@ -290,7 +290,7 @@ class FaultyLink:
 
     def _fire_frame_faults(self) -> None:
         plan = self.plan
-        triggered = self.board.last_triggered_frame_counter
+        triggered = self.board.exposures_started
         if plan.reset_at is not None and not self._reset_done and triggered >= plan.reset_at:
             self._reset_done = True
             self.counters.resets += 1
