@@ -17,7 +17,7 @@ from mpitof import __version__, errors
 from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("capture", "info", "inspect", "solve", "plot", "emulate")
+COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate")
 
 _EXIT_FOR = (
     (errors.CaptureInterrupted, exitcodes.INTERRUPTED),
@@ -26,6 +26,7 @@ _EXIT_FOR = (
     (errors.DeviceError, exitcodes.DEVICE),
     (errors.StorageError, exitcodes.STORAGE),
     (errors.SolverError, exitcodes.SOLVER),
+    (errors.CalibrationError, exitcodes.USAGE),
     (errors.MpitofError, exitcodes.FAILURE),
 )
 

@@ -1,0 +1,124 @@
+"""Matching a calibration to a sweep: same board, same frequencies, then h(f).
+
+A calibration is a property of one board at its frequency settings.  Before its
+response divides a sweep's phasors, :func:`response_for_sweep` checks that the sweep
+came from the board with the same serial number and that every frequency of the
+sweep was calibrated, at the frequency the board read back.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mpitof.calibration.model import Calibration
+from mpitof.errors import CalibrationError
+
+#: Largest difference, Hz, between the read-back frequencies of the sweep and of the
+#: calibration at one index.  1 Hz shifts the phase by 4 pi (1 Hz) (207 m) / c,
+#: under 1e-5 rad, over the whole unambiguous range plus the cable offset.
+MAX_FREQUENCY_MISMATCH_HZ = 1.0
+
+
+def sweep_identity(metadata: dict[str, Any]) -> tuple[str, str]:
+    """``(serial_number, firmware_version)`` of the board a sweep was captured on.
+
+    Parameters
+    ----------
+    metadata : dict
+        :attr:`mpitof.capture.sweep.Sweep.metadata` (its ``device`` record).
+
+    Raises
+    ------
+    CalibrationError
+        If the sweep does not record its board's serial number.
+    """
+    device = metadata.get("device") or {}
+    if not isinstance(device, dict):
+        device = {}
+    serial = device.get("serial_number")
+    if not serial:
+        where = metadata.get("path") or "the sweep"
+        raise CalibrationError(
+            f"{where} does not record its board's serial number, so no calibration can be "
+            "matched to it"
+        )
+    return str(serial), str(device.get("firmware_version", ""))
+
+
+def response_for_sweep(
+    calibration: Calibration,
+    *,
+    frequency_index: np.ndarray,
+    frequency_hz: np.ndarray,
+    metadata: dict[str, Any],
+) -> np.ndarray:
+    """The calibrated response at a sweep's frequencies, after checking it applies.
+
+    Parameters
+    ----------
+    calibration : Calibration
+    frequency_index : (F,) int ndarray
+        Frequency index n of each frame of the sweep, in the sweep's order.
+    frequency_hz : (F,) float ndarray
+        Frequency the board read back for each frame, Hz.
+    metadata : dict
+        The sweep's metadata (its ``device`` record names the board).
+
+    Returns
+    -------
+    h : (F,) complex128 ndarray
+        ``h(f)`` for each frame, in the sweep's order, ready for the solver's
+        ``calibration=`` argument.
+
+    Raises
+    ------
+    CalibrationError
+        If the sweep came from a board with another serial number, if some of its
+        frequency indices were not calibrated, or if a read-back frequency differs
+        from the calibration's by more than :data:`MAX_FREQUENCY_MISMATCH_HZ`.  The
+        message names the calibration, the board and what differs.
+    """
+    serial, _ = sweep_identity(metadata)
+    label = str(calibration.path) if calibration.path else f"calibration {calibration.calibration_id}"
+    if serial != calibration.serial_number:
+        raise CalibrationError(
+            f"{label} was taken on board {calibration.serial_number}, but the sweep comes from "
+            f"board {serial}; calibrate this board (mpitof calibrate) and use its calibration"
+        )
+    index = np.asarray(frequency_index, dtype=np.int64)
+    f = np.asarray(frequency_hz, dtype=np.float64)
+    if index.shape != f.shape or index.ndim != 1:
+        raise CalibrationError(
+            f"frequency_index {index.shape} and frequency_hz {f.shape} must be 1-D and match"
+        )
+    known = {int(n): i for i, n in enumerate(calibration.frequency_index)}
+    missing = [int(n) for n in index if int(n) not in known]
+    if missing:
+        cal = calibration.frequency_index
+        raise CalibrationError(
+            f"{label} does not cover the sweep's frequency set: {len(missing)} of its "
+            f"{index.size} indices were not calibrated (e.g. n={missing[0]}); the calibration "
+            f"has {cal.size} frequencies, n={_describe_indices(cal)}; calibrate over the "
+            "sweep's frequencies (mpitof calibrate --frequencies ...)"
+        )
+    rows = np.array([known[int(n)] for n in index], dtype=np.int64)
+    off = np.abs(f - calibration.frequency_hz[rows])
+    worst = int(np.argmax(off)) if off.size else 0
+    if off.size and not off[worst] <= MAX_FREQUENCY_MISMATCH_HZ:
+        raise CalibrationError(
+            f"{label} does not match the sweep's frequency set: at n={int(index[worst])} the "
+            f"sweep ran at {f[worst]:.3f} Hz, the calibration at "
+            f"{calibration.frequency_hz[rows[worst]]:.3f} Hz (allowed difference "
+            f"{MAX_FREQUENCY_MISMATCH_HZ:g} Hz)"
+        )
+    return np.asarray(calibration.response[rows], dtype=np.complex128)
+
+
+def _describe_indices(indices: np.ndarray) -> str:
+    values = sorted(int(n) for n in indices)
+    if values == list(range(values[0], values[-1] + 1)):
+        return f"{values[0]}..{values[-1]}"
+    text = ",".join(str(n) for n in values[:8])
+    return text + (",..." if len(values) > 8 else "")

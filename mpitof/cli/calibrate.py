@@ -1,0 +1,181 @@
+"""``mpitof calibrate``: measure the board's response h(f) on a flat target."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mpitof.cli.common import add_config_flags, config_from_args, stop_on_signals
+
+#: Calibration file written when ``-o`` is not given.
+DEFAULT_OUTPUT = "calibration.h5"
+
+EPILOG = """\
+examples:
+  mpitof calibrate --distance 2.0                      # the emulator's flat target at 2 m
+  mpitof calibrate -d 2.0 -d 3.5 --device usb://1209:0001 -o board7.h5
+  mpitof calibrate -d 2.0 --sweep flat-2m.h5           # from a sweep captured earlier
+  mpitof capture --calibration calibration.h5          # then use it
+
+The target must be flat, opaque, facing the camera and fill the view.  With a
+board and two distances the command asks you to move the target in between.
+exit codes: 0 done, 2 target refused or bad flags, 3 device error, 4 file error,
+130 interrupted.
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="measure the board's per-frequency response on a flat target",
+        description="Capture a flat, single-path target at a known distance and estimate "
+        "the per-frequency complex response h(f) of the board (delay, contrast roll-off, "
+        "PLL phase errors) that capture and solve divide out.  Pixels that do not fit "
+        "one path are rejected; a target too dark or not flat is refused.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "-d",
+        "--distance",
+        type=float,
+        action="append",
+        required=True,
+        metavar="METRES",
+        help="distance of the flat target, metres; give it twice for a second distance",
+    )
+    add_config_flags(p, sweep=True)
+    p.add_argument(
+        "--sweep",
+        action="append",
+        metavar="FILE",
+        help="use this sweep file of the target instead of capturing (one per --distance)",
+    )
+    p.add_argument("-o", "--output", metavar="FILE", help=f"calibration file (default {DEFAULT_OUTPUT})")
+    p.add_argument("--force", action="store_true", help="replace the output file if it exists")
+    p.add_argument("--save-sweeps", metavar="DIR", help="also keep the captured sweeps as files in DIR")
+    p.add_argument("-q", "--quiet", action="store_true", help="no per-frequency table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mpitof.calibration import calibrate_sweeps, save_calibration
+    from mpitof.capture.sweep import load_sweep
+    from mpitof.errors import ConfigError
+
+    distances = [float(d) for d in args.distance]
+    for d in distances:
+        if not (math.isfinite(d) and 0.0 < d <= 1000.0):
+            raise ConfigError(f"--distance {d:g}: must be in (0, 1000] metres")
+    output = Path(args.output or DEFAULT_OUTPUT)
+    if output.exists() and not args.force:
+        raise ConfigError(f"{output}: exists; choose another name with -o or pass --force to replace it")
+    config = config_from_args(args)
+    if args.sweep:
+        if len(args.sweep) != len(distances):
+            raise ConfigError(
+                f"{len(args.sweep)} --sweep file(s) but {len(distances)} --distance(s); give one per file"
+            )
+        sweeps = [load_sweep(path) for path in args.sweep]
+    else:
+        sweeps = _capture(args, config, distances)
+    calibration, estimate = calibrate_sweeps(sweeps, distances)
+    calibration = save_calibration(calibration, output, overwrite=args.force)
+    for line in report_lines(calibration, estimate, table=not args.quiet):
+        print(line)
+    return 0
+
+
+def _capture(args: argparse.Namespace, config, distances: list[float]) -> list:  # noqa: ANN001
+    from mpitof.calibration.capture import capture_target, emulator_target_url
+    from mpitof.capture.output import prepare_directory
+    from mpitof.config import parse_frequencies
+
+    indices = parse_frequencies(config.sweep.frequencies)
+    configured = config.device.url
+    keep = prepare_directory(Path(args.save_sweeps)) if args.save_sweeps else None
+    sweeps = []
+    for i, distance in enumerate(distances):
+        url = emulator_target_url(configured, distance)
+        if url is None:
+            url = str(configured)
+            if len(distances) > 1:
+                _ask_to_place(distance, first=i == 0)
+        elif configured is None and i == 0:
+            print(
+                "mpitof calibrate: no device configured; using the emulator's flat target "
+                f"({url}). Use --device URL for the board.",
+                file=sys.stderr,
+            )
+        path = keep / f"calibration-target-{distance:g}m.h5" if keep else None
+        if not args.quiet:
+            print(f"capturing {len(indices)} frequencies of the target at {distance:g} m ({url})", file=sys.stderr)
+        with stop_on_signals() as stop:
+            sweeps.append(
+                capture_target(
+                    url,
+                    indices,
+                    config.sweep.integration_time_us,
+                    path=path,
+                    config=config.model_dump(mode="json"),
+                    stop=stop,
+                )
+            )
+    return sweeps
+
+
+def _ask_to_place(distance: float, *, first: bool) -> None:
+    from mpitof.errors import ConfigError
+
+    if not sys.stdin.isatty():
+        raise ConfigError(
+            "two distances on a board need someone to move the target: run on a terminal, "
+            "or capture each distance with mpitof capture and pass the files with --sweep"
+        )
+    verb = "Place" if first else "Move"
+    input(f"{verb} the flat target at {distance:g} m, then press Enter: ")
+
+
+def report_lines(calibration, estimate, *, table: bool = True) -> list[str]:  # noqa: ANN001
+    """What ``mpitof calibrate`` prints: the file, the fit, and per frequency the
+    residual phase error."""
+    h = calibration.response
+    lines = [str(calibration.path), calibration.describe()]
+    for fit in estimate.captures:
+        rejected = fit.lit_pixels - fit.used_pixels
+        lines.append(
+            f"target at {fit.distance_m:g} m: {fit.used_pixels} of {fit.lit_pixels} lit pixels fit one "
+            f"path ({rejected} rejected, {fit.saturated_pixels} saturated), median SNR "
+            f"{fit.median_snr_db:.1f} dB per frequency"
+        )
+    if calibration.distance_mismatch_m is not None:
+        lines.append(
+            f"the distances agree: delay between the sweeps {100 * calibration.distance_mismatch_m:+.2f} cm"
+        )
+    term = calibration.phase_departure_rad
+    lines.append(
+        f"response: constant delay {calibration.delay_m:.4f} m, phase offset "
+        f"{calibration.phase_offset_rad * 1e3:+.1f} mrad, per-frequency phase terms "
+        f"{1e3 * float(np.sqrt(np.mean(term**2))):.1f} mrad rms; contrast |h| "
+        f"{np.abs(h).max():.3f}..{np.abs(h).min():.3f}, ripple {100 * calibration.amplitude_ripple:.2f}%"
+    )
+    lines.append(
+        f"residual phase error: {1e3 * float(np.sqrt(np.mean(calibration.phase_std_rad**2))):.3f} mrad rms "
+        f"in h (one sigma), {1e3 * float(np.sqrt(np.mean(calibration.residual_phase_rad**2))):.2f} mrad rms "
+        "per pixel after calibration"
+    )
+    if table:
+        lines.append(
+            "   n    f [MHz]    |h|   phase [rad]  term [mrad]  sigma(h) [mrad]  pixel rms [mrad]"
+        )
+        for i, n in enumerate(calibration.frequency_index):
+            lines.append(
+                f"{int(n):4d} {calibration.frequency_hz[i] / 1e6:10.5f} {abs(h[i]):6.4f} "
+                f"{np.angle(h[i]):+12.5f} {1e3 * term[i]:+12.2f} {1e3 * calibration.phase_std_rad[i]:16.4f} "
+                f"{1e3 * calibration.residual_phase_rad[i]:17.2f}"
+            )
+    return lines
