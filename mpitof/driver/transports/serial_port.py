@@ -36,8 +36,9 @@ DEFAULT_BAUDRATE = 3_000_000
 READ_SLICE_S = 0.02
 #: How long a single ``write`` may block before it is a timeout, seconds.
 DEFAULT_WRITE_TIMEOUT_S = 5.0
-#: How long :meth:`SerialTransport.reconnect` keeps trying to re-open, seconds.
-DEFAULT_RECONNECT_TIMEOUT_S = 5.0
+#: How long :meth:`SerialTransport.reconnect` keeps trying to re-open, seconds; by
+#: default one attempt (the camera has its own retry and back-off policy).
+DEFAULT_RECONNECT_TIMEOUT_S = 0.0
 _RECONNECT_POLL_S = 0.05
 
 _UDEV_HINT = (

@@ -41,7 +41,9 @@ _MIN_READ = 16 * 1024
 _MAX_READ = 1024 * 1024
 #: Timeout of a single write or read transfer when the caller gives none, seconds.
 DEFAULT_WRITE_TIMEOUT_S = 5.0
-DEFAULT_RECONNECT_TIMEOUT_S = 5.0
+#: How long :meth:`UsbTransport.reconnect` waits for re-enumeration, seconds; by
+#: default one attempt (the camera has its own retry and back-off policy).
+DEFAULT_RECONNECT_TIMEOUT_S = 0.0
 _RECONNECT_POLL_S = 0.05
 #: Timeout of the transfers that drain the device in :meth:`UsbTransport.discard_input`, ms.
 _DRAIN_TIMEOUT_MS = 2
