@@ -44,7 +44,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     params = [pytest.param(url, id=name) for name, url in EMULATED_URLS.items()]
     real = metafunc.config.getoption("--device-url")
     params.append(pytest.param(real, id="hardware", marks=pytest.mark.hardware))
-    metafunc.parametrize("contract_url", params)
+    # Module scope: a module-scoped fixture (one camera per transport) may use it.
+    metafunc.parametrize("contract_url", params, scope="module")
 
 
 @pytest.fixture(scope="session")
