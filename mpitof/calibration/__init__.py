@@ -13,7 +13,7 @@ See ``docs/calibration.md``.
 
 from __future__ import annotations
 
-from mpitof.calibration.apply import response_for_sweep, sweep_identity
+from mpitof.calibration.apply import calibration_attributes, check_plan, response_for_sweep, sweep_identity
 from mpitof.calibration.estimate import EstimationSettings, ResponseEstimate, estimate_response
 from mpitof.calibration.model import Calibration
 from mpitof.calibration.store import load_calibration, save_calibration
@@ -24,6 +24,8 @@ __all__ = [
     "EstimationSettings",
     "ResponseEstimate",
     "calibrate_sweeps",
+    "calibration_attributes",
+    "check_plan",
     "estimate_response",
     "load_calibration",
     "response_for_sweep",

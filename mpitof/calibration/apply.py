@@ -81,28 +81,15 @@ def response_for_sweep(
         message names the calibration, the board and what differs.
     """
     serial, _ = sweep_identity(metadata)
-    label = str(calibration.path) if calibration.path else f"calibration {calibration.calibration_id}"
-    if serial != calibration.serial_number:
-        raise CalibrationError(
-            f"{label} was taken on board {calibration.serial_number}, but the sweep comes from "
-            f"board {serial}; calibrate this board (mpitof calibrate) and use its calibration"
-        )
     index = np.asarray(frequency_index, dtype=np.int64)
     f = np.asarray(frequency_hz, dtype=np.float64)
     if index.shape != f.shape or index.ndim != 1:
         raise CalibrationError(
             f"frequency_index {index.shape} and frequency_hz {f.shape} must be 1-D and match"
         )
+    check_plan(calibration, serial_number=serial, frequency_index=index)
+    label = _label(calibration)
     known = {int(n): i for i, n in enumerate(calibration.frequency_index)}
-    missing = [int(n) for n in index if int(n) not in known]
-    if missing:
-        cal = calibration.frequency_index
-        raise CalibrationError(
-            f"{label} does not cover the sweep's frequency set: {len(missing)} of its "
-            f"{index.size} indices were not calibrated (e.g. n={missing[0]}); the calibration "
-            f"has {cal.size} frequencies, n={_describe_indices(cal)}; calibrate over the "
-            "sweep's frequencies (mpitof calibrate --frequencies ...)"
-        )
     rows = np.array([known[int(n)] for n in index], dtype=np.int64)
     off = np.abs(f - calibration.frequency_hz[rows])
     worst = int(np.argmax(off)) if off.size else 0
@@ -116,9 +103,82 @@ def response_for_sweep(
     return np.asarray(calibration.response[rows], dtype=np.complex128)
 
 
+def check_plan(calibration: Calibration, *, serial_number: str, frequency_index: np.ndarray) -> None:
+    """Check, before a capture, that a calibration will apply to it.
+
+    Parameters
+    ----------
+    calibration : Calibration
+    serial_number : str
+        Serial number of the board about to capture.
+    frequency_index : (F,) int ndarray
+        The frequency indices planned.
+
+    Raises
+    ------
+    CalibrationError
+        If the board's serial number differs from the calibration's, or some
+        planned index was not calibrated.
+    """
+    label = _label(calibration)
+    if str(serial_number) != calibration.serial_number:
+        raise CalibrationError(
+            f"{label} was taken on board {calibration.serial_number}, but the sweep comes from "
+            f"board {serial_number}; calibrate this board (mpitof calibrate) and use its calibration"
+        )
+    known = {int(n) for n in calibration.frequency_index}
+    index = [int(n) for n in np.asarray(frequency_index).ravel()]
+    missing = [n for n in index if n not in known]
+    if missing:
+        cal = calibration.frequency_index
+        raise CalibrationError(
+            f"{label} does not cover the sweep's frequency set: {len(missing)} of its "
+            f"{len(index)} indices were not calibrated (e.g. n={missing[0]}); the calibration "
+            f"has {cal.size} frequencies, n={_describe_indices(cal)}; calibrate over the "
+            "sweep's frequencies (mpitof calibrate --frequencies ...)"
+        )
+
+
+def _label(calibration: Calibration) -> str:
+    return str(calibration.path) if calibration.path else f"calibration {calibration.calibration_id}"
+
+
 def _describe_indices(indices: np.ndarray) -> str:
     values = sorted(int(n) for n in indices)
     if values == list(range(values[0], values[-1] + 1)):
         return f"{values[0]}..{values[-1]}"
     text = ",".join(str(n) for n in values[:8])
     return text + (",..." if len(values) > 8 else "")
+
+
+def calibration_attributes(calibration: Calibration, response: np.ndarray) -> dict[str, Any]:
+    """What a decomposition records about the calibration it used.
+
+    Parameters
+    ----------
+    calibration : Calibration
+    response : (F,) complex ndarray
+        The response applied, in the sweep's order (:func:`response_for_sweep`).
+
+    Returns
+    -------
+    dict
+        ``calibration`` (the file's absolute path, or ``"unsaved calibration <id>"``),
+        ``calibration_id``,
+        ``calibration_serial_number``, ``calibration_created``,
+        ``calibration_temperature_c``, ``calibration_delay_m``, and the applied
+        ``calibration_amplitude`` and ``calibration_phase_rad`` (F,) arrays.
+    """
+    h = np.asarray(response, dtype=np.complex128)
+    return {
+        "calibration": (
+            str(calibration.path.resolve()) if calibration.path else f"unsaved calibration {calibration.calibration_id}"
+        ),
+        "calibration_id": calibration.calibration_id,
+        "calibration_serial_number": calibration.serial_number,
+        "calibration_created": calibration.created,
+        "calibration_temperature_c": float(calibration.temperature_c),
+        "calibration_delay_m": float(calibration.delay_m),
+        "calibration_amplitude": np.abs(h),
+        "calibration_phase_rad": np.angle(h),
+    }

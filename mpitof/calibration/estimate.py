@@ -320,6 +320,12 @@ def _fit_capture(
     lit = usable & (snr >= 10.0 ** (s.min_pixel_snr_db / 10.0))
     lit_count = int(lit.sum())
     where = f"the target at {distance_m:g} m"
+    if lit_count < s.min_pixels and int(clipped.sum()) >= s.min_pixels:
+        raise CalibrationError(
+            f"{where} saturates: {int(clipped.sum())} of {clipped.size} pixels have a bucket clipped "
+            f"at 0 or {_ADC_FULL_SCALE} counts and only {lit_count} others are usable, "
+            f"{s.min_pixels} are needed; shorten the integration time or use a darker target"
+        )
     if lit_count < s.min_pixels:
         best = 10.0 * math.log10(max(float(np.percentile(snr[usable], 90)), 1e-12)) if usable.any() else float("nan")
         raise CalibrationError(

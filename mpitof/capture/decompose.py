@@ -118,22 +118,48 @@ def decompose_file(
     method: str = "auto",
     noise_sigma: float | None = None,
     calibration: Any = None,
-    calibration_info: dict[str, Any] | None = None,
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
+
+    Parameters
+    ----------
+    calibration : path-like or Calibration, optional
+        A calibration file (``mpitof calibrate``) or a loaded
+        :class:`~mpitof.calibration.Calibration`.  It is checked against the sweep
+        (same board serial number, every frequency calibrated) and its h(f)
+        divides the phasors; ``/entry/decomposition`` records which one was used.
 
     Returns
     -------
     SolveSummary
         Median depth and pixel count for each component.
+
+    Raises
+    ------
+    CalibrationError
+        If the calibration cannot be read or belongs to another board or
+        frequency set.
     """
     sweep = load_sweep(path)
+    response = None
+    calibration_attrs: dict[str, Any] = {"calibration": ""}
+    if calibration is not None:
+        from mpitof.calibration import Calibration, calibration_attributes, load_calibration, response_for_sweep
+
+        cal = calibration if isinstance(calibration, Calibration) else load_calibration(calibration)
+        response = response_for_sweep(
+            cal,
+            frequency_index=sweep.frequency_index,
+            frequency_hz=sweep.frequency_hz,
+            metadata=sweep.metadata,
+        )
+        calibration_attrs = calibration_attributes(cal, response)
     result, seconds = decompose_sweep(
         sweep,
         max_components=max_components,
         method=method,
         noise_sigma=noise_sigma,
-        calibration=calibration,
+        calibration=response,
     )
     depth = np.asarray(result.depth)
     amplitude = np.asarray(result.amplitude)
@@ -151,7 +177,7 @@ def decompose_file(
         "max_components": int(max_components),
         "noise_sigma": float(np.median(sigma)),
         "solve_time_s": float(seconds),
-        "calibration": "" if calibration is None else str((calibration_info or {}).get("path", "applied")),
+        **calibration_attrs,
     }
     write_decomposition(path, arrays, attrs)
     values, counts = np.unique(count, return_counts=True)

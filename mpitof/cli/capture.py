@@ -37,6 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-solve", action="store_true", help="do not decompose the sweep after capture")
     p.add_argument("--max-components", type=int, metavar="K", help="most paths per pixel (default 3)")
     p.add_argument("--method", choices=("auto", "omp"), help="decomposition method (default auto)")
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="calibration file from mpitof calibrate, applied when decomposing "
+        "(default: [solver] calibration, $MPITOF_CALIBRATION)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -83,8 +89,15 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
 
     config = config_from_args(args)
+    calibration = None
+    if config.solver.enabled and not args.no_solve and config.solver.calibration is not None:
+        from mpitof.calibration import check_plan, load_calibration
+
+        calibration = load_calibration(config.solver.calibration)
     announce_device(config)
-    with mpitof.open_camera(config.device_url) as cam:
+    with mpitof.open_camera(
+        config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
+    ) as cam:
         info = cam.info
         if args.resume:
             path = Path(args.resume)
@@ -100,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
             captured_now = len(missing)
         else:
             indices = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
+            if calibration is not None:  # refuse a calibration that cannot apply before capturing
+                check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
             progress = _Progress(len(indices), quiet=args.quiet, desc="capture")
             start = time.perf_counter()
@@ -138,7 +153,10 @@ def run(args: argparse.Namespace) -> int:
             max_components=config.solver.max_components,
             method=config.solver.method,
             noise_sigma=config.solver.noise_sigma,
+            calibration=calibration,
         )
+        if calibration is not None:
+            print(f"calibration: {config.solver.calibration}")
         for line in summary.lines():
             print(line)
     return 0

@@ -21,6 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="auto: off-grid refinement at the CRB (default); omp: the paper's grid OMP (slow)",
     )
     p.add_argument("--noise-sigma", type=float, metavar="COUNTS", help="phasor noise sigma (default: estimated)")
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="calibration file from mpitof calibrate (default: [solver] calibration, $MPITOF_CALIBRATION)",
+    )
     p.set_defaults(func=run)
 
 
@@ -34,8 +39,11 @@ def run(args: argparse.Namespace) -> int:
         max_components=config.solver.max_components,
         method=config.solver.method,
         noise_sigma=config.solver.noise_sigma,
+        calibration=config.solver.calibration,
     )
     print(args.file)
+    if config.solver.calibration is not None:
+        print(f"calibration: {config.solver.calibration}")
     for line in summary.lines():
         print(line)
     return 0
