@@ -251,7 +251,13 @@ def find_config_file(
 
 
 def _format_validation_error(origin: str, exc: ValidationError) -> str:
-    err = exc.errors()[0]
+    problems = [_format_problem(err) for err in exc.errors()[:3]]
+    more = len(exc.errors()) - len(problems)
+    tail = f"; and {more} more" if more > 0 else ""
+    return f"{origin}: " + "; ".join(problems) + tail
+
+
+def _format_problem(err: Any) -> str:
     loc = err.get("loc", ())
     field = ".".join(str(p) for p in loc) or "(top level)"
     msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
@@ -259,12 +265,10 @@ def _format_validation_error(origin: str, exc: ValidationError) -> str:
         section = ".".join(str(p) for p in loc[:-1])
         known = _known_fields(loc[:-1])
         where = f" in [{section}]" if section else ""
-        return f"{origin}: unknown key '{loc[-1]}'{where}; known keys: {', '.join(known)}"
+        return f"unknown key '{loc[-1]}'{where}; known keys: {', '.join(known)}"
     if "input" in err and not isinstance(err["input"], dict) and err.get("type") != "value_error":
         msg = f"{msg} (got {err['input']!r})"
-    more = len(exc.errors()) - 1
-    tail = f" (and {more} more problem{'s' if more > 1 else ''})" if more > 0 else ""
-    return f"{origin}: {field}: {msg}{tail}"
+    return f"{field}: {msg}"
 
 
 def _known_fields(loc: tuple) -> list[str]:

@@ -63,8 +63,6 @@ def resolve_output(
     out = Path(output)
     if out.is_dir() or str(output).endswith(os.sep):
         return next_sweep_path(out, template), False
-    if out.suffix == "":
-        out = out.with_suffix(".h5")
     prepare_directory(out.parent if str(out.parent) else Path("."))
     if out.exists():
         raise StorageError(
