@@ -296,7 +296,7 @@ def test_layout_sizes_are_the_documented_ones():
         "IdentifyReply": 64,
         "RegisterAddress": 4,
         "RegisterValue": 8,
-        "SetFrequencyReply": 16,
+        "SetFrequencyReply": 20,
         "SetFrequencyRequest": 4,
         "SetIntegrationReply": 16,
         "SetIntegrationRequest": 4,

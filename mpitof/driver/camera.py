@@ -692,6 +692,7 @@ class Camera:
         reply: SetFrequencyReply = self._command(
             PacketType.SET_FREQUENCY, SetFrequencyRequest(index).pack(), SetFrequencyReply
         )
+        self._check_boot(reply.boot_id)
         if reply.frequency_index != index:
             raise errors.ProtocolError(
                 f"{self.url}: asked for frequency index {index}, the board set {reply.frequency_index}"
@@ -712,6 +713,7 @@ class Camera:
         reply: SetIntegrationReply = self._command(
             PacketType.SET_INTEGRATION, SetIntegrationRequest(ns).pack(), SetIntegrationReply
         )
+        self._check_boot(reply.boot_id)
         self._integration_us = us
         self._integration_cycles = reply.integration_cycles
         return reply.integration_time_us
@@ -721,11 +723,12 @@ class Camera:
         reply: StatusReply = self._transact(
             PacketType.STATUS, StatusRequest(wait_us).pack(), StatusReply, wait_s=wait_us * 1e-6
         )
-        if reply.boot_id != self._boot_id:
-            raise _BoardReset(
-                f"boot id changed from 0x{self._boot_id:08X} to 0x{reply.boot_id:08X}", reply.boot_id
-            )
+        self._check_boot(reply.boot_id)
         return reply
+
+    def _check_boot(self, boot_id: int) -> None:
+        if boot_id != self._boot_id:
+            raise _BoardReset(f"boot id changed from 0x{self._boot_id:08X} to 0x{boot_id:08X}", boot_id)
 
     def _wait_idle(self) -> None:
         """Wait until no exposure runs on the board."""
@@ -747,10 +750,7 @@ class Camera:
             if exc.code == ErrorCode.NOT_CONFIGURED:
                 raise _BoardReset("the board forgot its frequency (NOT_CONFIGURED)") from exc
             raise
-        if reply.boot_id != self._boot_id:
-            raise _BoardReset(
-                f"boot id changed from 0x{self._boot_id:08X} to 0x{reply.boot_id:08X}", reply.boot_id
-            )
+        self._check_boot(reply.boot_id)
         if reply.frequency_index != index:
             raise errors.ProtocolError(
                 f"{self.url}: triggered at frequency index {index}, the board exposes "

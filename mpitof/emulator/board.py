@@ -420,7 +420,7 @@ class Board:
     def _on_set_frequency(self, packet: Packet) -> bytes:
         index = SetFrequencyRequest.unpack(packet.payload).frequency_index
         pll = self._program_frequency(index)
-        return SetFrequencyReply(index, pll.m, pll.n, pll.c, pll.frequency_hz).pack()
+        return SetFrequencyReply(index, pll.m, pll.n, pll.c, pll.frequency_hz, self._boot_id).pack()
 
     def _on_set_integration(self, packet: Packet) -> bytes:
         ns = SetIntegrationRequest.unpack(packet.payload).integration_time_ns
@@ -434,7 +434,7 @@ class Board:
             )
         self._integration_cycles = self._cycles_for_ns(ns)
         return SetIntegrationReply(
-            self._integration_cycles, self._integration_us(self._integration_cycles)
+            self._integration_cycles, self._boot_id, self._integration_us(self._integration_cycles)
         ).pack()
 
     def _on_trigger(self, packet: Packet) -> bytes:

@@ -167,13 +167,13 @@ class SetFrequencyRequest(_Fixed):
 
 @dataclass(frozen=True, slots=True)
 class SetFrequencyReply(_Fixed):
-    """SET_FREQUENCY reply: the PLL setting applied (16 bytes).
+    """SET_FREQUENCY reply: the PLL setting applied (20 bytes).
 
-    ``frequency_hz == reference_clock_hz * pll_m / (pll_n * pll_c)`` exactly as
-    float64 arithmetic computes it.
+    ``frequency_hz`` is ``reference_clock_hz * pll_m / (pll_n * pll_c)``, the exact
+    quotient rounded once to float64.
     """
 
-    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<HHHHd")
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<HHHHdI")
 
     frequency_index: int
     """Frequency index n now programmed."""
@@ -185,6 +185,8 @@ class SetFrequencyReply(_Fixed):
     """Output divider C."""
     frequency_hz: float
     """The modulation frequency actually synthesized, Hz."""
+    boot_id: int
+    """The board's boot identifier (a host notices a reset before it triggers)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,10 +203,12 @@ class SetIntegrationRequest(_Fixed):
 class SetIntegrationReply(_Fixed):
     """SET_INTEGRATION reply: the integration time applied (16 bytes)."""
 
-    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<I4xd")
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IId")
 
     integration_cycles: int
     """Reference-clock cycles of the integration timer."""
+    boot_id: int
+    """The board's boot identifier."""
     integration_time_us: float
     """``integration_cycles * 1e6 / reference_clock_hz``, microseconds."""
 
