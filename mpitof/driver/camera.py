@@ -371,9 +371,12 @@ class Camera:
         SettingError
             If an index or the integration time is out of range (nothing is sent).
         FrameLostError
-            If a frame could not be recovered intact; the message names it.
-        DeviceError
-            If the board cannot be reached.
+            If a frame could not be recovered intact within the budget (replies stayed
+            damaged or absent, the link stayed down, the board kept resetting); the
+            message names the frame's index and how many frames came before it, and
+            the underlying error is chained as ``__cause__``.
+        BoardError
+            If the board refuses a request outright.
         """
         self._check_open()
         plan = [self._check_index(n) for n in indices]
@@ -886,7 +889,7 @@ class Camera:
                 frame = self._read_frame(head)
             except (errors.BoardError, errors.IncompatibleFirmware):
                 raise
-            except (errors.BoardNotResponding, errors.ProtocolError) as exc:
+            except (errors.TransportError, errors.ProtocolError) as exc:
                 index = inflight[0].index if inflight else queue[0]
                 raise errors.FrameLostError(
                     f"{self.url}: the frame at frequency index {index} was lost after "
