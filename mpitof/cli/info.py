@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
-#: The device ``info`` talks to when none is given.
-DEFAULT_DEVICE_URL = "emulator://paper"
-
+from mpitof.cli.common import add_config_flags, announce_device, config_from_args
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,20 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "sensor geometry, base frequency, highest frequency index, integration-time "
         "limits, ADC bits.",
     )
-    p.add_argument(
-        "--device",
-        metavar="URL",
-        help=f"device URL (docs/urls.md), e.g. usb://1209:0001 (default: {DEFAULT_DEVICE_URL})",
-    )
+    add_config_flags(p)
     p.add_argument("--json", action="store_true", help="print the identity as JSON")
     p.set_defaults(func=run)
-
-
-def resolve_device(args: argparse.Namespace) -> tuple[str, bool]:
-    """Return the device URL to use and whether it is the default rather than chosen."""
-    if args.device:
-        return args.device, False
-    return DEFAULT_DEVICE_URL, True
 
 
 def is_emulator(url: str) -> bool:
@@ -42,11 +28,10 @@ def is_emulator(url: str) -> bool:
 def run(args: argparse.Namespace) -> int:
     import mpitof
 
-    url, defaulted = resolve_device(args)
-    if defaulted:
-        print(f"mpitof info: no --device given; asking the built-in emulator ({url}), "
-              "not a real board", file=sys.stderr)
-    with mpitof.open_camera(url) as camera:
+    config = config_from_args(args)
+    announce_device(config)
+    url = config.device_url
+    with mpitof.open_camera(url, timeout_s=config.device.timeout_s, retries=config.device.retries) as camera:
         identity = camera.info.model_dump(mode="json")
     emulated = bool(identity.get("is_emulator")) or is_emulator(url)
     if args.json:
