@@ -105,10 +105,14 @@ def test_bad_option_is_a_usage_error(capsys):
     assert "KEY=VALUE" in capsys.readouterr().err
 
 
-def test_info_defaults_to_the_emulator_and_says_so(capsys):
+def test_info_defaults_to_the_emulator_and_says_so(capsys, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    for name in ("MPITOF_DEVICE", "MPITOF_CONFIG"):
+        monkeypatch.delenv(name, raising=False)
     assert main(["info"]) == 0
     out, err = capsys.readouterr()
-    assert "emulator" in err and "not a real board" in err
+    assert "no device configured; using the built-in emulator" in err
     assert out.startswith("device: emulator://paper (the emulator, not a real board)")
 
 
