@@ -1,0 +1,189 @@
+"""The default decomposition: greedy FFT detection plus joint off-grid refinement,
+stopping per pixel as soon as the residual is within the noise.
+
+For each block of pixels, stage k (k = 1 .. K):
+
+1. the strongest path left in the residual of the (k-1)-path fit is found by a
+   zero-padded FFT on the nominal grid (:mod:`mpitof.solver.detect`);
+2. all k paths are refined jointly, off the grid and with the actual
+   frequencies, by variable projection (:mod:`mpitof.solver.refine`);
+3. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`) stops
+   with k paths and leaves the active set; the others go on to stage k + 1.
+
+This is Newtonized orthogonal matching pursuit (Mamandipoor, Ramasamy & Madhow,
+IEEE Trans. Signal Process. 64(19), 2016) with a full variable-projection
+refinement (Golub & Pereyra, SIAM J. Numer. Anal. 10, 1973; Kaufman, BIT 15, 1975)
+in place of its cyclic Newton steps; at moderate SNR it reaches the Cramer-Rao
+bound of the off-grid model (Stoica & Nehorai, IEEE Trans. ASSP 37(5), 1989), which
+the on-grid OMP of the paper cannot.
+
+Two paths that the fit drives onto each other (closer than
+``MERGE_RAYLEIGH`` Rayleigh widths, or cancelling each other) are not resolvable
+from the data: the weaker is dropped, the pixel is refitted with one path fewer and
+flagged ``merged``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpitof.solver.detect import strongest_peak
+from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.order import choose_order, threshold_factor
+from mpitof.solver.refine import refine
+from mpitof.solver.result import BlockResult
+
+#: Paths closer than this many Rayleigh widths are merged.
+MERGE_RAYLEIGH = 0.1
+#: Paths whose amplitudes cancel (N sum |a|^2 > this * ||E a||^2) are merged.
+CANCELLATION = 10.0
+#: A pixel whose residual is this many times its threshold leaves a stage early.
+EXIT_FACTOR = 2.0
+
+
+def solve_block(
+    model: SweepModel,
+    block: Block,
+    max_components: int,
+    *,
+    sigma2: np.ndarray | None,
+    false_alarm: float,
+    max_iter: int,
+) -> BlockResult:
+    """Decompose one block of pixels by the default method.
+
+    Parameters
+    ----------
+    model : SweepModel
+    block : Block
+        A pixels.
+    max_components : int
+        K.
+    sigma2 : (A,) float64 ndarray or None
+        Noise power ``E|n|^2`` per sample; None estimates it per pixel from the
+        residual of the largest fit (every pixel then goes up to K paths).
+    false_alarm : float
+        False-alarm probability of the stopping rule.
+    max_iter : int
+        Iteration cap of each refinement.
+
+    Returns
+    -------
+    BlockResult
+    """
+    size = block.size
+    kmax = max_components
+    out = BlockResult.empty(kmax, size)
+    out.residual[:] = block.energy
+    known = sigma2 is not None
+    # Most paths a pixel can hold with its samples (2k + 1 <= N).
+    cap = np.minimum(kmax, (block.count - 1) // 2)
+    if known:
+        out.sigma2[:] = sigma2
+        thr = [sigma2 * threshold_factor(block.count, k, false_alarm) for k in range(kmax + 1)]
+        active = (cap >= 1) & (block.energy > thr[0])
+    else:
+        thr = None
+        active = (cap >= 1) & (block.energy > 0.0)
+        # Every stage's fit, for the choice of order once sigma is estimated.
+        stages: list[BlockResult] = [out]
+    idx = np.flatnonzero(active)
+    theta_prev = np.zeros((0, idx.size))
+    a_prev = np.zeros((0, idx.size), dtype=np.complex128)
+    last_stage = np.zeros(size, dtype=np.int64)
+    for k in range(1, kmax + 1):
+        if idx.size == 0:
+            break
+        sub = block.take(idx)
+        resid = _nominal_residual(model, sub, theta_prev, a_prev)
+        new = strongest_peak(model, resid)
+        theta0 = np.vstack([theta_prev, new[None, :]])
+        exit_above = None
+        if known and k < kmax:
+            exit_above = EXIT_FACTOR * thr[k][idx]
+        ref = refine(
+            model,
+            sub,
+            theta0,
+            sigma2=None if not known else sigma2[idx],
+            max_iter=max_iter,
+            exit_above=exit_above,
+            min_iter_before_exit=1,
+        )
+        target = out if known else BlockResult.empty(kmax, size)
+        if not known:
+            stages.append(target)
+        degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) if k > 1 else None
+        if degenerate is not None and degenerate.any():
+            sel = np.flatnonzero(degenerate)
+            fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
+            ref2 = refine(
+                model,
+                sub.take(sel),
+                fix,
+                sigma2=None if not known else sigma2[idx[sel]],
+                max_iter=max_iter,
+            )
+            where = idx[sel]
+            previous = out if known else stages[k - 1]
+            previous.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
+            out.merged[where] = True
+            last_stage[where] = k - 1
+        ok = np.ones(idx.size, dtype=bool) if degenerate is None else ~degenerate
+        target.store(
+            idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],
+            ref.converged[ok],
+        )
+        last_stage[idx[ok]] = k
+        done = ~ok | (cap[idx] <= k)
+        if known:
+            done |= ref.residual <= thr[k][idx]
+        keep = ~done
+        idx = idx[keep]
+        theta_prev = ref.theta[:, keep]
+        a_prev = ref.a[:, keep]
+    if known:
+        return out
+    return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+
+
+def _nominal_residual(model: SweepModel, block: Block, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``z - E a`` on the nominal grid (PLL errors ignored: only the FFT uses it)."""
+    if theta.shape[0] == 0:
+        return block.z
+    ec = model.conj_basis(theta)  # (W, k, A)
+    fit = np.conj(np.einsum("wka,ka->wa", ec, np.conj(a)))
+    fit *= model.present[:, None] if block.weight is None else block.weight
+    return block.z - fit
+
+
+def _degenerate(
+    model: SweepModel, theta: np.ndarray, a: np.ndarray, block: Block, residual: np.ndarray
+) -> np.ndarray:
+    """Pixels whose fitted paths collapse onto each other or cancel."""
+    k = theta.shape[0]
+    period = model.grid.theta_period
+    rayleigh = period / model.grid.span
+    ii, jj = np.triu_indices(k, 1)
+    d = np.mod(theta[ii] - theta[jj], period)
+    sep = np.min(np.minimum(d, period - d), axis=0)
+    close = sep < MERGE_RAYLEIGH * rayleigh
+    fitted = np.maximum(block.energy - residual, 0.0)
+    power = block.count * np.sum(np.abs(a) ** 2, axis=0)
+    cancel = power > CANCELLATION * fitted
+    return close | cancel
+
+
+def _drop_weakest(model: SweepModel, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Remove, per pixel, the weaker path of the closest pair: (k, A) -> (k-1, A)."""
+    k, size = theta.shape
+    period = model.grid.theta_period
+    ii, jj = np.triu_indices(k, 1)
+    d = np.mod(theta[ii] - theta[jj], period)
+    pair = np.argmin(np.minimum(d, period - d), axis=0)
+    cols = np.arange(size)
+    first, second = ii[pair], jj[pair]
+    weaker = np.where(np.abs(a[first, cols]) < np.abs(a[second, cols]), first, second)
+    keep = np.ones((k, size), dtype=bool)
+    keep[weaker, cols] = False
+    return theta.T[keep.T].reshape(size, k - 1).T

@@ -1,0 +1,355 @@
+"""The public entry point :func:`decompose`: checks, blocks of pixels, assembly."""
+
+from __future__ import annotations
+
+import math
+import numbers
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from mpitof.constants import BASE_FREQUENCY_HZ
+from mpitof.errors import SolverError
+from mpitof.solver import auto, omp
+from mpitof.solver.grid import DEFAULT_FREQUENCY_RTOL, FrequencyGrid
+from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.order import DEFAULT_FALSE_ALARM
+from mpitof.solver.result import BlockResult, Decomposition
+from mpitof.solver.smallsolve import inverse_diagonal
+
+METHODS = ("auto", "omp")
+#: Default pixels per block of the default method (bounded memory, cache-sized).
+DEFAULT_BLOCK_PIXELS = 1024
+#: Default pixels per block of the OMP baseline.
+DEFAULT_OMP_BLOCK_PIXELS = 256
+#: Largest ``max_components`` (the count is stored as uint8).
+MAX_COMPONENTS = 255
+
+
+def decompose(
+    z: np.ndarray,
+    frequency_hz: np.ndarray,
+    max_components: int = 3,
+    *,
+    method: str = "auto",
+    noise_sigma: float | np.ndarray | None = None,
+    calibration: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    base_frequency_hz: float = BASE_FREQUENCY_HZ,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    block_pixels: int | None = None,
+    workers: int | None = None,
+    omp_columns: int = omp.PAPER_COLUMNS,
+    max_iterations: int = 30,
+    frequency_rtol: float = DEFAULT_FREQUENCY_RTOL,
+) -> Decomposition:
+    """Split every pixel's sweep into its paths: depths, amplitudes, error bars.
+
+    Parameters
+    ----------
+    z : (..., F) complex64 or complex128 ndarray
+        Phasors, one sweep per pixel (e.g. (H, W, F) from :func:`phasors`).  Read
+        only; may be a read-only array.
+    frequency_hz : (F,) array_like of float
+        The frequencies actually synthesized (read back from the board), Hz, close
+        to integer multiples ``n * f0``; any subset of indices n, in any order.
+    max_components : int, optional
+        K, the most paths per pixel, 1 .. 255, with ``F >= 2K + 1`` (default 3).
+    method : {"auto", "omp"}, optional
+        ``"auto"`` (default): FFT detection and joint off-grid refinement, at the
+        Cramer-Rao bound (:mod:`mpitof.solver.auto`).  ``"omp"``: the paper's OMP
+        over an L-column DFT dictionary (:mod:`mpitof.solver.omp`).
+    noise_sigma : float or (...) array_like, optional
+        ``sqrt(E|n|^2)``, the RMS of the complex noise per sample, in the units of
+        ``z`` (sqrt(2) times the standard deviation of its real part), >= 0;
+        scalar or per pixel.  From raw counts use :func:`estimate_noise_sigma`.
+        None (default) estimates it per pixel from the residual of the K-path fit,
+        which costs every pixel the full K paths.  0 means "no noise": paths are
+        added up to K.
+    calibration : (F,) array_like of complex, optional
+        System response ``h(f)``; ``z`` is divided by it.  Finite and nonzero.
+    mask : (..., F) array_like of bool, optional
+        True for samples to EXCLUDE (e.g. :func:`saturation_mask`); broadcast
+        against ``z``.  A pixel keeps its other samples.
+    base_frequency_hz : float, optional
+        f0 of the grid (default 0.7937 MHz).
+    false_alarm : float, optional
+        Per-pixel probability of adding a spurious path (default 1e-3), in (0, 1).
+    block_pixels : int, optional
+        Pixels solved together, >= 1 (bounds memory: about 20 kB per pixel for
+        ``"auto"``, 1 MB for ``"omp"`` with L = 62832).
+    workers : int, optional
+        Threads working on blocks, >= 1 (default: the CPU count, at most 2).
+    omp_columns : int, optional
+        L, dictionary columns of ``"omp"`` (default 62832), >= the grid span.
+    max_iterations : int, optional
+        Iteration cap of each refinement, >= 1 (default 30).
+    frequency_rtol : float, optional
+        Largest ``|f / (n f0) - 1|`` accepted (default 1e-3).
+
+    Returns
+    -------
+    Decomposition
+
+    Raises
+    ------
+    SolverError
+        If ``z`` is not a complex64/complex128 array, shapes disagree, F < 2K + 1,
+        a frequency is off the ``n f0`` grid, or an argument is out of range.
+
+    Notes
+    -----
+    The model of every pixel is
+
+    .. math::
+
+        z(f_n) = \\sum_{k=1}^{K} a_k \\exp(+j 4 \\pi f_n d_k / c) + n_n,
+
+    with complex white noise ``n`` of power ``sigma^2 = E|n_n|^2``.  Depths live on
+    ``[0, c / (2 g f0))``, g the gcd of the index differences.  A pixel stops at k
+    paths when its residual energy is within ``eps0(k)``, the ``1 - false_alarm``
+    quantile of the noise-only residual (:mod:`mpitof.solver.order`); a pixel with
+    ``||z||^2 <= eps0(0)`` is dark (count 0).  ``depth_std`` is
+    ``sqrt(sigma^2 / 2 [Re D^H (I - P) D]^-1_kk)``, the Cramer-Rao standard deviation
+    with the amplitudes as nuisance parameters, evaluated at the estimate.
+
+    dtype policy: complex128 is the default; complex64 input is solved in float64
+    and returned as float32; real or integer input is an error (use
+    :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel marks the
+    pixel ``invalid`` (count 0); the other pixels are solved.  Results are
+    deterministic (independent of ``workers`` and ``block_pixels``).
+    """
+    z = _check_z(z)
+    grid = FrequencyGrid.from_frequencies(
+        frequency_hz, base_frequency_hz=base_frequency_hz, frequency_rtol=frequency_rtol
+    )
+    n_freq = z.shape[-1]
+    if grid.size != n_freq:
+        raise SolverError(
+            f"z has {n_freq} frequencies on its last axis but frequency_hz has {grid.size}"
+        )
+    kmax = _check_int("max_components", max_components, 1, MAX_COMPONENTS)
+    if n_freq < 2 * kmax + 1:
+        raise SolverError(
+            f"{kmax} components need at least {2 * kmax + 1} frequencies (2K+1), got {n_freq}"
+        )
+    if method not in METHODS:
+        raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    fa = _check_open_unit("false_alarm", false_alarm)
+    iters = _check_int("max_iterations", max_iterations, 1, 10_000)
+    default_block = DEFAULT_OMP_BLOCK_PIXELS if method == "omp" else DEFAULT_BLOCK_PIXELS
+    block = default_block if block_pixels is None else _check_int(
+        "block_pixels", block_pixels, 1, 1 << 30
+    )
+    n_workers = min(os.cpu_count() or 1, 2) if workers is None else _check_int(
+        "workers", workers, 1, 1024
+    )
+    columns = _check_int("omp_columns", omp_columns, grid.span, 1 << 26)
+
+    pix_shape = z.shape[:-1]
+    n_pix = math.prod(pix_shape)
+    flat = z.reshape(n_pix, n_freq)
+    sigma = _check_sigma(noise_sigma, pix_shape)
+    h = _check_calibration(calibration, n_freq)
+    excl = _check_mask(mask, z.shape)
+
+    model = SweepModel(grid)
+    out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
+
+    def run(start: int) -> None:
+        stop = min(start + block, n_pix)
+        zb = flat[start:stop].astype(np.complex128, copy=True)
+        if h is not None:
+            zb /= h
+        valid = np.all(np.isfinite(zb), axis=1)
+        keep = None
+        if excl is not None:
+            ex = excl[start:stop]
+            if ex.any():
+                keep = ~ex
+        rows = np.flatnonzero(valid)
+        if keep is not None:
+            valid &= keep.any(axis=1)
+            rows = np.flatnonzero(valid)
+            keep = keep[rows]
+        out.invalid[start:stop] = ~valid
+        if rows.size == 0:
+            return
+        blk = Block.build(model, zb[rows], keep)
+        s2 = None if sigma is None else sigma[start:stop][rows] ** 2
+        if method == "auto":
+            res = auto.solve_block(
+                model, blk, kmax, sigma2=s2, false_alarm=fa, max_iter=iters
+            )
+        else:
+            res = omp.solve_block(
+                model, blk, kmax, sigma2=s2, false_alarm=fa, columns=columns, workers=1
+            )
+        out.put(start + rows, res, grid, blk)
+
+    starts = range(0, n_pix, block)
+    if n_workers > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(max_workers=n_workers) as pool:
+            list(pool.map(run, starts))
+    else:
+        for s in starts:
+            run(s)
+    return out.finish(pix_shape, method, kmax, grid)
+
+
+class _Output:
+    """Flat per-pixel output arrays, filled block by block."""
+
+    def __init__(self, n_pix: int, kmax: int, dtype: type) -> None:
+        self.dtype = dtype
+        self.depth = np.full((n_pix, kmax), np.nan)
+        self.amplitude = np.full((n_pix, kmax), np.nan)
+        self.phase = np.full((n_pix, kmax), np.nan)
+        self.depth_std = np.full((n_pix, kmax), np.nan)
+        self.count = np.zeros(n_pix, dtype=np.uint8)
+        self.residual = np.full(n_pix, np.nan)
+        self.sigma = np.full(n_pix, np.nan)
+        self.merged = np.zeros(n_pix, dtype=bool)
+        self.unresolved = np.zeros(n_pix, dtype=bool)
+        self.invalid = np.zeros(n_pix, dtype=bool)
+        self.converged = np.ones(n_pix, dtype=bool)
+
+    def put(self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, blk: Block) -> None:
+        kmax = res.theta.shape[0]
+        present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
+        theta = np.where(present, res.theta, 0.0)
+        period = grid.theta_period
+        turns = np.floor(theta / period)
+        a = res.a * np.exp(2j * math.pi * turns * grid.first_index / grid.step)
+        depth = grid.depth_from_theta(theta)
+        var = inverse_diagonal(res.hessian)  # (K, A), of theta
+        std = np.sqrt(0.5 * res.sigma2[None, :] * var) * grid.metres_per_radian
+        depth = np.where(present, depth, np.nan)
+        order = np.argsort(np.where(present, depth, np.inf), axis=0, kind="stable")
+        cols = np.arange(theta.shape[1])[None, :]
+        depth = depth[order, cols]
+        amp = np.where(present, np.abs(a), np.nan)[order, cols]
+        phase = np.where(present, np.angle(a), np.nan)[order, cols]
+        std = np.where(present, std, np.nan)[order, cols]
+        self.depth[where] = depth.T
+        self.amplitude[where] = amp.T
+        self.phase[where] = phase.T
+        self.depth_std[where] = std.T
+        self.count[where] = res.count
+        self.residual[where] = np.maximum(res.residual, 0.0)
+        self.sigma[where] = np.sqrt(res.sigma2)
+        self.merged[where] = res.merged
+        self.converged[where] = res.converged
+        if kmax > 1:
+            gap = np.diff(depth, axis=0)  # NaN where absent
+            wrap = grid.depth_range_m - (depth[res.count - 1, cols[0]] - depth[0])
+            close = np.any(gap < grid.rayleigh_m, axis=0)
+            close |= (res.count > 1) & (wrap < grid.rayleigh_m)
+            self.unresolved[where] = close
+
+    def finish(
+        self, pix_shape: tuple[int, ...], method: str, kmax: int, grid: FrequencyGrid
+    ) -> Decomposition:
+        def shaped(x: np.ndarray, last: bool) -> np.ndarray:
+            shape = pix_shape + ((kmax,) if last else ())
+            if x.dtype.kind == "f":
+                x = x.astype(self.dtype, copy=False)
+            return x.reshape(shape)
+
+        return Decomposition(
+            depth=shaped(self.depth, True),
+            amplitude=shaped(self.amplitude, True),
+            phase=shaped(self.phase, True),
+            count=shaped(self.count, False),
+            residual=shaped(self.residual, False),
+            depth_std=shaped(self.depth_std, True),
+            noise_sigma=shaped(self.sigma, False),
+            merged=shaped(self.merged, False),
+            unresolved=shaped(self.unresolved, False),
+            invalid=shaped(self.invalid, False),
+            converged=shaped(self.converged, False),
+            method=method,
+            max_components=kmax,
+            depth_range_m=grid.depth_range_m,
+            rayleigh_m=grid.rayleigh_m,
+        )
+
+
+# -- checks -------------------------------------------------------------------------
+
+
+def _check_z(z: object) -> np.ndarray:
+    if not isinstance(z, np.ndarray):
+        raise SolverError(f"z must be a complex numpy array, got {type(z).__name__}")
+    if z.dtype not in (np.complex64, np.complex128):
+        raise SolverError(
+            f"z must be complex64 or complex128 (phasors), got {z.dtype}; "
+            "turn raw counts into phasors with mpitof.solver.phasors(raw)"
+        )
+    if z.ndim < 1 or z.shape[-1] == 0:
+        raise SolverError(f"z must have shape (..., F) with F >= 1, got {z.shape}")
+    return z
+
+
+def _check_int(name: str, value: object, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise SolverError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+    if not low <= int(value) <= high:
+        raise SolverError(f"{name} must be in [{low}, {high}], got {value}")
+    return int(value)
+
+
+def _check_open_unit(name: str, value: object) -> float:
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise SolverError(f"{name} must be a number in (0, 1), got {value!r}") from None
+    if not 0.0 < out < 1.0:
+        raise SolverError(f"{name} must be in (0, 1), got {value!r}")
+    return out
+
+
+def _check_sigma(noise_sigma: object, pix_shape: tuple[int, ...]) -> np.ndarray | None:
+    if noise_sigma is None:
+        return None
+    try:
+        s = np.asarray(noise_sigma, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SolverError("noise_sigma must be a number or an array of numbers") from None
+    try:
+        s = np.broadcast_to(s, pix_shape)
+    except ValueError:
+        raise SolverError(
+            f"noise_sigma of shape {s.shape} does not match the pixel shape {pix_shape}"
+        ) from None
+    if not np.all(np.isfinite(s)) or np.any(s < 0.0):
+        raise SolverError("noise_sigma must be finite and >= 0")
+    return s.reshape(-1)
+
+
+def _check_calibration(calibration: object, n_freq: int) -> np.ndarray | None:
+    if calibration is None:
+        return None
+    try:
+        h = np.asarray(calibration, dtype=np.complex128)
+    except (TypeError, ValueError):
+        raise SolverError("calibration must be an array of complex numbers") from None
+    if h.shape != (n_freq,):
+        raise SolverError(f"calibration must have shape ({n_freq},), got {h.shape}")
+    if not np.all(np.isfinite(h)) or np.any(h == 0):
+        raise SolverError("calibration must be finite and nonzero at every frequency")
+    return h
+
+
+def _check_mask(mask: object, shape: tuple[int, ...]) -> np.ndarray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        raise SolverError(f"mask must be a bool array (True = exclude), got {m.dtype}")
+    try:
+        m = np.broadcast_to(m, shape)
+    except ValueError:
+        raise SolverError(f"mask of shape {m.shape} does not broadcast to z's {shape}") from None
+    return m.reshape(-1, shape[-1])

@@ -1,0 +1,144 @@
+"""The paper's solver: orthogonal matching pursuit over an oversampled DFT dictionary.
+
+Bhandari et al. (Optics Letters 2014) solve their eq. 11,
+``||z - Psi g'||^2 < eps0`` with ``||g'||_0 <= K``, by OMP (Pati, Rezaiifar &
+Krishnaprasad, Asilomar 1993) over the N x L dictionary ``Psi_ml = exp(2j pi l m / L)``
+with L = 62832.  This module is that method, batched over pixels:
+
+* the correlations of the residual with all L atoms are one zero-padded length-L
+  FFT per pixel (not a dense N x L product);
+* the atom of largest ``|correlation|`` joins the support (all atoms have the same
+  norm, so this is OMP's selection rule);
+* the amplitudes on the support are refitted by least squares for all pixels at
+  once, and a pixel stops when its residual is within the noise (eps0, see
+  :mod:`mpitof.solver.order`) or after K atoms.
+
+The depth of atom l is ``l / L`` times the unambiguous range.  The dictionary sits
+on the nominal grid (the actual frequencies are not used), and once an atom is
+chosen only the amplitudes are refitted, so leakage between nearby paths stays in
+the estimate: the method's bias floor of several centimetres even without noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.fft
+
+from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.order import choose_order, threshold_factor
+from mpitof.solver.result import BlockResult
+from mpitof.solver.smallsolve import solve_hermitian
+
+#: The paper's number of dictionary columns.
+PAPER_COLUMNS = 62832
+#: Pixels per FFT batch (an L = 62832 spectrum is 1 MB per pixel).
+FFT_BATCH = 32
+
+
+def solve_block(
+    model: SweepModel,
+    block: Block,
+    max_components: int,
+    *,
+    sigma2: np.ndarray | None,
+    false_alarm: float,
+    columns: int = PAPER_COLUMNS,
+    workers: int = 1,
+) -> BlockResult:
+    """Decompose one block of pixels by the paper's OMP.
+
+    Parameters
+    ----------
+    model : SweepModel
+    block : Block
+        A pixels.
+    max_components : int
+        K, the largest support.
+    sigma2 : (A,) float64 ndarray or None
+        Noise power per sample; None runs K atoms for every pixel and picks the
+        order afterwards from the pixel's own residual (see
+        :func:`mpitof.solver.order.choose_order`).
+    false_alarm : float
+        False-alarm probability of the stopping rule.
+    columns : int, optional
+        L, the number of dictionary atoms (>= the grid span).
+    workers : int, optional
+        Threads of each FFT.
+
+    Returns
+    -------
+    BlockResult
+        ``theta`` on the dictionary grid, amplitudes of the model
+        ``exp(1j theta nu)``, the Fisher-information Hessian at the estimate.
+    """
+    grid = model.grid
+    size = block.size
+    kmax = max_components
+    span = grid.span
+    weight = model.present[:, None] if block.weight is None else block.weight
+    m = np.arange(model.width)
+    twiddle = np.exp((2j * math.pi / columns) * np.arange(columns))
+    known = sigma2 is not None
+    cap = np.minimum(kmax, (block.count - 1) // 2)
+
+    out = BlockResult.empty(kmax, size)
+    out.residual[:] = block.energy
+    if known:
+        out.sigma2[:] = sigma2
+        thr = [sigma2 * threshold_factor(block.count, k, false_alarm) for k in range(kmax + 1)]
+        active = (cap >= 1) & (block.energy > thr[0])
+    else:
+        active = (cap >= 1) & (block.energy > 0.0)
+        stages = [out]
+    support = np.zeros((kmax, size), dtype=np.int64)
+    resid = block.z.copy()
+    idx = np.flatnonzero(active)
+    last_stage = np.zeros(size, dtype=np.int64)
+    for k in range(1, kmax + 1):
+        if idx.size == 0:
+            break
+        support[k - 1, idx] = _best_atoms(resid[:span, idx], columns, workers)
+        cols = support[:k, idx]  # (k, A)
+        atoms = twiddle[(m[:, None, None] * cols[None, :, :]) % columns]  # (W, k, A)
+        atoms *= weight[:, None, :] if block.weight is None else weight[:, None, idx]
+        z = block.z[:, idx]
+        gram = np.einsum("wia,wja->ija", np.conj(atoms), atoms)
+        rhs = np.einsum("wia,wa->ia", np.conj(atoms), z)
+        coef = solve_hermitian(gram, rhs)
+        fit = np.einsum("wka,ka->wa", atoms, coef)
+        r = z - fit
+        resid[:, idx] = r
+        residual = np.einsum("wa,wa->a", r.real, r.real) + np.einsum("wa,wa->a", r.imag, r.imag)
+        theta = (2.0 * math.pi / (columns * grid.step)) * cols.astype(np.float64)
+        # exp(1j m phi) = exp(-1j n_min theta) exp(1j n theta): amplitude of the model.
+        a = coef * np.exp(-1j * grid.first_index * theta)
+        sub = block.take(idx)
+        ev = model.evaluate(sub, theta)
+        hess, _ = model.normal_equations(ev)
+        target = out if known else BlockResult.empty(kmax, size)
+        if not known:
+            stages.append(target)
+        target.store(idx, theta, a, residual, hess, np.ones(idx.size, dtype=bool))
+        last_stage[idx] = k
+        done = cap[idx] <= k
+        if known:
+            done |= residual <= thr[k][idx]
+        idx = idx[~done]
+    if known:
+        return out
+    return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+
+
+def _best_atoms(resid: np.ndarray, columns: int, workers: int) -> np.ndarray:
+    """Index of the atom of largest |correlation| per pixel: (span, A) -> (A,)."""
+    size = resid.shape[1]
+    best = np.empty(size, dtype=np.int64)
+    rows = np.ascontiguousarray(resid.T)
+    for start in range(0, size, FFT_BATCH):
+        part = rows[start : start + FFT_BATCH]
+        spec = scipy.fft.fft(part, n=columns, axis=1, workers=workers)
+        power = spec.real**2 + spec.imag**2
+        best[start : start + part.shape[0]] = np.argmax(power, axis=1)
+    return best

@@ -1,0 +1,142 @@
+"""Model order per pixel: when is the residual "within the noise"?
+
+With complex Gaussian noise of power ``sigma^2 = E|n|^2`` per sample (``sigma^2/2``
+per real part) and a correct k-path model fitted to N samples, the residual energy
+is ``(sigma^2 / 2) chi^2`` with ``2N - 3k`` degrees of freedom (each path costs a
+phase and a complex amplitude).  The stopping threshold for k paths is
+
+.. math::
+
+    \\varepsilon_0(k) = \\frac{\\sigma^2}{2}\\, \\chi^2_{2N-3k}{}^{-1}(1 - p_{fa}),
+
+so a pixel whose true model has k paths gets a spurious (k+1)-th with probability
+``p_fa`` (default 1e-3).  For N = 77 this is ``eps0 ~ 1.31 N sigma^2`` at k = 0 and
+``~1.28 N sigma^2`` at k = 2: the paper's eps0 of 1.25-1.3 N sigma^2, made exact.
+
+When no noise level is given, each pixel's own residual after the largest fit
+stands in for it (:func:`sigma2_from_residual`), which turns the rule into a
+likelihood-ratio test against the largest model.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.stats
+
+from mpitof.solver.result import BlockResult
+
+#: Default false-alarm probability of the stopping rule, per pixel and order.
+DEFAULT_FALSE_ALARM = 1e-3
+
+
+@functools.lru_cache(maxsize=64)
+def _quantiles(false_alarm: float, max_dof: int) -> np.ndarray:
+    dof = np.arange(max_dof + 1, dtype=np.float64)
+    out = np.zeros(max_dof + 1)
+    out[1:] = 0.5 * scipy.stats.chi2.isf(false_alarm, dof[1:])
+    out.setflags(write=False)
+    return out
+
+
+def threshold_factor(samples: np.ndarray, paths: int, false_alarm: float) -> np.ndarray:
+    """``eps0(k) / sigma^2`` for pixels with ``samples`` used samples.
+
+    Parameters
+    ----------
+    samples : (A,) int ndarray
+        Samples N used per pixel.
+    paths : int
+        Number of fitted paths k.
+    false_alarm : float
+        In (0, 1).
+
+    Returns
+    -------
+    factor : (A,) float64 ndarray
+        0 where ``2N - 3k < 1`` (no degrees of freedom left).
+    """
+    samples = np.asarray(samples, dtype=np.int64)
+    dof = 2 * samples - 3 * paths
+    table = _quantiles(float(false_alarm), int(max(2 * samples.max(initial=1), 1)))
+    return np.where(dof >= 1, table[np.clip(dof, 0, table.size - 1)], 0.0)
+
+
+def sigma2_from_residual(residual: np.ndarray, samples: np.ndarray, paths: np.ndarray) -> np.ndarray:
+    """Per-pixel noise power from the residual of a ``paths``-path fit.
+
+    ``sigma^2 = residual / (N - 1.5 k)``: unbiased when the fitted model is the
+    true one (the residual has ``2N - 3k`` real degrees of freedom of variance
+    ``sigma^2 / 2``).
+
+    Parameters
+    ----------
+    residual : (A,) float64 ndarray
+    samples : (A,) int ndarray
+    paths : (A,) int ndarray
+
+    Returns
+    -------
+    sigma2 : (A,) float64 ndarray
+        >= 0.
+    """
+    dof = np.maximum(np.asarray(samples) - 1.5 * np.asarray(paths), 0.5)
+    return np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
+
+
+def choose_order(
+    stages: list[BlockResult],
+    last_stage: np.ndarray,
+    samples: np.ndarray,
+    energy: np.ndarray,
+    false_alarm: float,
+    merged: np.ndarray,
+) -> BlockResult:
+    """Pick each pixel's order once sigma is estimated from its largest fit.
+
+    Parameters
+    ----------
+    stages : list of BlockResult
+        ``stages[k]`` holds every pixel's k-path fit (k = 0 .. K).
+    last_stage : (A,) int ndarray
+        Largest k fitted per pixel.
+    samples : (A,) int ndarray
+        Samples used per pixel.
+    energy : (A,) float64 ndarray
+        ``||z||^2`` per pixel.
+    false_alarm : float
+    merged : (A,) bool ndarray
+
+    Returns
+    -------
+    BlockResult
+        The smallest k whose residual is within ``eps0(k)``, with
+        ``sigma^2 = sigma2_from_residual`` of the largest fit.
+    """
+    size = energy.size
+    kmax = len(stages) - 1
+    res = np.stack([s.residual for s in stages])  # (K+1, A)
+    cols = np.arange(size)
+    sigma2 = sigma2_from_residual(res[last_stage, cols], samples, last_stage)
+    chosen = last_stage.copy()
+    for k in range(kmax, -1, -1):
+        ok = (k <= last_stage) & (res[k] <= sigma2 * threshold_factor(samples, k, false_alarm))
+        chosen = np.where(ok, k, chosen)
+    out = BlockResult.empty(stages[0].theta.shape[0], size)
+    out.residual[:] = energy
+    for k, stage in enumerate(stages):
+        where = np.flatnonzero(chosen == k)
+        if where.size == 0 or k == 0:
+            continue
+        out.store(
+            where,
+            stage.theta[:k, where],
+            stage.a[:k, where],
+            stage.residual[where],
+            stage.hessian[:k, :k, where],
+            stage.converged[where],
+        )
+    out.sigma2[:] = sigma2
+    out.merged[:] = merged
+    return out

@@ -1,0 +1,199 @@
+"""Joint off-grid refinement of all components: variable projection with
+Levenberg-Marquardt steps, batched over pixels, with active-set compaction.
+
+For fixed phases ``theta`` the amplitudes are linear and solved exactly (variable
+projection, Golub & Pereyra 1973); the phases take Gauss-Newton steps with
+Kaufman's (1975) Jacobian, damped Levenberg-Marquardt style so that a step is only
+taken when it lowers the residual energy.  A pixel leaves the active set as soon
+as its step falls below a small fraction of its own Cramer-Rao standard deviation,
+so later iterations only work on the pixels that still move.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.smallsolve import solve_hermitian
+
+#: Largest step per iteration, in Rayleigh widths of theta.
+MAX_STEP_RAYLEIGH = 0.5
+#: A pixel has converged when every step is below this fraction of its theta std...
+STEP_STD_FRACTION = 0.02
+#: ...or below this absolute value, radians (noise-free data).
+STEP_ABS_TOL = 1e-10
+_LAMBDA_START = 1e-3
+_LAMBDA_MIN = 1e-9
+_LAMBDA_GIVE_UP = 1e8
+
+
+@dataclass(frozen=True, eq=False)
+class Refined:
+    """Outcome of :func:`refine` for A pixels and K components.
+
+    Attributes
+    ----------
+    theta : (K, A) float64 ndarray
+        Refined phases per unit index (not wrapped).
+    a : (K, A) complex128 ndarray
+        Least-squares complex amplitudes at ``theta``.
+    residual : (A,) float64 ndarray
+        Residual energy at ``theta``.
+    hessian : (K, K, A) float64 ndarray
+        ``Re(D^H (I - P) D)`` at ``theta``: the Fisher information in theta times
+        ``sigma^2 / 2``.
+    gram : (K, K, A) complex128 ndarray
+        ``E^H E`` at ``theta`` (over the samples used).
+    iterations : (A,) int64 ndarray
+        Iterations each pixel took.
+    converged : (A,) bool ndarray
+        False if the pixel hit ``max_iter`` or left early through ``exit_above``.
+    history : list of (A,) float64 ndarray, or None
+        Residual energy after each iteration (NaN once a pixel has left), if asked.
+    """
+
+    theta: np.ndarray
+    a: np.ndarray
+    residual: np.ndarray
+    hessian: np.ndarray
+    gram: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    history: list[np.ndarray] | None
+
+
+def refine(
+    model: SweepModel,
+    block: Block,
+    theta0: np.ndarray,
+    *,
+    sigma2: np.ndarray | None = None,
+    max_iter: int = 30,
+    exit_above: np.ndarray | None = None,
+    min_iter_before_exit: int = 2,
+    record_history: bool = False,
+) -> Refined:
+    """Refine K components jointly for every pixel of a block.
+
+    Parameters
+    ----------
+    model : SweepModel
+    block : Block
+        A pixels.
+    theta0 : (K, A) float64 ndarray
+        Starting phases.
+    sigma2 : (A,) float64 ndarray, optional
+        Noise power ``E|n|^2`` per sample, used for the convergence test (a step
+        below 2 % of the theta standard deviation ends the pixel).  Without it
+        the residual per sample stands in for it.
+    max_iter : int, optional
+        Iteration cap.
+    exit_above : (A,) float64 ndarray, optional
+        A pixel whose residual is still above this after ``min_iter_before_exit``
+        iterations leaves unconverged: it needs more components, not more steps.
+    record_history : bool, optional
+        Keep the residual energy of every pixel after every iteration.
+
+    Returns
+    -------
+    Refined
+
+    Notes
+    -----
+    Each iteration solves ``(H + lambda diag(H)) step = g`` with ``H``, ``g`` from
+    :meth:`SweepModel.normal_equations`, caps the step at half a Rayleigh width,
+    and accepts it only if the residual energy does not grow; ``lambda`` shrinks
+    five-fold after an accepted step and grows ten-fold after a rejected one.  The
+    residual energy is therefore non-increasing from one iteration to the next.
+    """
+    k, total = theta0.shape
+    max_step = MAX_STEP_RAYLEIGH * model.grid.theta_period / model.grid.span
+    out_theta = np.array(theta0, dtype=np.float64, copy=True)
+    out_a = np.zeros((k, total), dtype=np.complex128)
+    out_res = np.zeros(total)
+    out_h = np.zeros((k, k, total))
+    out_gram = np.zeros((k, k, total), dtype=np.complex128)
+    out_iter = np.zeros(total, dtype=np.int64)
+    out_conv = np.zeros(total, dtype=bool)
+    history: list[np.ndarray] | None = [] if record_history else None
+
+    idx = np.arange(total)
+    sub = block
+    ev = model.evaluate(sub, out_theta)
+    hess, grad = model.normal_equations(ev)
+    lam = np.full(total, _LAMBDA_START)
+    noise = None if sigma2 is None else np.asarray(sigma2, dtype=np.float64)
+    exit_lim = None if exit_above is None else np.asarray(exit_above, dtype=np.float64)
+
+    def finish(sel: np.ndarray, conv: np.ndarray, it: int) -> None:
+        where = idx[sel]
+        out_theta[:, where] = ev.theta[:, sel]
+        out_a[:, where] = ev.a[:, sel]
+        out_res[where] = ev.residual[sel]
+        out_h[:, :, where] = hess[:, :, sel]
+        out_gram[:, :, where] = ev.gram[0][:, :, sel]
+        out_iter[where] = it
+        out_conv[where] = conv[sel]
+
+    for it in range(1, max_iter + 1):
+        diag = np.stack([hess[i, i] for i in range(k)])  # (K, A)
+        floor = 1e-12 * np.max(diag, axis=0) + np.finfo(np.float64).tiny
+        damped = hess.copy()
+        for i in range(k):
+            damped[i, i] += lam * np.maximum(diag[i], floor)
+        step = solve_hermitian(damped, grad)
+        big = np.max(np.abs(step), axis=0)
+        scale = np.minimum(1.0, max_step / np.maximum(big, np.finfo(np.float64).tiny))
+        step *= scale
+        trial = model.evaluate(sub, ev.theta + step)
+        accept = np.isfinite(trial.residual) & (trial.residual <= ev.residual)
+        if np.all(accept):
+            ev = trial
+            hess, grad = model.normal_equations(ev)
+        elif np.any(accept):
+            t_h, t_g = model.normal_equations(trial)
+            ev = trial.where(accept, ev)
+            hess = np.where(accept[None, None, :], t_h, hess)
+            grad = np.where(accept[None, :], t_g, grad)
+        lam = np.where(accept, np.maximum(lam / 5.0, _LAMBDA_MIN), lam * 10.0)
+        if history is not None:
+            row = np.full(total, np.nan)
+            row[idx] = ev.residual
+            history.append(row)
+        # Convergence: the step is small against the pixel's own theta std.
+        if noise is None:
+            s2 = np.maximum(ev.residual, 0.0) / np.maximum(sub.count, 1)
+        else:
+            s2 = noise[idx]
+        std = np.sqrt(0.5 * s2 / np.maximum(diag, np.finfo(np.float64).tiny))
+        tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
+        small = np.all(np.abs(step) <= tol, axis=0)
+        conv = (accept & small) | (lam > _LAMBDA_GIVE_UP) | (~accept & small)
+        leave = conv.copy()
+        if exit_lim is not None and it >= min_iter_before_exit:
+            leave |= ev.residual > exit_lim[idx]
+        if it == max_iter:
+            leave[:] = True
+        if np.any(leave):
+            finish(leave, conv & leave, it)
+            keep = ~leave
+            if not np.any(keep):
+                break
+            idx = idx[keep]
+            sub = sub.take(keep)
+            ev = ev.take(keep)
+            hess = hess[:, :, keep]
+            grad = grad[:, keep]
+            lam = lam[keep]
+    return Refined(
+        theta=out_theta,
+        a=out_a,
+        residual=out_res,
+        hessian=out_h,
+        gram=out_gram,
+        iterations=out_iter,
+        converged=out_conv,
+        history=history,
+    )

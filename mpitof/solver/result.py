@@ -1,0 +1,153 @@
+"""What a decomposition returns: :class:`Decomposition` (public) and the per-block
+working record :class:`BlockResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Decomposition:
+    """Per-pixel paths found by :func:`mpitof.solver.decompose`.
+
+    Shapes use ``...`` for the pixel axes of the input ``z`` (for example
+    (H, W)) and K for ``max_components``.  Arrays are read-only.  Float arrays are
+    float32 for complex64 input and float64 otherwise.
+
+    Attributes
+    ----------
+    depth : (..., K) float ndarray
+        Depths of the paths, metres, in [0, depth_range_m), ascending; NaN where a
+        pixel has fewer than K paths (the absent ones come last).
+    amplitude : (..., K) float ndarray
+        ``|a_k|`` in the units of ``z`` (counts for raw phasors); NaN where absent.
+    phase : (..., K) float ndarray
+        ``arg a_k``, radians, of the model ``z(f) = sum_k a_k exp(1j 4 pi f d_k / c)``
+        (after calibration); NaN where absent.
+    count : (...) uint8 ndarray
+        Number of paths found (0 for dark, invalid or fully masked pixels).
+    residual : (...) float ndarray
+        Residual energy ``sum_f |z - model|^2`` over the samples used; NaN for
+        invalid pixels.
+    depth_std : (..., K) float ndarray
+        One-sigma depth uncertainty, metres, from the Fisher information at the
+        estimate (all paths and amplitudes jointly); NaN where absent.
+    noise_sigma : (...) float ndarray
+        The noise level used: ``sqrt(E|n|^2)`` per sample, in the units of ``z``
+        (given, or estimated from the pixel's residual).
+    merged : (...) bool ndarray
+        Two fitted paths collapsed onto each other (closer than a tenth of the
+        Rayleigh width, or cancelling); the weaker was dropped.
+    unresolved : (...) bool ndarray
+        Two reported paths are closer than the Rayleigh width (``rayleigh_m``):
+        their depths are the best fit but strongly correlated (see ``depth_std``).
+    invalid : (...) bool ndarray
+        The pixel held NaN or inf (or every sample was excluded): nothing fitted.
+    converged : (...) bool ndarray
+        The refinement met its tolerance (always True for ``method="omp"``).
+    method : str
+        ``"auto"`` or ``"omp"``.
+    max_components : int
+        K.
+    depth_range_m : float
+        Unambiguous range ``c / (2 g f0)``, metres.
+    rayleigh_m : float
+        Rayleigh resolution of the grid, metres.
+    """
+
+    depth: np.ndarray
+    amplitude: np.ndarray
+    phase: np.ndarray
+    count: np.ndarray
+    residual: np.ndarray
+    depth_std: np.ndarray
+    noise_sigma: np.ndarray
+    merged: np.ndarray
+    unresolved: np.ndarray
+    invalid: np.ndarray
+    converged: np.ndarray
+    method: str
+    max_components: int
+    depth_range_m: float
+    rayleigh_m: float
+
+    def __post_init__(self) -> None:
+        for name in (
+            "depth", "amplitude", "phase", "count", "residual", "depth_std",
+            "noise_sigma", "merged", "unresolved", "invalid", "converged",
+        ):
+            getattr(self, name).setflags(write=False)
+
+    @property
+    def complex_amplitude(self) -> np.ndarray:
+        """(..., K) complex ``a_k``; 0 where absent."""
+        present = np.isfinite(self.amplitude)
+        amp = np.where(present, self.amplitude, 0.0)
+        ph = np.where(present, self.phase, 0.0)
+        return amp * np.exp(1j * ph)
+
+
+@dataclass(frozen=True, eq=False)
+class BlockResult:
+    """Per-pixel outcome of a block (pixel-last arrays, K = max components).
+
+    Attributes
+    ----------
+    theta : (K, A) float64 ndarray
+        Phases, NaN where absent (not wrapped, not sorted).
+    a : (K, A) complex128 ndarray
+        Complex amplitudes of ``exp(1j theta nu)``, 0 where absent.
+    count : (A,) int64 ndarray
+    residual : (A,) float64 ndarray
+    hessian : (K, K, A) float64 ndarray
+        ``Re(D^H (I - P) D)`` of the reported paths (zero rows where absent).
+    sigma2 : (A,) float64 ndarray
+        Noise power used (given or estimated).
+    merged, converged : (A,) bool ndarray
+    """
+
+    theta: np.ndarray
+    a: np.ndarray
+    count: np.ndarray
+    residual: np.ndarray
+    hessian: np.ndarray
+    sigma2: np.ndarray
+    merged: np.ndarray
+    converged: np.ndarray
+
+    @classmethod
+    def empty(cls, k: int, size: int) -> BlockResult:
+        """All pixels without paths."""
+        return cls(
+            theta=np.full((k, size), np.nan),
+            a=np.zeros((k, size), dtype=np.complex128),
+            count=np.zeros(size, dtype=np.int64),
+            residual=np.zeros(size),
+            hessian=np.zeros((k, k, size)),
+            sigma2=np.zeros(size),
+            merged=np.zeros(size, dtype=bool),
+            converged=np.ones(size, dtype=bool),
+        )
+
+    def store(
+        self,
+        where: np.ndarray,
+        theta: np.ndarray,
+        a: np.ndarray,
+        residual: np.ndarray,
+        hessian: np.ndarray,
+        converged: np.ndarray,
+    ) -> None:
+        """Write a k-path result (k = ``theta.shape[0]``) for pixels ``where``."""
+        k = theta.shape[0]
+        self.theta[:, where] = np.nan
+        self.a[:, where] = 0.0
+        self.hessian[:, :, where] = 0.0
+        self.theta[:k, where] = theta
+        self.a[:k, where] = a
+        self.hessian[:k, :k, where] = hessian
+        self.count[where] = k
+        self.residual[where] = residual
+        self.converged[where] = converged
