@@ -19,7 +19,7 @@ from mpitof.driver.transports.usb_bulk import UsbTransport
 from mpitof.emulator import FaultyLink, make_board
 from mpitof.emulator.serve import PtyServer, TcpServer
 from mpitof.emulator.usb_backend import EmulatedUsbBackend
-from mpitof.errors import BoardNotResponding, DeviceError, ProtocolError, TransportError
+from mpitof.errors import BoardNotResponding, DeviceError, FrameLostError, ProtocolError, TransportError
 
 SCENE_OPTIONS = {"seed": "1"}
 INDICES = [2, 9, 33, 61, 77]
@@ -129,9 +129,11 @@ def test_usb_disconnect_and_reconnect_is_recovered(reference):
 
 def test_usb_disconnect_longer_than_the_reconnect_window_raises():
     camera, link = _open("usb", "disconnect_at:2,disconnect_s:30", reconnect_timeout_s=0.3)
-    with camera, pytest.raises(TransportError, match="could not be re-opened") as raised:
+    with camera, pytest.raises(FrameLostError, match="could not be re-opened") as raised:
         _capture(camera)
     assert "0.3 s" in str(raised.value)
+    assert "frequency index 2" in str(raised.value)
+    assert isinstance(raised.value.__cause__, TransportError)
     assert link.counters.disconnects == 1
 
 
