@@ -136,6 +136,9 @@ class SweepWriter:
         device, config : dict
             JSON-serialisable descriptions stored as ``/entry@device`` and
             ``/entry@config``.
+        compression_level : int
+            gzip level 1..9 of the raw stack (with shuffle); 0 stores it
+            uncompressed (for benchmarks; files are then 2-3x larger).
 
         Raises
         ------
@@ -347,9 +350,9 @@ def _build_layout(
         shape=(n_freq, *shape),
         dtype="u2",
         chunks=(1, *shape),
-        compression="gzip",
-        compression_opts=compression_level,
-        shuffle=True,
+        compression="gzip" if compression_level else None,
+        compression_opts=compression_level or None,
+        shuffle=bool(compression_level),
         fillvalue=0,
     )
     raw.attrs["units"] = "counts"
