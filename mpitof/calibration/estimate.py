@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy import stats
+from scipy import special
 
 from mpitof.constants import BUCKETS, SPEED_OF_LIGHT_M_S
 from mpitof.errors import CalibrationError
@@ -337,7 +337,8 @@ def _fit_capture(
     median_snr_db = 10.0 * math.log10(float(np.median(snr[lit])))
     weight = np.zeros_like(noise_var)
     weight[lit] = 1.0 / noise_var[lit]
-    threshold = float(stats.f.ppf(1.0 - s.outlier_false_alarm, 2 * (f_count - 1), f_count - 1))
+    # The 1 - false_alarm quantile of the F(2(F-1), F-1) distribution.
+    threshold = float(special.fdtri(2 * (f_count - 1), f_count - 1, 1.0 - s.outlier_false_alarm))
 
     # Start: dominant eigenvector of the weighted Gram matrix of the lit pixels.
     yl = y[lit]
