@@ -105,7 +105,7 @@ def h(text: str) -> bytes:
 
 # The session of docs/protocol.md, section 13: Camera(...), set_integration_time(47000),
 # set_frequency(3), capture_frame(3), write_register(SCRATCH, 0xDEADBEEF),
-# read_register(0x0999), status(); then two raw requests.
+# read_register(SCRATCH), read_register(0x0999), status(); then two raw requests.
 TRANSCRIPT = {
     "identify": (
         "a5 5a 01 01 01 00 00 00 f5 7f d1 c3 77 43",
@@ -143,25 +143,29 @@ TRANSCRIPT = {
         "a5 5a 01 03 09 00 08 00 1c 37 40 00 00 00 ef be ad de 0e 10 f9 7a",
         "a5 5a 01 83 09 00 08 00 cc 15 40 00 00 00 ef be ad de d9 c5 68 c7",
     ),
+    "read_reg": (
+        "a5 5a 01 02 0a 00 04 00 fc 43 40 00 00 00 9c 19 6c 9e",
+        "a5 5a 01 82 0a 00 08 00 41 24 40 00 00 00 ef be ad de ca 6d 43 28",
+    ),
     "read_reg_bad": (
-        "a5 5a 01 02 0a 00 04 00 fc 43 99 09 00 00 00 d4 e1 ca",
-        "a5 5a 01 ff 0a 00 21 00 c3 a4 08 02 00 00 6e 6f 20 72 65 67 69 73 74 65 72 20 61 74 20 61 64 64 72 65 73 73 20 30 78 30 39 39 39 c9 9c 36 c6",
+        "a5 5a 01 02 0b 00 04 00 48 35 99 09 00 00 32 fb ea d2",
+        "a5 5a 01 ff 0b 00 21 00 77 d2 08 02 00 00 6e 6f 20 72 65 67 69 73 74 65 72 20 61 74 20 61 64 64 72 65 73 73 20 30 78 30 39 39 39 59 8a 65 e1",
     ),
     "status": (
-        "a5 5a 01 07 0b 00 04 00 1f 16 00 00 00 00 4a af ce fb",
-        "a5 5a 01 87 0b 00 20 00 ed fe 02 08 00 00 01 00 00 00 00 00 00 00 00 00 00 00 31 75 00 00 5a da 7f 89 98 b7 00 00 00 00 00 00 cf fe a9 8c",
+        "a5 5a 01 07 0c 00 04 00 32 47 00 00 00 00 a0 44 53 a7",
+        "a5 5a 01 87 0c 00 20 00 c0 af 02 08 00 00 01 00 00 00 00 00 00 00 00 00 00 00 31 75 00 00 5a da 7f 89 98 b7 00 00 00 00 00 00 b1 3b 82 a6",
     ),
     "set_frequency_out_of_range": (
-        "a5 5a 01 04 0c 00 04 00 e0 a9 4e 00 00 00 35 c9 68 8d",
-        "a5 5a 01 ff 0c 00 24 00 af 7c 04 04 00 00 66 72 65 71 75 65 6e 63 79 20 69 6e 64 65 78 20 37 38 20 6f 75 74 73 69 64 65 20 31 2e 2e 37 37 7e 4a 8f 35",
+        "a5 5a 01 04 0d 00 04 00 54 df 4e 00 00 00 07 e6 63 95",
+        "a5 5a 01 ff 0d 00 24 00 1b 0a 04 04 00 00 66 72 65 71 75 65 6e 63 79 20 69 6e 64 65 78 20 37 38 20 6f 75 74 73 69 64 65 20 31 2e 2e 37 37 30 47 66 26",
     ),
     "read_chunk_no_such_frame": (
-        "a5 5a 01 09 0d 00 08 00 43 bb 09 00 00 00 00 00 00 00 58 aa e8 c1",
-        "a5 5a 01 ff 0d 00 31 00 9d f6 06 09 00 00 66 72 61 6d 65 20 39 20 69 73 20 6e 6f 74 20 69 6e 20 74 68 65 20 62 75 66 66 65 72 20 28 66 72 61 6d 65 73 20 68 65 6c 64 3a 20 31 29 33 e7 c6 89",
+        "a5 5a 01 09 0e 00 08 00 9f 20 09 00 00 00 00 00 00 00 a7 3c 64 b0",
+        "a5 5a 01 ff 0e 00 31 00 41 6d 06 09 00 00 66 72 61 6d 65 20 39 20 69 73 20 6e 6f 74 20 69 6e 20 74 68 65 20 62 75 66 66 65 72 20 28 66 72 61 6d 65 73 20 68 65 6c 64 3a 20 31 29 77 aa a9 52",
     ),
 }
-CAMERA_SESSION = list(TRANSCRIPT)[:11]
-RAW_REQUESTS = list(TRANSCRIPT)[11:]
+CAMERA_SESSION = list(TRANSCRIPT)[:12]
+RAW_REQUESTS = list(TRANSCRIPT)[12:]
 
 
 def pairs(names) -> list[tuple[bytes, bytes]]:
@@ -173,6 +177,7 @@ def run_camera_session(camera: Camera):
     camera.set_frequency(3)
     frame = camera.capture_frame(3)
     camera.write_register(Register.SCRATCH, 0xDEADBEEF)
+    assert camera.read_register(Register.SCRATCH) == 0xDEADBEEF
     with pytest.raises(BoardError, match="BAD_ADDRESS") as refused:
         camera.read_register(0x0999)
     assert refused.value.code == ErrorCode.BAD_ADDRESS
