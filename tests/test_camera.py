@@ -14,7 +14,7 @@ from mpitof.errors import (
     DeviceError,
     DeviceNotFound,
     SettingError,
-    TransportTimeout,
+    TransportError,
 )
 from mpitof.protocol import Control, Decoder, ErrorCode, Packet, PacketType, Register, SetFrequencyRequest
 
@@ -288,7 +288,7 @@ def test_open_camera_from_a_url():
         frame = camera.capture_frame(10, 47_000)
         assert frame.buckets.shape == (4, 120, 160)
         transport = camera.transport
-    with pytest.raises(TransportTimeout.__mro__[2]):  # closed transports refuse I/O (TransportError)
+    with pytest.raises(TransportError, match="closed"):  # the camera closed its transport
         transport.write(b"x")
 
 

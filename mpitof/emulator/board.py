@@ -150,7 +150,7 @@ class Board:
 
     Notes
     -----
-    Not thread-safe by design, but every public method holds one lock, so a server
+    The board starts no threads.  Every public method holds one lock, so a server
     thread and a test thread may share a board.
 
     Raises

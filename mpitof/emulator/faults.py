@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mpitof.emulator.board import Board
+from mpitof.emulator.clock import Clock
 from mpitof.errors import ConfigError
 from mpitof.protocol import HEADER_SIZE, SYNC, TRAILER_SIZE, parse_header
 
@@ -189,7 +190,7 @@ class FaultyLink:
     # -- the board's interface ---------------------------------------------------------
 
     @property
-    def clock(self):  # noqa: ANN201 - the board's clock type
+    def clock(self) -> Clock:
         """The wrapped board's clock."""
         return self.board.clock
 
