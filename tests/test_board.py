@@ -325,11 +325,20 @@ def test_frame_header_and_data_describe_the_exposure(host, board):
     assert bytes(host.chunk(shot.frame_counter, 0).data) == data  # retransmits are identical
 
 
+def test_frames_render_on_readout_not_at_completion(host, board):
+    host.expose(3)
+    assert board.sensor.calls == []  # the next trigger is not delayed by the render
+    host.header(1)
+    host.chunk(1, 0)
+    assert len(board.sensor.calls) == 1  # rendered once, for header and chunks alike
+
+
 def test_repeated_exposures_get_new_exposure_numbers(host, board):
     host.expose(3)
     host.expose(3)
     assert bytes(host.chunk(1, 0).data) != bytes(host.chunk(2, 0).data)
     host.expose(4)
+    host.header(3)  # frames are rendered when first read out
     assert [call[2:] for call in board.sensor.calls] == [(3, 0), (3, 1), (4, 0)]
     assert board.sensor.calls[0][0] == host.set_frequency(3).frequency_hz
     assert board.sensor.calls[0][1] == 47_000.0
@@ -412,6 +421,7 @@ def test_reset_is_a_power_cycle(host, board):
     refused(host.header(1), ErrorCode.NO_SUCH_FRAME)
     refused(host.trigger(), ErrorCode.NOT_CONFIGURED)
     assert host.expose(3).frame_counter == 1
+    host.header(1)
     assert board.sensor.calls[-1][3] == 0  # exposure numbers start again
 
 

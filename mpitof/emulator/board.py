@@ -116,8 +116,18 @@ class _Exposure:
 
 @dataclass
 class _StoredFrame:
-    header: FrameHeader
-    data: bytes
+    """A completed exposure in the frame buffer.
+
+    The sensor renders it on first access (header or chunk read), not when the
+    exposure completes: the host triggers the next exposure first and reads this
+    one out meanwhile, so the render runs during the next exposure, as the
+    readout of a real sensor does, instead of delaying the next trigger.
+    """
+
+    exposure: _Exposure
+    temperature_mc: int
+    header: FrameHeader | None = None
+    data: bytes | None = None
     read: bool = False
 
 
@@ -593,6 +603,15 @@ class Board:
         if exposure is None or self.clock.now() < exposure.end_s:
             return
         self._exposure = None
+        self._frames[exposure.frame_counter] = _StoredFrame(exposure, self.temperature_mc())
+        while len(self._frames) > self.frame_buffer_depth:
+            _, evicted = self._frames.popitem(last=False)
+            if not evicted.read:
+                self._flags |= StatusFlag.FRAME_OVERWRITTEN
+
+    def _render(self, stored: _StoredFrame) -> None:
+        """Render a stored exposure's frame and header (once)."""
+        exposure = stored.exposure
         integration_us = self._integration_us(exposure.integration_cycles)
         buckets = self.sensor.render(
             exposure.pll.frequency_hz,
@@ -617,7 +636,7 @@ class Board:
             frame_crc32=zlib.crc32(data),
             frequency_hz=exposure.pll.frequency_hz,
             integration_cycles=exposure.integration_cycles,
-            temperature_mc=self.temperature_mc(),
+            temperature_mc=stored.temperature_mc,
             timestamp_us=self._board_time_us(exposure.start_s),
             integration_time_us=integration_us,
             width=self.sensor.width,
@@ -625,11 +644,7 @@ class Board:
             buckets=constants.BUCKETS,
             bytes_per_sample=2,
         )
-        self._frames[exposure.frame_counter] = _StoredFrame(header, data)
-        while len(self._frames) > self.frame_buffer_depth:
-            _, evicted = self._frames.popitem(last=False)
-            if not evicted.read:
-                self._flags |= StatusFlag.FRAME_OVERWRITTEN
+        stored.header, stored.data = header, data
 
     def _stored_frame(self, counter: int) -> _StoredFrame:
         frame = self._frames.get(counter)
@@ -640,6 +655,8 @@ class Board:
                 ErrorCode.NO_SUCH_FRAME,
                 f"frame {counter} is not in the buffer (frames held: {held}{exposing})",
             )
+        if frame.data is None:
+            self._render(frame)
         return frame
 
     # -- status ------------------------------------------------------------------------
