@@ -115,6 +115,49 @@ class SolverConfig(_Model):
     """Calibration file (``mpitof calibrate``) applied before decomposing; unset means none."""
 
 
+class DaemonConfig(_Model):
+    """The capture daemon (``mpitof daemon``, ``docs/daemon.md``)."""
+
+    socket_directory: Path = Path("/run/mpitof")
+    """Directory of the control socket ``mpitof.sock`` (created mode 0750 if missing)."""
+    lock_directory: Path | None = None
+    """Directory of the per-device lock files; unset means the socket directory."""
+    data_root: Path | None = None
+    """Sweep files are written under here and request paths must resolve inside it; unset means output.directory."""
+    state_directory: Path | None = None
+    """Where the journal of sweeps is kept; unset means ``<data_root>/.mpitof``."""
+    allowed_group: str | None = None
+    """Group (name or number) allowed on the socket besides root and the daemon's user; unset means the daemon user's primary group."""
+    queue_size: int = Field(16, ge=1, le=10_000)
+    """Most sweep plans waiting in the queue; more are refused with HTTP 429."""
+    history_size: int = Field(500, ge=10, le=100_000)
+    """Finished sweep plans kept for listing (older ones are forgotten)."""
+    max_body_bytes: int = Field(65_536, ge=1_024, le=16_777_216)
+    """Largest request body accepted, bytes; larger ones are refused with HTTP 413 before parsing."""
+    resume_incomplete: Literal["resume", "report"] = "resume"
+    """After a crash or stop: ``resume`` finishes interrupted sweeps, ``report`` only lists them."""
+    link_reconnect_timeout_s: float = Field(5.0, ge=0, le=600)
+    """Time the driver spends re-opening a failed link inside a sweep before the daemon re-opens the device."""
+    reopen_backoff_s: float = Field(0.5, gt=0, le=60)
+    """First pause before re-opening a lost device, seconds; it doubles up to reopen_max_backoff_s."""
+    reopen_max_backoff_s: float = Field(30.0, gt=0, le=3600)
+    """Longest pause between attempts to re-open a lost device, seconds."""
+    resume_attempts: int = Field(5, ge=1, le=1_000)
+    """Device errors in a row without a new frame before a sweep is declared failed."""
+    stop_timeout_s: float = Field(10.0, gt=0, le=80)
+    """Longest wait at SIGTERM for the frame in flight and the files to close, seconds."""
+    tcp_enabled: bool = False
+    """Also serve the API over TCP (needs tcp_token_file: every request must carry the bearer token)."""
+    tcp_host: str = "127.0.0.1"
+    """Address the TCP listener binds to."""
+    tcp_port: int = Field(7341, ge=0, le=65_535)
+    """TCP port (0 picks a free one, logged at start)."""
+    tcp_token_file: Path | None = None
+    """File holding the bearer token for TCP clients (not readable by others: chmod 600 or 640)."""
+    access_log: bool = False
+    """Log every HTTP request as one line."""
+
+
 class Config(_Model):
     """The whole mpitof configuration (one TOML file, one table per section)."""
 
@@ -126,6 +169,8 @@ class Config(_Model):
     """Sweep files."""
     solver: SolverConfig = Field(default_factory=SolverConfig)
     """Decomposition."""
+    daemon: DaemonConfig = Field(default_factory=DaemonConfig)
+    """The capture daemon."""
 
     @property
     def device_url(self) -> str:
