@@ -20,7 +20,8 @@ with a distinct exit code.  The tree::
     ├── StorageError
     ├── SolverError
     ├── CalibrationError
-    └── CaptureInterrupted
+    ├── CaptureInterrupted
+    └── DaemonError
 """
 
 from __future__ import annotations
@@ -129,3 +130,22 @@ class CalibrationError(MpitofError):
 
 class CaptureInterrupted(MpitofError):
     """Raised when a capture stops on SIGINT/SIGTERM; the file is marked ``aborted``."""
+
+
+class DaemonError(MpitofError):
+    """Raised when the capture daemon cannot start (another daemon owns the device or
+    the socket, the socket directory is unusable) or refuses a client's request (queue
+    full, bad plan, not allowed, unreachable); the message says which.
+
+    Attributes
+    ----------
+    status_code : int or None
+        The HTTP status of the refusal, when the daemon answered.
+    code : str or None
+        The error code of the daemon's JSON answer (e.g. ``queue_full``).
+    """
+
+    def __init__(self, message: str, *, status_code: int | None = None, code: str | None = None):
+        super().__init__(message)
+        self.status_code = status_code
+        self.code = code

@@ -17,7 +17,7 @@ from mpitof import __version__, errors
 from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate")
+COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate", "daemon", "status", "queue")
 
 _EXIT_FOR = (
     (errors.CaptureInterrupted, exitcodes.INTERRUPTED),
@@ -27,6 +27,7 @@ _EXIT_FOR = (
     (errors.StorageError, exitcodes.STORAGE),
     (errors.SolverError, exitcodes.SOLVER),
     (errors.CalibrationError, exitcodes.USAGE),
+    (errors.DaemonError, exitcodes.DEVICE),
     (errors.MpitofError, exitcodes.FAILURE),
 )
 
