@@ -257,6 +257,13 @@ class _Output:
                 x = x.astype(self.dtype, copy=False)
             return x.reshape(shape)
 
+        if self.dtype != np.float64:
+            # A depth a hair below the range can round up to it in float32: keep it
+            # inside [0, range) at the last representable value.
+            top = np.nextafter(np.array(grid.depth_range_m, dtype=self.dtype), self.dtype(0))
+            depth32 = self.depth.astype(self.dtype)
+            self.depth = np.where(depth32 > top, top, depth32)
+
         return Decomposition(
             depth=shaped(self.depth, True),
             amplitude=shaped(self.amplitude, True),

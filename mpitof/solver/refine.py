@@ -91,8 +91,9 @@ def refine(
     max_iter : int, optional
         Iteration cap.
     exit_above : (A,) float64 ndarray, optional
-        A pixel whose residual is still above this after ``min_iter_before_exit``
-        iterations leaves unconverged: it needs more components, not more steps.
+        After ``min_iter_before_exit`` iterations, a pixel leaves unconverged when
+        its residual minus the reduction the Gauss-Newton model predicts for the
+        next step is above this: it needs more components, not more steps.
     record_history : bool, optional
         Keep the residual energy of every pixel after every iteration.
 
@@ -139,14 +140,28 @@ def refine(
 
     for it in range(1, max_iter + 1):
         diag = np.stack([hess[i, i] for i in range(k)])  # (K, A)
-        floor = 1e-12 * np.max(diag, axis=0) + np.finfo(np.float64).tiny
+        floor = 1e-12 * np.max(np.abs(diag), axis=0) + 1e-300
         damped = hess.copy()
         for i in range(k):
-            damped[i, i] += lam * np.maximum(diag[i], floor)
+            damped[i, i] += lam * np.maximum(np.abs(diag[i]), floor)
         step = solve_hermitian(damped, grad)
         big = np.max(np.abs(step), axis=0)
         scale = np.minimum(1.0, max_step / np.maximum(big, np.finfo(np.float64).tiny))
         step *= scale
+        if exit_lim is not None and it - 1 >= min_iter_before_exit:
+            # Reduction the Gauss-Newton model predicts for this step; if even
+            # that leaves the residual above the limit, more paths are needed.
+            h_step = np.einsum("ija,ja->ia", hess, step)
+            predicted = np.sum(step * (2.0 * grad - h_step), axis=0)
+            hopeless = ev.residual - predicted > exit_lim[idx]
+            if np.any(hopeless):
+                finish(hopeless, np.zeros(idx.size, dtype=bool), it - 1)
+                keep = ~hopeless
+                if not np.any(keep):
+                    break
+                idx, sub, ev = idx[keep], sub.take(keep), ev.take(keep)
+                hess, grad, lam = hess[:, :, keep], grad[:, keep], lam[keep]
+                step, diag = step[:, keep], diag[:, keep]
         trial = model.evaluate(sub, ev.theta + step)
         accept = np.isfinite(trial.residual) & (trial.residual <= ev.residual)
         if np.all(accept):
@@ -167,26 +182,20 @@ def refine(
             s2 = np.maximum(ev.residual, 0.0) / np.maximum(sub.count, 1)
         else:
             s2 = noise[idx]
-        std = np.sqrt(0.5 * s2 / np.maximum(diag, np.finfo(np.float64).tiny))
+        std = np.sqrt(0.5 * s2) / np.sqrt(np.maximum(diag, np.finfo(np.float64).tiny))
         tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
         small = np.all(np.abs(step) <= tol, axis=0)
-        conv = (accept & small) | (lam > _LAMBDA_GIVE_UP) | (~accept & small)
+        conv = small | (lam > _LAMBDA_GIVE_UP)
         leave = conv.copy()
-        if exit_lim is not None and it >= min_iter_before_exit:
-            leave |= ev.residual > exit_lim[idx]
         if it == max_iter:
             leave[:] = True
         if np.any(leave):
-            finish(leave, conv & leave, it)
+            finish(leave, conv, it)
             keep = ~leave
             if not np.any(keep):
                 break
-            idx = idx[keep]
-            sub = sub.take(keep)
-            ev = ev.take(keep)
-            hess = hess[:, :, keep]
-            grad = grad[:, keep]
-            lam = lam[keep]
+            idx, sub, ev = idx[keep], sub.take(keep), ev.take(keep)
+            hess, grad, lam = hess[:, :, keep], grad[:, keep], lam[keep]
     return Refined(
         theta=out_theta,
         a=out_a,
