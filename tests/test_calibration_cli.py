@@ -17,6 +17,8 @@ import pytest
 from mpitof.calibration import load_calibration
 
 REPO = Path(__file__).resolve().parents[1]
+#: A 40 x 30 emulated sensor keeps the captures and solves quick (same board serial).
+SMALL = "width=40&height=30"
 
 
 def mpitof(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -78,7 +80,8 @@ def test_existing_output_is_kept(workdir, calibration_file):
 
 def test_second_distance_and_saved_sweeps(workdir):
     result = mpitof(
-        "calibrate", "-d", "2", "-d", "3.5", "-f", "1:16", "-o", "two.h5", "-q", "--save-sweeps", "sweeps", cwd=workdir
+        "calibrate", "-d", "2", "-d", "3.5", "-f", "1:16", "--device", f"emulator://flat?{SMALL}",
+        "-o", "two.h5", "-q", "--save-sweeps", "sweeps", cwd=workdir,
     )
     assert result.returncode == 0, result.stderr
     assert "the distances agree" in result.stdout
@@ -98,19 +101,22 @@ def test_second_distance_and_saved_sweeps(workdir):
 
 
 def test_non_flat_target_is_refused(workdir):
-    result = mpitof("calibrate", "-d", "2", "-f", "20", "--device", "emulator://paper", "-o", "paper.h5", cwd=workdir)
+    result = mpitof("calibrate", "-d", "2", "-f", "20", "--device", f"emulator://paper?{SMALL}", "-o", "paper.h5", cwd=workdir)
     assert_one_line_error(result, r"not a single flat surface")
     assert not (workdir / "paper.h5").exists()
 
 
 def test_too_dark_target_is_refused(workdir):
-    result = mpitof("calibrate", "-d", "2", "-f", "20", "-t", "20us", "-o", "dark.h5", cwd=workdir)
+    result = mpitof(
+        "calibrate", "-d", "2", "-f", "20", "-t", "20us", "--device", f"emulator://flat?{SMALL}", "-o", "dark.h5",
+        cwd=workdir,
+    )
     assert_one_line_error(result, r"too dark to fit.*integration time")
 
 
 def test_capture_and_solve_apply_and_record_the_calibration(workdir, calibration_file):
     result = mpitof(
-        "capture", "-f", "77", "--device", "emulator://paper", "-o", "paper.h5", "-q",
+        "capture", "-f", "77", "--device", f"emulator://paper?{SMALL}", "-o", "paper.h5", "-q",
         "--calibration", "cal.h5", cwd=workdir,
     )
     assert result.returncode == 0, result.stderr
@@ -145,7 +151,7 @@ def test_calibration_from_config_file_and_flag(tmp_path, monkeypatch):
 
 def test_calibration_from_another_board_is_refused_before_capturing(workdir, calibration_file):
     result = mpitof(
-        "capture", "-f", "20", "--device", "emulator://paper?serial=EMU-00000002", "-o", "other.h5", "-q",
+        "capture", "-f", "20", "--device", f"emulator://paper?serial=EMU-00000002&{SMALL}", "-o", "other.h5", "-q",
         "--calibration", "cal.h5", cwd=workdir,
     )
     assert_one_line_error(result, r"taken on board EMU-00000001, but the sweep comes from board EMU-00000002")
@@ -153,10 +159,14 @@ def test_calibration_from_another_board_is_refused_before_capturing(workdir, cal
 
 
 def test_calibration_over_other_frequencies_is_refused(workdir, calibration_file):
-    result = mpitof("calibrate", "-d", "2", "-f", "1:12", "-o", "short.h5", "-q", cwd=workdir)
+    result = mpitof(
+        "calibrate", "-d", "2", "-f", "1:12", "--device", f"emulator://flat?{SMALL}", "-o", "short.h5", "-q",
+        cwd=workdir,
+    )
     assert result.returncode == 0, result.stderr
     capture = mpitof(
-        "capture", "-f", "16", "--device", "emulator://paper", "-o", "p16.h5", "-q", "--no-solve", cwd=workdir
+        "capture", "-f", "16", "--device", f"emulator://paper?{SMALL}", "-o", "p16.h5", "-q", "--no-solve",
+        cwd=workdir,
     )
     assert capture.returncode == 0, capture.stderr
     refused = mpitof("solve", "p16.h5", "--calibration", "short.h5", cwd=workdir)
@@ -168,7 +178,10 @@ def test_calibration_over_other_frequencies_is_refused(workdir, calibration_file
 
 
 def test_sweep_file_given_as_calibration_is_refused(workdir):
-    capture = mpitof("capture", "-f", "8", "-o", "small.h5", "-q", "--no-solve", cwd=workdir)
+    capture = mpitof(
+        "capture", "-f", "8", "--device", f"emulator://paper?{SMALL}", "-o", "small.h5", "-q", "--no-solve",
+        cwd=workdir,
+    )
     assert capture.returncode == 0, capture.stderr
     refused = mpitof("solve", "small.h5", "--calibration", "small.h5", cwd=workdir)
     assert refused.returncode == 2

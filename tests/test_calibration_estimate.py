@@ -29,8 +29,17 @@ def render(model: SensorModel, integration_time_us: float = DEFAULT_INTEGRATION_
     )
 
 
+#: A 40 x 30 sensor: enough pixels for the refusal tests, 16 times quicker.
+SMALL = {"width": "40", "height": "30"}
+
+
 def flat(distance_m: float, seed: int = 0, **overrides: str) -> SensorModel:
     return SensorModel(Scene.load("flat", {"distance_m": str(distance_m), **overrides}), seed=seed)
+
+
+@pytest.fixture(scope="module")
+def paper_small() -> np.ndarray:
+    return render(SensorModel(Scene.load("paper", SMALL), seed=0))
 
 
 def phase_rms(estimate: np.ndarray, truth: np.ndarray) -> float:
@@ -82,10 +91,14 @@ def test_reports_per_frequency_residual_phase_error(flat_2m):
     assert np.all(est.phase_std_rad < est.residual_phase_rad / 100)
 
 
-def test_two_distances_agree_and_pool(flat_2m):
+@pytest.fixture(scope="module")
+def flat_3_5m() -> np.ndarray:
+    return render(flat(3.5, seed=7))
+
+
+def test_two_distances_agree_and_pool(flat_2m, flat_3_5m):
     raw, model = flat_2m
-    far = flat(3.5, seed=7)
-    est = estimate_response([raw, render(far)], FREQUENCY_HZ, [2.0, 3.5])
+    est = estimate_response([raw, flat_3_5m], FREQUENCY_HZ, [2.0, 3.5])
     assert est.distance_mismatch_m is not None and abs(est.distance_mismatch_m) < 1e-3
     assert len(est.captures) == 2
     truth = model.response.h(FREQUENCY_HZ)
@@ -93,11 +106,10 @@ def test_two_distances_agree_and_pool(flat_2m):
     assert amplitude_error(est.response, truth) < 0.01
 
 
-def test_wrong_second_distance_is_refused(flat_2m):
+def test_wrong_second_distance_is_refused(flat_2m, flat_3_5m):
     raw, _ = flat_2m
-    far = render(flat(3.5, seed=7))
     with pytest.raises(CalibrationError, match="disagree.*delay of .*cm.*check the stated distances"):
-        estimate_response([raw, far], FREQUENCY_HZ, [2.0, 3.55])
+        estimate_response([raw, flat_3_5m], FREQUENCY_HZ, [2.0, 3.55])
 
 
 def test_rejects_mixed_pixels_and_keeps_accuracy():
@@ -105,6 +117,8 @@ def test_rejects_mixed_pixels_and_keeps_accuracy():
     # pixels see two paths and must not bias the response.
     scene = Scene(
         name="flat-with-occluder",
+        width=40,
+        height=30,
         layers=[
             Layer(name="sheet", depth_m=1.0, reflectance=0.2, transmittance=0.7, coverage=Region(x_max=0.2)),
             Layer(name="wall", depth_m=2.0, reflectance=0.6),
@@ -113,25 +127,23 @@ def test_rejects_mixed_pixels_and_keeps_accuracy():
     model = SensorModel(scene, seed=3)
     est = estimate_response(render(model), FREQUENCY_HZ, 2.0)
     used = est.captures[0].used
-    assert not used[:, :32].any()  # x < 0.2 of 160 pixels
-    assert used[:, 32:].mean() > 0.99
+    assert not used[:, :8].any()  # x < 0.2 of 40 pixels
+    assert used[:, 8:].mean() > 0.99
     truth = model.response.h(FREQUENCY_HZ)
     assert phase_rms(est.response, truth) < 1e-3
     assert amplitude_error(est.response, truth) < 0.01
 
 
-def test_paper_scene_is_refused_as_not_flat():
-    raw = render(SensorModel(Scene.load("paper"), seed=0))
+def test_paper_scene_is_refused_as_not_flat(paper_small):
     with pytest.raises(CalibrationError, match="not a single flat surface"):
-        estimate_response(raw, FREQUENCY_HZ, 2.0)
+        estimate_response(paper_small, FREQUENCY_HZ, 2.0)
 
 
-def test_paper_scene_is_refused_even_when_one_group_dominates():
+def test_paper_scene_is_refused_even_when_one_group_dominates(paper_small):
     # With the pixel-fraction limit relaxed, the response itself gives the paths away.
-    raw = render(SensorModel(Scene.load("paper"), seed=0))
     loose = EstimationSettings(min_single_path_fraction=0.2)
     with pytest.raises(CalibrationError, match="ripples by .* in amplitude.*several paths"):
-        estimate_response(raw, FREQUENCY_HZ, 8.07, settings=loose)
+        estimate_response(paper_small, FREQUENCY_HZ, 8.07, settings=loose)
 
 
 @pytest.mark.parametrize(
@@ -140,19 +152,19 @@ def test_paper_scene_is_refused_even_when_one_group_dominates():
     ids=["dark-target", "short-exposure"],
 )
 def test_too_dark_target_is_refused(overrides, integration_time_us):
-    raw = render(flat(2.0, **overrides), integration_time_us)
+    raw = render(flat(2.0, **overrides, **SMALL), integration_time_us)
     with pytest.raises(CalibrationError, match="too dark to fit.*dB"):
         estimate_response(raw, FREQUENCY_HZ, 2.0)
 
 
 def test_dim_target_whose_response_would_be_too_uncertain_is_refused():
-    raw = render(flat(2.0, reflectance="0.05"), 300.0)
+    raw = render(flat(2.0, reflectance="0.05", **SMALL), 1000.0)
     with pytest.raises(CalibrationError, match="too dark to calibrate to 1 mrad"):
         estimate_response(raw, FREQUENCY_HZ, 2.0, settings=EstimationSettings(min_pixel_snr_db=0.0))
 
 
 def test_saturated_pixels_are_left_out():
-    model = flat(2.0, reflectance="1.0")
+    model = flat(2.0, reflectance="1.0", **SMALL)
     raw = render(model, 90_000.0)
     assert (raw == 65535).any()
     with pytest.raises(CalibrationError, match="saturates.*clipped.*shorten the integration time"):
@@ -162,6 +174,8 @@ def test_saturated_pixels_are_left_out():
     # and left out, the rest calibrate.
     lettered = Scene(
         name="lettered-wall",
+        width=80,
+        height=60,
         layers=[Layer(depth_m=2.0, reflectance=0.6, text=TextPattern(text="MIT", reflectance=1.0))],
     )
     model = SensorModel(lettered, seed=4)

@@ -34,6 +34,8 @@ _ADC_FULL_SCALE = 65535
 MAX_TARGET_DISTANCE_M = 1000.0
 #: Fewest frequencies a calibration sweep needs (a rank-one fit and its residual test).
 MIN_FREQUENCIES = 4
+#: Power iterations of the starting point of the rank-one fit.
+_POWER_ITERATIONS = 4
 
 
 class EstimationSettings(BaseModel):
@@ -200,8 +202,9 @@ def estimate_response(
     of the phasor noise.  Its sample variance over the frequencies gives each
     pixel's ``s_p^2`` without any model of the sensor.
 
-    *Fit.*  Started from the conjugate dominant eigenvector of ``sum_p Y_p^H Y_p / s_p^2``,
-    the fit alternates ``a_p = Y_p h^H / |h|^2`` and ``h = sum_p conj(a_p) Y_p /
+    *Fit.*  Started from a few power iterations towards the dominant right singular
+    vector of the noise-weighted ``Y`` (from the rows aligned on their first
+    sample), the fit alternates ``a_p = Y_p h^H / |h|^2`` and ``h = sum_p conj(a_p) Y_p /
     s_p^2 / sum_p |a_p|^2 / s_p^2`` (maximum likelihood for Gaussian noise) over
     the accepted pixels.  A pixel is accepted when its SNR passes
     ``min_pixel_snr_db`` and ``t_p = |Y_p - a_p h|^2 / ((F - 1) s_p^2)``, which for
@@ -340,11 +343,17 @@ def _fit_capture(
     # The 1 - false_alarm quantile of the F(2(F-1), F-1) distribution.
     threshold = float(special.fdtri(2 * (f_count - 1), f_count - 1, 1.0 - s.outlier_false_alarm))
 
-    # Start: dominant eigenvector of the weighted Gram matrix of the lit pixels.
+    # Start: power iterations towards the dominant right singular vector of the
+    # noise-weighted lit rows, from the rows aligned on their first sample.  (Matrix-
+    # vector products only: cheap and free of BLAS threading costs.)
     yl = y[lit]
-    gram = (yl.conj().T * weight[lit]) @ yl
-    _, vectors = np.linalg.eigh(gram)
-    h = vectors[:, -1].conj()  # rows of Y are multiples of h = conj(top eigenvector)
+    wl = weight[lit]
+    first = yl[:, 0]
+    h = (wl * np.conj(first) / np.maximum(np.abs(first), 1e-300)) @ yl
+    for _ in range(_POWER_ITERATIONS):
+        a = yl @ h.conj()
+        h = (wl * a.conj()) @ yl
+        h = h / np.linalg.norm(h)
     core = max(min(s.min_pixels, lit_count), lit_count // 4)
     accepted = lit
     working = lit
