@@ -102,7 +102,7 @@ def test_second_distance_and_saved_sweeps(workdir):
 
 def test_non_flat_target_is_refused(workdir):
     result = mpitof("calibrate", "-d", "2", "-f", "20", "--device", f"emulator://paper?{SMALL}", "-o", "paper.h5", cwd=workdir)
-    assert_one_line_error(result, r"not a single flat surface")
+    assert_one_line_error(result, r"not a single flat surface.*calibration target is emulator://flat")
     assert not (workdir / "paper.h5").exists()
 
 

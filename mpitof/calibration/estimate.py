@@ -183,8 +183,6 @@ def estimate_response(
 
     Raises
     ------
-    SolverError
-        Never; input problems are :class:`CalibrationError`.
     CalibrationError
         For malformed input (shapes, dtypes, distances, fewer than 4 frequencies),
         and when the target cannot calibrate: too dark (too few pixels over the

@@ -64,8 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mpitof.calibration import calibrate_sweeps, save_calibration
+    from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.sweep import load_sweep
-    from mpitof.errors import ConfigError
+    from mpitof.errors import CalibrationError, ConfigError
 
     distances = [float(d) for d in args.distance]
     for d in distances:
@@ -83,7 +84,15 @@ def run(args: argparse.Namespace) -> int:
         sweeps = [load_sweep(path) for path in args.sweep]
     else:
         sweeps = _capture(args, config, distances)
-    calibration, estimate = calibrate_sweeps(sweeps, distances)
+    try:
+        calibration, estimate = calibrate_sweeps(sweeps, distances)
+    except CalibrationError as exc:
+        url = config.device.url
+        if not args.sweep and url and is_emulator_url(url) and emulator_target_url(url, distances[0]) is None:
+            raise CalibrationError(
+                f"{exc} (the emulator's calibration target is emulator://{TARGET_SCENE}, not {url})"
+            ) from None
+        raise
     calibration = save_calibration(calibration, output, overwrite=args.force)
     for line in report_lines(calibration, estimate, table=not args.quiet):
         print(line)
