@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -136,8 +135,6 @@ def plot_file(
         else:
             depth = np.moveaxis(np.asarray(decomposition["depth"]), 0, -1)
             written.append(plots.plot_histogram(plots.mixed_depth(z, f_hz), depth, target))
-    if h is not None and "fig2" in figures:
-        print("mpitof plot: the mixed views use the calibration the decomposition used", file=sys.stderr)
     return written
 
 
