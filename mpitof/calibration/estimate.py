@@ -27,6 +27,7 @@ from scipy import special
 
 from mpitof.constants import BUCKETS, SPEED_OF_LIGHT_M_S
 from mpitof.errors import CalibrationError
+from mpitof.solver import phasors
 
 #: Full scale of the 16-bit ADC; a bucket at full scale (or at 0) is clipped.
 _ADC_FULL_SCALE = 65535
@@ -296,8 +297,6 @@ def _check_inputs(
 
 def _phasors_and_noise(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(P, F) complex phasors, (P,) noise variance E|n|^2 and (P,) clipped flags."""
-    from mpitof.solver import phasors
-
     f_count, _, height, width = raw.shape
     z = np.asarray(phasors(raw), dtype=np.complex128).reshape(height * width, f_count)
     m = raw.astype(np.float64)
