@@ -197,9 +197,10 @@ def plot_histogram(
         comps[:, k][np.isfinite(comps[:, k])] for k in range(comps.shape[1])
     ]
     everything = np.concatenate([v for v in values if v.size] or [np.zeros(1)])
-    lo, hi = float(everything.min()), float(everything.max())
-    if hi <= lo:
-        hi = lo + 1.0
+    # A few stray far paths (false alarms) should not squash the clusters.
+    lo, hi = (float(x) for x in np.percentile(everything, [0.2, 99.8]))
+    pad = 0.05 * (hi - lo) if hi > lo else 0.5
+    lo, hi = lo - pad, hi + pad
     edges = np.linspace(lo, hi, bins + 1)
     fig = Figure(figsize=(6.5, 3.5))
     ax = fig.subplots()

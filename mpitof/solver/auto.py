@@ -96,6 +96,8 @@ def solve_block(
             break
         sub = block.take(idx)
         resid = _nominal_residual(model, sub, theta_prev, a_prev)
+        if model.weighted:
+            resid = resid * model.w2[:, None]
         new = strongest_peak(model, resid)
         theta0 = np.vstack([theta_prev, new[None, :]])
         exit_above = None
@@ -169,7 +171,7 @@ def _degenerate(
     sep = np.min(np.minimum(d, period - d), axis=0)
     close = sep < MERGE_RAYLEIGH * rayleigh
     fitted = np.maximum(block.energy - residual, 0.0)
-    power = block.count * np.sum(np.abs(a) ** 2, axis=0)
+    power = block.diag[0] * np.sum(np.abs(a) ** 2, axis=0)
     cancel = power > CANCELLATION * fitted
     return close | cancel
 

@@ -69,6 +69,8 @@ def decompose(
         added up to K.
     calibration : (F,) array_like of complex, optional
         System response ``h(f)``; ``z`` is divided by it.  Finite and nonzero.
+        ``noise_sigma`` stays the noise of ``z`` before the division: the fit
+        weights each frequency by ``|h|^2`` so that the noise stays white.
     mask : (..., F) array_like of bool, optional
         True for samples to EXCLUDE (e.g. :func:`saturation_mask`); broadcast
         against ``z``.  A pixel keeps its other samples.
@@ -154,7 +156,7 @@ def decompose(
     h = _check_calibration(calibration, n_freq)
     excl = _check_mask(mask, z.shape)
 
-    model = SweepModel(grid)
+    model = SweepModel(grid, weights=None if h is None else np.abs(h) ** 2)
     out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
 
     def run(start: int) -> None:

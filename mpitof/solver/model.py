@@ -47,6 +47,10 @@ class SweepModel:
     ----------
     grid : FrequencyGrid
         The sweep's frequencies.
+    weights : (F,) array_like of float, optional
+        Least-squares weight of each frequency (> 0), in the grid's frequency
+        order; default 1.  With a calibration ``h(f)`` the solver fits ``z / h``
+        with weights ``|h|^2``, which keeps the noise white.
     exact : bool, optional
         Force direct exponentials instead of the power tables (slower; used to
         check the fast path).
@@ -63,11 +67,17 @@ class SweepModel:
         True if the model uses direct exponentials.
     present : (width,) float64 ndarray
         1 at places that carry a frequency.
+    w2 : (width,) float64 ndarray
+        The least-squares weight at those places, 0 elsewhere.
+    weighted : bool
+        True if some weight differs from 1.
     nu : (width,) float64 ndarray
         ``f / f0`` at those places, 0 elsewhere.
     """
 
-    def __init__(self, grid: FrequencyGrid, *, exact: bool = False) -> None:
+    def __init__(
+        self, grid: FrequencyGrid, *, weights: np.ndarray | None = None, exact: bool = False
+    ) -> None:
         self.grid = grid
         self.width = _LOW * math.ceil(grid.span / _LOW)
         pos = grid.positions
@@ -79,6 +89,10 @@ class SweepModel:
         delta[pos] = grid.nu - grid.index
         self.present = present
         self.nu = nu
+        w2 = np.zeros(self.width)
+        w2[pos] = 1.0 if weights is None else np.asarray(weights, dtype=np.float64)
+        self.w2 = w2
+        self.weighted = bool(np.any(w2[pos] != 1.0))
         self._max_delta = float(np.max(np.abs(delta)))
         # theta stays within two periods of 0 in every fit.
         order = _taylor_order(2.0 * grid.theta_period * self._max_delta)
@@ -93,14 +107,14 @@ class SweepModel:
             else:
                 fact = np.array([math.factorial(int(i)) for i in q], dtype=np.float64)
                 series = (-1j * delta[None, :]) ** q[:, None] / fact[:, None]
-            series = series * present[None, :]
+            series = series * w2[None, :]
             nu_pow = [series * (nu[None, :] ** p) for p in range(3)]
             #: (2 q1, width): rows of sum z conj(e) and sum nu z conj(e).
             self._data_weights.append(np.ascontiguousarray(np.concatenate(nu_pow[:2])))
             #: (3 q1, width): rows of the Gram sums for nu^0, nu^1, nu^2.
             self._pair_weights.append(np.ascontiguousarray(np.concatenate(nu_pow)))
         #: (3, width) powers nu^0, nu^1, nu^2 at present places (Gram diagonals).
-        self.nu_powers = present[None, :] * nu[None, :] ** np.arange(3)[:, None]
+        self.nu_powers = w2[None, :] * nu[None, :] ** np.arange(3)[:, None]
         self._local = threading.local()
         self._gram_table: tuple[float, float, np.ndarray, np.ndarray] | None = None
         self._table_lock = threading.Lock()
@@ -325,7 +339,8 @@ class SweepModel:
             while term * math.exp(half) > _TAYLOR_TOL and terms < 40:
                 term *= half / terms
                 terms += 1
-            powers = nu[None, :] ** np.arange(terms + 2)[:, None]  # (terms + 2, F)
+            weight = self.w2[g.positions]
+            powers = weight[None, :] * nu[None, :] ** np.arange(terms + 2)[:, None]
             moments = np.empty((terms + 2, nodes.size), dtype=np.complex128)
             chunk = 4096
             for s0 in range(0, nodes.size, chunk):
@@ -392,11 +407,11 @@ class Block:
         1 where a sample is used, 0 elsewhere; None when every pixel uses every
         frequency of the grid.
     energy : (A,) float64 ndarray
-        ``sum |z|^2``.
+        ``sum w2 |z|^2`` (the weighted energy).
     count : (A,) int64 ndarray
         Samples used per pixel.
     diag : (3, A) float64 ndarray
-        ``sum nu^p`` over the samples used, p = 0, 1, 2 (Gram diagonals).
+        ``sum w2 nu^p`` over the samples used, p = 0, 1, 2 (Gram diagonals).
     """
 
     z: np.ndarray
@@ -431,9 +446,7 @@ class Block:
             weight[pos] = keep.T
             diag = model.nu_powers @ weight
             count = keep.sum(axis=1).astype(np.int64)
-        energy = np.einsum("wa,wa->a", out.real, out.real) + np.einsum(
-            "wa,wa->a", out.imag, out.imag
-        )
+        energy = model.w2 @ (out.real**2 + out.imag**2)
         return cls(z=out, weight=weight, energy=energy, count=count, diag=diag)
 
     def take(self, index: np.ndarray) -> Block:

@@ -77,7 +77,9 @@ def solve_block(
     size = block.size
     kmax = max_components
     span = grid.span
-    weight = model.present[:, None] if block.weight is None else block.weight
+    root_w = np.sqrt(model.w2)[:, None]  # least-squares weights, whitened
+    weight = (model.present[:, None] if block.weight is None else block.weight) * root_w
+    zw = block.z * root_w
     m = np.arange(model.width)
     twiddle = np.exp((2j * math.pi / columns) * np.arange(columns))
     known = sigma2 is not None
@@ -93,7 +95,7 @@ def solve_block(
         active = (cap >= 1) & (block.energy > 0.0)
         stages = [out]
     support = np.zeros((kmax, size), dtype=np.int64)
-    resid = block.z.copy()
+    resid = zw * root_w  # the FFT correlates sqrt(w2) * (whitened residual)
     idx = np.flatnonzero(active)
     last_stage = np.zeros(size, dtype=np.int64)
     for k in range(1, kmax + 1):
@@ -103,13 +105,13 @@ def solve_block(
         cols = support[:k, idx]  # (k, A)
         atoms = twiddle[(m[:, None, None] * cols[None, :, :]) % columns]  # (W, k, A)
         atoms *= weight[:, None, :] if block.weight is None else weight[:, None, idx]
-        z = block.z[:, idx]
+        z = zw[:, idx]
         gram = np.einsum("wia,wja->ija", np.conj(atoms), atoms)
         rhs = np.einsum("wia,wa->ia", np.conj(atoms), z)
         coef = solve_hermitian(gram, rhs)
         fit = np.einsum("wka,ka->wa", atoms, coef)
         r = z - fit
-        resid[:, idx] = r
+        resid[:, idx] = r * root_w
         residual = np.einsum("wa,wa->a", r.real, r.real) + np.einsum("wa,wa->a", r.imag, r.imag)
         theta = (2.0 * math.pi / (columns * grid.step)) * cols.astype(np.float64)
         # exp(1j m phi) = exp(-1j n_min theta) exp(1j n theta): amplitude of the model.

@@ -24,9 +24,10 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
     a : (K, K, P) real or complex ndarray
         Hermitian in its first two axes; only the lower triangle is read.
     pivot_rtol : float, optional
-        A pivot below ``pivot_rtol * max_i |a[i, i]|`` (per pixel, and never below
-        1e-150) is raised to that floor, so a singular, nearly singular or slightly
-        indefinite matrix gives a finite, regularised factor instead of NaN.
+        A pivot below ``pivot_rtol * max_i |a[i, i]|`` (per pixel; 1 if that
+        diagonal is all zero) is raised to that floor, so a singular, nearly
+        singular or slightly indefinite matrix gives a finite, regularised factor
+        instead of NaN.
 
     Returns
     -------
@@ -36,10 +37,10 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
     k = a.shape[0]
     low = np.zeros_like(a)
     scale = np.max(np.stack([np.abs(a[i, i].real) for i in range(k)]), axis=0)
-    # The floor keeps every pivot positive and well above underflow, so even an
-    # indefinite or zero matrix (rounding in a near-singular Schur complement)
-    # gives finite factors.
-    floor = np.maximum(scale * pivot_rtol, 1e-150)
+    # The floor keeps every pivot positive, so even an indefinite or zero matrix
+    # (rounding in a near-singular Schur complement) gives finite factors; an
+    # all-zero diagonal gets the unit floor.
+    floor = np.where(scale > 0.0, np.maximum(scale * pivot_rtol, 1e-290), 1.0)
     for j in range(k):
         s = a[j, j].real.copy()
         for m in range(j):
