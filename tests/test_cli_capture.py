@@ -11,6 +11,7 @@ import pytest
 from clihelp import mpitof, one_line_error
 from mpitof.capture.sweep import load_sweep
 from mpitof.constants import BASE_FREQUENCY_HZ
+from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 
@@ -57,7 +58,7 @@ def test_capture_file_layout_and_values(captures, name):
         assert np.all(np.diff(counters) > 0)
     # The raw data is the scene: phasors match the sensor model's noise-free phasors.
     sweep = load_sweep(path)
-    model = SensorModel(Scene.load("paper"), seed=4)
+    model = SensorModel(Scene.load("paper"), seed=4, response=SystemResponse.for_board("EMU-00000001"))
     ideal = model.ideal_phasors(sweep.frequency_hz, 2000.0)
     sigma = model.noise_sigma(float(sweep.frequency_hz[0]), 2000.0)
     err = sweep.phasors() - ideal

@@ -80,7 +80,7 @@ def test_demo_prints_layers_beside_the_paper(demo):
 def test_calibration_recovers_the_hidden_response(demo):
     out, _ = demo
     cal = load_calibration(out / "calibration.h5")
-    truth = SystemResponse().h(cal.frequency_hz)  # the emulator's default response
+    truth = SystemResponse.for_board(cal.serial_number).h(cal.frequency_hz)  # the board's hidden response
     assert float(np.sqrt(np.mean(np.angle(cal.response / truth) ** 2))) < 1e-3
     assert float(np.max(np.abs(np.abs(cal.response) / np.abs(truth) - 1))) < 0.01
     assert cal.delay_m == pytest.approx(18.56, abs=0.01)

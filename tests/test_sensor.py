@@ -12,7 +12,7 @@ from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import ADC_MAX_COUNTS, SensorModel, SensorSettings
 from mpitof.emulator.textmap import text_mask
-from mpitof.errors import SettingError
+from mpitof.errors import ConfigError, SettingError
 
 T_US = DEFAULT_INTEGRATION_TIME_US
 SWEEP_HZ = np.arange(1, 78) * BASE_FREQUENCY_HZ
@@ -214,10 +214,12 @@ def test_render_is_deterministic():
 
 
 def test_scene_sections_and_arguments_pick_settings_and_response():
-    scene = small(**{"sensor.gain_e_per_count": "3", "response.cable_offset_m": "0"})
+    scene = small(**{"sensor.gain_e_per_count": "3"})
     model = SensorModel(scene)
     assert model.settings.gain_e_per_count == 3.0
-    assert model.response.cable_offset_m == 0.0
+    assert model.response == SystemResponse()  # the response is the camera's, not the scene's
+    with pytest.raises(ConfigError):
+        small(**{"response.cable_offset_m": "0"})
     chosen = SensorSettings(read_noise_counts=0.0)
     model = SensorModel(scene, settings=chosen, response=SystemResponse.none())
     assert model.settings is chosen and model.response == SystemResponse.none()
@@ -257,6 +259,14 @@ def test_other_methods_validate(paper):
 
 
 # -- system response ------------------------------------------------------------------
+
+
+def test_each_emulated_board_has_its_own_pll_errors():
+    a, b = SystemResponse.for_board("EMU-00000001"), SystemResponse.for_board("EMU-00000002")
+    assert a.cable_offset_m == b.cable_offset_m == 18.56
+    assert a.pll_phase_seed != b.pll_phase_seed
+    assert not np.allclose(a.h(SWEEP_HZ), b.h(SWEEP_HZ))
+    assert SystemResponse.for_board("EMU-00000001") == a
 
 
 def test_response_none_is_identity():

@@ -20,7 +20,8 @@ Options (all given as text, as in a URL query):
     ``EMU-00000001``).  Emulator serial numbers start with ``EMU``.
 ``response``
     ``none`` for an ideal camera (no cable offset, no roll-off, no PLL phase
-    errors), ``default`` for the scene's (or the default) system response.
+    errors), ``default`` for the board's system response: the design cable offset
+    (18.56 m) and roll-off, and PLL phase errors seeded by the serial number.
 ``chunk_bytes``
     frame bytes per READ_CHUNK reply, even, 1024..61428 (default 19200).
 ``firmware``
@@ -117,9 +118,11 @@ def make_board(
     chunk_bytes = _integer(ours, "chunk_bytes", 19_200)
     realtime = _choice(ours, "realtime", ("0", "1"), "0") == "1"
     response_choice = _choice(ours, "response", ("default", "none"), "default")
-    response = SystemResponse.none() if response_choice == "none" else None
     firmware = _firmware(ours.get("firmware", "1.0.0"))
     serial = ours.get("serial", "EMU-00000001")
+    # The hidden response is the board's (its serial number seeds the PLL errors),
+    # never the scene's: one calibration serves every scene on the same board.
+    response = SystemResponse.none() if response_choice == "none" else SystemResponse.for_board(serial)
 
     try:
         sensor = SensorModel(loaded, seed=seed, response=response)

@@ -11,6 +11,7 @@ per frequency, ``h(f)``; calibration on the host side divides it out again.
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -50,6 +51,18 @@ class SystemResponse(BaseModel):
     """Standard deviation of the fixed per-frequency PLL phase error, radians."""
     pll_phase_seed: int = Field(default=0, ge=0)
     """Seed of the per-frequency PLL phase errors."""
+
+    @classmethod
+    def for_board(cls, serial_number: str) -> SystemResponse:
+        """The response of the emulated board with this serial number.
+
+        Every emulated board has the design cable offset and roll-off, and its own
+        fixed PLL phase errors, seeded by its serial number (CRC-32 of its UTF-8
+        text), the way two real boards differ in their PLL errors.  The response
+        belongs to the board, never to the scene in front of it, so a calibration
+        taken on one scene applies to every scene on the same board.
+        """
+        return cls(pll_phase_seed=zlib.crc32(serial_number.encode("utf-8")))
 
     @classmethod
     def none(cls) -> SystemResponse:

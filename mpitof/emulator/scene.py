@@ -43,7 +43,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 import mpitof
 from mpitof.constants import SENSOR_HEIGHT, SENSOR_WIDTH
-from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.sensor import SensorSettings
 from mpitof.emulator.textmap import SUPPORTED_CHARACTERS, text_mask
 from mpitof.errors import ConfigError
@@ -216,8 +215,6 @@ class Scene(BaseModel):
     """Short override names mapped to dotted field paths (``distance_m = "layers.0.depth_m"``)."""
     sensor: SensorSettings | None = None
     """Sensor settings for this scene; ``None`` keeps the sensor defaults."""
-    response: SystemResponse | None = None
-    """System response for this scene; ``None`` keeps the default response."""
 
     # -- loading ----------------------------------------------------------------
 

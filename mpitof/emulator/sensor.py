@@ -158,7 +158,7 @@ class SensorModel:
         _check_count("seed", seed)
         self.scene: Scene = scene
         self.seed = int(seed)
-        self.response: SystemResponse = response or scene.response or SystemResponse()
+        self.response: SystemResponse = response or SystemResponse()
         self.settings: SensorSettings = settings or scene.sensor or SensorSettings()
         self.width = scene.width
         self.height = scene.height
