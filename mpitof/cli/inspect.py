@@ -56,7 +56,11 @@ def summary(path: str) -> dict:
         depth = np.moveaxis(dec["depth"], 0, -1)
         amplitude = np.moveaxis(dec["amplitude"], 0, -1)
         out["decomposition"] = {
-            "attrs": {k: (v.item() if isinstance(v, np.generic) else v) for k, v in dec["attrs"].items() if k != "NX_class"},
+            "attrs": {
+                k: (v.item() if isinstance(v, np.generic) else v.tolist() if isinstance(v, np.ndarray) else v)
+                for k, v in dec["attrs"].items()
+                if k != "NX_class"
+            },
             "components": [c.__dict__ for c in summarise(depth, amplitude, dec["count"])],
             "count_histogram": {int(k): int(v) for k, v in zip(*np.unique(dec["count"], return_counts=True))},
         }
@@ -116,6 +120,14 @@ def run(args: argparse.Namespace) -> int:
             f"solved {a.get('solved_time')}; pixels by path count: "
             + ", ".join(f"{k}: {v}" for k, v in sorted(dec["count_histogram"].items()))
         )
+        cal = a.get("calibration")
+        if cal:
+            print(
+                f"  calibrated with {cal} (id {a.get('calibration_id')}, board "
+                f"{a.get('calibration_serial_number')}, taken {a.get('calibration_created')})"
+            )
+        else:
+            print("  uncalibrated: depths include the camera's own delay (run mpitof calibrate)")
         for c in dec["components"]:
             if c["pixels"]:
                 print(
