@@ -44,6 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(default: [solver] calibration, $MPITOF_CALIBRATION)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-daemon",
+        action="store_true",
+        help="drive the board directly even when a capture daemon runs (by default the sweep is "
+        "submitted to the daemon that owns the device, and followed)",
+    )
     p.set_defaults(func=run)
 
 
@@ -89,6 +95,11 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
 
     config = config_from_args(args)
+    daemon = None if args.no_daemon else _daemon_client(config)
+    if daemon is not None:
+        from mpitof.daemon.follow import capture_through_daemon
+
+        return capture_through_daemon(args, config, daemon)
     calibration = None
     if config.solver.enabled and not args.no_solve and config.solver.calibration is not None:
         from mpitof.calibration import check_plan, load_calibration
@@ -136,17 +147,7 @@ def run(args: argparse.Namespace) -> int:
         elapsed = time.perf_counter() - start
         stats = getattr(cam, "stats", None)
 
-    f_mhz = sweep.frequency_hz / 1e6
-    print(str(path))
-    print(
-        f"captured {captured_now} frame(s) in {elapsed:.2f} s ({captured_now / max(elapsed, 1e-9):.1f} frames/s); "
-        f"sweep: {len(sweep)} frequencies, n={sweep.frequency_index.min()}..{sweep.frequency_index.max()} "
-        f"({f_mhz.min():.4f}..{f_mhz.max():.4f} MHz), "
-        f"integration {sweep.integration_time_us[0] / 1000:g} ms, source={sweep.metadata.get('source')}, "
-        f"status={sweep.status}"
-    )
-    if stats is not None:
-        print("link: " + _format_stats(stats))
+    print_summary(path, sweep, captured_now, elapsed, stats)
     if config.solver.enabled and not args.no_solve:
         summary = decompose_file(
             path,
@@ -160,6 +161,32 @@ def run(args: argparse.Namespace) -> int:
         for line in summary.lines():
             print(line)
     return 0
+
+
+def _daemon_client(config):
+    """A client of the capture daemon that owns the configured device, or None."""
+    from mpitof.daemon import SOCKET_NAME
+
+    if not (Path(config.daemon.socket_directory).expanduser() / SOCKET_NAME).is_socket():
+        return None
+    from mpitof.daemon.client import find_daemon
+
+    return find_daemon(config)
+
+
+def print_summary(path, sweep, captured_now: int, elapsed: float, stats) -> None:
+    """Print the file's path, a one-line summary of the sweep and the link counters."""
+    f_mhz = sweep.frequency_hz / 1e6
+    print(str(path))
+    print(
+        f"captured {captured_now} frame(s) in {elapsed:.2f} s ({captured_now / max(elapsed, 1e-9):.1f} frames/s); "
+        f"sweep: {len(sweep)} frequencies, n={sweep.frequency_index.min()}..{sweep.frequency_index.max()} "
+        f"({f_mhz.min():.4f}..{f_mhz.max():.4f} MHz), "
+        f"integration {sweep.integration_time_us[0] / 1000:g} ms, source={sweep.metadata.get('source')}, "
+        f"status={sweep.status}"
+    )
+    if stats is not None:
+        print("link: " + _format_stats(stats))
 
 
 def _format_stats(stats) -> str:

@@ -1,0 +1,181 @@
+"""A client of the daemon's API over its Unix socket (httpx), and how to find a daemon.
+
+    with DaemonClient(Path("/run/mpitof/mpitof.sock")) as daemon:
+        sweep = daemon.submit({"frequencies": "1:20", "integration_time_us": 10_000})
+        print(daemon.sweep(sweep["id"])["state"])
+
+Every refusal of the daemon becomes a :class:`~mpitof.errors.DaemonError` carrying
+the HTTP status and the error code of the JSON answer.
+"""
+
+from __future__ import annotations
+
+import errno
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from mpitof.config import Config
+from mpitof.daemon import API_PREFIX, SOCKET_NAME
+from mpitof.errors import DaemonError
+
+
+def socket_path(config: Config) -> Path:
+    """The control socket of the daemon that ``config`` describes."""
+    return Path(config.daemon.socket_directory).expanduser().absolute() / SOCKET_NAME
+
+
+class DaemonClient:
+    """HTTP+JSON over the daemon's Unix socket.
+
+    Parameters
+    ----------
+    path : Path
+        The control socket.
+    timeout_s : float
+        Per-request timeout, seconds.
+    """
+
+    def __init__(self, path: Path, *, timeout_s: float = 10.0):
+        self.path = Path(path)
+        self._http = httpx.Client(
+            transport=httpx.HTTPTransport(uds=str(self.path)),
+            base_url="http://localhost",
+            timeout=timeout_s,
+        )
+
+    def close(self) -> None:
+        """Close the connection pool.  Idempotent."""
+        self._http.close()
+
+    def __enter__(self) -> DaemonClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def request(self, method: str, url: str, *, json: Any = None, params: dict[str, Any] | None = None) -> Any:
+        """Send one request; return the decoded JSON (or the text of a non-JSON answer).
+
+        Raises
+        ------
+        DaemonError
+            If the daemon cannot be reached (``status_code`` None) or refuses
+            (``status_code`` and ``code`` from its answer).
+        """
+        try:
+            response = self._http.request(method, url, json=json, params=params)
+        except httpx.TransportError as exc:
+            raise DaemonError(f"cannot reach the daemon at {self.path}: {_reason(exc)}") from None
+        if response.status_code >= 400:
+            code, message = "error", response.text.strip()[:300]
+            try:
+                body = response.json()["error"]
+                code, message = str(body["code"]), str(body["message"])
+            except (ValueError, KeyError, TypeError):
+                pass
+            raise DaemonError(
+                f"the daemon refused ({response.status_code} {code}): {message}",
+                status_code=response.status_code,
+                code=code,
+            )
+        if response.headers.get("content-type", "").startswith("application/json"):
+            return response.json()
+        return response.text
+
+    def ping(self) -> dict[str, Any]:
+        """``GET /v1/ping``."""
+        return self.request("GET", f"{API_PREFIX}/ping")
+
+    def status(self) -> dict[str, Any]:
+        """``GET /v1/status``."""
+        return self.request("GET", f"{API_PREFIX}/status")
+
+    def submit(self, plan: dict[str, Any]) -> dict[str, Any]:
+        """``POST /v1/sweeps``: queue a plan (see :class:`~mpitof.daemon.models.SweepRequest`)."""
+        return self.request("POST", f"{API_PREFIX}/sweeps", json=plan)
+
+    def sweeps(self, *, limit: int = 100, state: str | None = None) -> dict[str, Any]:
+        """``GET /v1/sweeps``."""
+        params: dict[str, Any] = {"limit": limit}
+        if state:
+            params["state"] = state
+        return self.request("GET", f"{API_PREFIX}/sweeps", params=params)
+
+    def sweep(self, sweep_id: int) -> dict[str, Any]:
+        """``GET /v1/sweeps/{id}``."""
+        return self.request("GET", f"{API_PREFIX}/sweeps/{int(sweep_id)}")
+
+    def cancel(self, sweep_id: int) -> dict[str, Any]:
+        """``POST /v1/sweeps/{id}/cancel``."""
+        return self.request("POST", f"{API_PREFIX}/sweeps/{int(sweep_id)}/cancel")
+
+    def pause(self) -> dict[str, Any]:
+        """``POST /v1/queue/pause``."""
+        return self.request("POST", f"{API_PREFIX}/queue/pause")
+
+    def resume(self) -> dict[str, Any]:
+        """``POST /v1/queue/resume``."""
+        return self.request("POST", f"{API_PREFIX}/queue/resume")
+
+    def metrics(self) -> str:
+        """``GET /metrics`` (Prometheus text)."""
+        return str(self.request("GET", "/metrics"))
+
+
+def _reason(exc: BaseException) -> str:
+    cause = exc
+    while cause.__cause__ is not None or cause.__context__ is not None:
+        cause = cause.__cause__ or cause.__context__  # type: ignore[assignment]
+    if isinstance(cause, OSError) and cause.strerror:
+        return cause.strerror
+    return str(exc) or type(exc).__name__
+
+
+def find_daemon(config: Config, *, path: Path | None = None, timeout_s: float = 10.0) -> DaemonClient | None:
+    """A client of the daemon that owns ``config``'s device, or None when none runs.
+
+    A daemon is used when its socket answers and either no device is configured
+    (the daemon's stands in) or it owns the configured one.  A missing or stale
+    socket means no daemon.
+
+    Raises
+    ------
+    DaemonError
+        When a daemon runs there but refuses this user (socket permissions or its
+        peer-credential check), so that a capture does not fight it for the board.
+    """
+    path = path or socket_path(config)
+    if not path.is_socket():
+        return None
+    client = DaemonClient(path, timeout_s=timeout_s)
+    try:
+        info = client.ping()
+    except DaemonError as exc:
+        client.close()
+        if exc.status_code == 403 or _permission_denied(path):
+            raise DaemonError(
+                f"a capture daemon runs at {path} but refuses you: {exc}; ask to join its group, "
+                "or pass --no-daemon and another --device",
+                status_code=exc.status_code,
+                code="forbidden",
+            ) from None
+        return None
+    if config.device_configured and info.get("device_url") != config.device_url:
+        client.close()
+        return None
+    return client
+
+
+def _permission_denied(path: Path) -> bool:
+    import socket as _socket
+
+    probe = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
+    try:
+        probe.connect(str(path))
+    except OSError as exc:
+        return exc.errno in (errno.EACCES, errno.EPERM)
+    finally:
+        probe.close()
+    return False

@@ -1,0 +1,215 @@
+"""``mpitof capture`` through a running daemon: submit the sweep, follow its progress,
+print the same summary as a direct capture.
+
+The daemon writes the file (under its data root) exactly as a direct capture would,
+and decomposes it in its worker; this side only polls ``GET /v1/sweeps/{id}``.
+SIGINT/SIGTERM cancel the sweep on the daemon (it finishes the frame in flight and
+marks the file ``aborted``) and end with the interrupted exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import types
+from pathlib import Path
+from typing import Any
+
+from mpitof.config import Config
+from mpitof.daemon.client import DaemonClient
+from mpitof.errors import (
+    CaptureInterrupted,
+    ConfigError,
+    DaemonError,
+    DeviceError,
+    MpitofError,
+    SettingError,
+    SolverError,
+    StorageError,
+)
+
+#: Seconds between two polls of the sweep's progress.
+POLL_S = 0.1
+
+_FINAL = ("done", "cancelled", "failed", "interrupted")
+
+
+def _relative_output(output: str | None, config: Config, data_root: Path) -> str | None:
+    """The ``output`` of the plan: ``-o`` (or the configured directory) inside the data root."""
+    if output is None:
+        directory = Path(config.output.directory).expanduser().resolve()
+        if directory == data_root:
+            return None
+        if directory.is_relative_to(data_root):
+            return str(directory.relative_to(data_root)) + "/"
+        return None
+    path = Path(output).expanduser()
+    is_dir = path.is_dir() or str(output).endswith(os.sep)
+    resolved = path.resolve()
+    if not (resolved == data_root or resolved.is_relative_to(data_root)):
+        raise StorageError(
+            f"{output}: the capture daemon writes only inside its data root {data_root}; "
+            "give -o inside it, or pass --no-daemon"
+        )
+    relative = "" if resolved == data_root else str(resolved.relative_to(data_root))
+    if is_dir:
+        return (relative + "/") if relative else None
+    return relative
+
+
+def _plan(args: argparse.Namespace, config: Config, data_root: Path) -> dict[str, Any]:
+    plan: dict[str, Any] = {"solve": bool(config.solver.enabled and not args.no_solve)}
+    if getattr(args, "calibration", None):
+        raise ConfigError(
+            "--calibration: the capture daemon applies its own calibration ([solver] calibration in its "
+            "config); drop the flag, or pass --no-daemon"
+        )
+    if args.resume:
+        resume = Path(args.resume).expanduser().resolve()
+        if not resume.is_relative_to(data_root):
+            raise StorageError(
+                f"{args.resume}: the capture daemon resumes only files inside its data root {data_root}; "
+                "pass --no-daemon to resume it directly"
+            )
+        plan["resume"] = str(resume.relative_to(data_root))
+    else:
+        plan["frequencies"] = config.sweep.frequencies
+        plan["integration_time_us"] = config.sweep.integration_time_us
+        output = _relative_output(args.output, config, data_root)
+        if output is not None:
+            plan["output"] = output
+    plan["max_components"] = config.solver.max_components
+    plan["method"] = config.solver.method
+    return plan
+
+
+def capture_through_daemon(args: argparse.Namespace, config: Config, client: DaemonClient) -> int:
+    """Run ``mpitof capture`` on the daemon behind ``client``; return the exit code.
+
+    Raises
+    ------
+    DaemonError
+        If the daemon refuses the plan (queue full, bad plan, path outside its data
+        root).
+    CaptureInterrupted
+        On SIGINT/SIGTERM (the sweep is cancelled on the daemon, its file kept
+        ``aborted``), or if the daemon stopped during the sweep.
+    MpitofError, StorageError, SolverError
+        If the sweep or its decomposition failed on the daemon.
+    """
+    from mpitof.cli.capture import _Progress, print_summary
+    from mpitof.cli.common import stop_on_signals
+
+    with client:
+        ping = client.ping()
+        data_root = Path(ping["data_root"])
+        plan = _plan(args, config, data_root)
+        before = client.status()["driver"]
+        job = client.submit(plan)
+        job_id = int(job["id"])
+        on_disk = job["runs"][0]["frames_done"] if job["runs"] else 0
+        total = len(job["plan"]["frequency_index"]) - on_disk
+        print(
+            f"mpitof: sweep {job_id} queued on the capture daemon (pid {ping['pid']}, {client.path})",
+            file=sys.stderr,
+        )
+        progress = _Progress(total, quiet=args.quiet, desc="resume" if args.resume else "capture")
+        try:
+            with stop_on_signals() as stop:
+                job, run = _follow(client, job_id, on_disk, progress, stop)
+        finally:
+            progress.close()
+        if run is None or run["state"] != "complete":
+            _raise_for(job, run)
+        while run["solve"]["state"] in ("pending", "running"):
+            time.sleep(POLL_S)
+            run = _poll(client, job_id, run)["runs"][-1]
+        after = client.status()["driver"]
+    from mpitof.capture.sweep import load_sweep
+    from mpitof.driver.models import Stats
+
+    stats = Stats(**{key: int(after.get(key, 0)) - int(before.get(key, 0)) for key in Stats.model_fields})
+    path = Path(run["path"])
+    shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
+    print_summary(shown, load_sweep(path), run["frames_captured_s"], float(run["capture_time_s"] or 0.0), stats)
+    solve = run["solve"]
+    if solve["state"] == "failed":
+        raise SolverError(f"decomposition failed on the daemon: {solve['error']}")
+    if solve["state"] == "done":
+        if config.solver.calibration is not None:
+            print(f"calibration: {config.solver.calibration}")
+        for line in solve["summary"]:
+            print(line)
+    return 0
+
+
+def _poll(client: DaemonClient, job_id: int, run: dict[str, Any] | None) -> dict[str, Any]:
+    try:
+        return client.sweep(job_id)
+    except DaemonError as exc:
+        if exc.status_code is not None:
+            raise
+        done = f" after {run['frames_done']} of {run['frames_total']} frames" if run else ""
+        where = f" ({run['path']})" if run else ""
+        raise CaptureInterrupted(
+            f"the capture daemon stopped during sweep {job_id}{done}{where}; it resumes or reports the "
+            "sweep when it starts again"
+        ) from None
+
+
+def _follow(
+    client: DaemonClient, job_id: int, on_disk: int, progress: Any, stop: Any
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Poll the sweep until it ends, feeding the progress bar; cancel it on a signal."""
+    shown = 0
+    cancelled = False
+    said: set[str] = set()
+    run: dict[str, Any] | None = None
+    last_status = 0.0
+    while True:
+        if stop.is_set() and not cancelled:
+            cancelled = True
+            try:
+                client.cancel(job_id)
+            except DaemonError as exc:
+                if exc.status_code != 409:  # 409: it ended meanwhile
+                    raise
+        job = _poll(client, job_id, run)
+        run = job["runs"][-1] if job["runs"] else None
+        if run is not None:
+            frame = types.SimpleNamespace(
+                frequency_index=run["frequency_index"], frequency_hz=run["frequency_hz"] or 0.0
+            )
+            while shown < run["frames_done"] - on_disk:
+                shown += 1
+                progress(types.SimpleNamespace(done=shown, frame=frame))
+        if job["state"] in _FINAL:
+            return job, run
+        if job["state"] == "queued" and run is not None and run["attempts"] > 0:
+            if run.get("error") and run["error"] not in said:  # a device or storage problem
+                said.add(run["error"])
+                print(f"mpitof: the daemon retries sweep {job_id}: {run['error']}", file=sys.stderr)
+            if time.monotonic() - last_status > 2.0:
+                last_status = time.monotonic()
+                queue = client.status()["queue"]
+                if queue["paused"] and queue["pause_reason"] not in said:
+                    said.add(queue["pause_reason"])
+                    print(
+                        f"mpitof: the daemon's queue is paused ({queue['pause_reason']}); waiting for "
+                        "mpitof queue --resume (Ctrl-C cancels)",
+                        file=sys.stderr,
+                    )
+        time.sleep(POLL_S)
+
+
+def _raise_for(job: dict[str, Any], run: dict[str, Any] | None) -> None:
+    """Turn a sweep that did not complete into the error a direct capture raises."""
+    where = f"; resume with: mpitof capture --resume {run['path']}" if run is not None else ""
+    done = f" after {run['frames_done']} of {run['frames_total']} frames" if run is not None else ""
+    error = job.get("error") or (run or {}).get("error") or job["state"]
+    if job["state"] == "cancelled":
+        raise CaptureInterrupted(f"capture interrupted{done}{where}")
+    kind = {"device": DeviceError, "plan": SettingError}.get(job.get("failure") or "", MpitofError)
+    raise kind(f"capture failed on the daemon{done}: {error}{where}")

@@ -1,0 +1,353 @@
+"""Start-up and shut-down of the daemon: lock, socket, service, HTTP server, signals.
+
+Start-up, in order (each step refuses with one clear line):
+
+1. resolve the data root, the state directory and the allowed group;
+2. take the device lock (:mod:`~mpitof.daemon.lock`): a second daemon for the same
+   device stops here;
+3. bind the control socket ``<socket_directory>/mpitof.sock`` with mode 0660 and
+   the allowed group.  A socket file that nobody accepts on is stale (left by a
+   crash) and is replaced; one that answers belongs to another daemon: refused;
+4. recover the journal, start the capture and solver threads;
+5. serve HTTP with uvicorn on the pre-bound socket(s), then tell systemd
+   ``READY=1`` and keep ``STATUS=`` and ``WATCHDOG=1`` coming.
+
+SIGTERM or SIGINT: ``STOPPING=1``, the capture finishes the frame in flight and
+marks its file ``aborted``, the solver worker stops (its file is only ever replaced
+atomically), the HTTP server closes, the socket file is removed, exit 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import os
+import signal
+import socket
+import stat
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from mpitof.config import Config
+from mpitof.daemon import SOCKET_NAME
+from mpitof.daemon.app import LISTENER_KEY, PEER_KEY, create_app
+from mpitof.daemon.lock import DeviceLock, lock_path
+from mpitof.daemon.logs import log_event, setup_logging
+from mpitof.daemon.notify import Notifier
+from mpitof.daemon.security import Peer, PeerPolicy, peer_credentials, read_token, resolve_group
+from mpitof.daemon.service import CaptureService
+from mpitof.daemon.state import Journal
+from mpitof.errors import ConfigError, DaemonError
+
+#: Seconds between ``STATUS=`` updates to systemd.
+_STATUS_PERIOD_S = 2.0
+#: A peer whose credentials could not be read: refused by every policy.
+_UNKNOWN_PEER = Peer(pid=-1, uid=-1, gid=-1, groups=frozenset())
+
+
+class PeerCredProtocol(H11Protocol):
+    """uvicorn's h11 protocol, plus who is on the other end of each connection.
+
+    The peer (``SO_PEERCRED``) and the listener kind are put into the connection's
+    copy of the ASGI ``state``, where :class:`~mpitof.daemon.app.GuardMiddleware`
+    reads them for every request.
+    """
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        sock = transport.get_extra_info("socket")
+        state = dict(self.app_state)
+        if sock is not None and sock.family == socket.AF_UNIX:
+            state[LISTENER_KEY] = "unix"
+            try:
+                state[PEER_KEY] = peer_credentials(sock)
+            except OSError:
+                state[PEER_KEY] = _UNKNOWN_PEER
+        else:
+            state[LISTENER_KEY] = "tcp"
+        self.app_state = state
+
+
+class DaemonServer(uvicorn.Server):
+    """uvicorn's server with the daemon's signal handling and systemd notifications."""
+
+    def __init__(self, config: uvicorn.Config, *, service: CaptureService, notifier: Notifier):
+        super().__init__(config)
+        self.service = service
+        self.notifier = notifier
+        self._watch: asyncio.Task | None = None
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        # The daemon installs its own handlers (see run_daemon): uvicorn's would
+        # re-raise SIGTERM after the shutdown and end the process with its status.
+        yield
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=sockets)
+        if self.started:
+            self._watch = asyncio.get_running_loop().create_task(self._notify_loop())
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        if self._watch is not None:
+            self._watch.cancel()
+        await super().shutdown(sockets=sockets)
+
+    async def _notify_loop(self) -> None:
+        """READY=1 once, then STATUS= and WATCHDOG=1 from the event loop itself, so that
+        a stuck loop or a dead capture/solver thread stops the watchdog pings."""
+        self.notifier.notify(READY=1, STATUS=self.service.status_line(), MAINPID=os.getpid())
+        log_event("ready", pid=os.getpid(), socket=str(self.service.socket_path))
+        watchdog = self.notifier.watchdog_interval_s
+        period = min(watchdog, _STATUS_PERIOD_S) if watchdog else _STATUS_PERIOD_S
+        last_status = 0.0
+        last_line = ""
+        while True:
+            await asyncio.sleep(period)
+            now = time.monotonic()
+            if watchdog and self.service.healthy():
+                self.notifier.notify(WATCHDOG=1)
+            if now - last_status >= _STATUS_PERIOD_S:
+                line = self.service.status_line()
+                if line != last_line:
+                    self.notifier.notify(STATUS=line)
+                    last_line = line
+                last_status = now
+
+
+# --------------------------------------------------------------------------- sockets
+
+
+def prepare_socket_directory(directory: Path, gid: int) -> Path:
+    """Create the socket directory (mode 0750, group ``gid``) if it is missing.
+
+    Raises
+    ------
+    DaemonError
+        If it cannot be created or is not a writable directory.
+    """
+    directory = Path(directory).expanduser().absolute()
+    if not directory.exists():
+        try:
+            directory.mkdir(mode=0o750, parents=True)
+        except OSError as exc:
+            raise DaemonError(
+                f"cannot create socket directory {directory}: {exc.strerror}; "
+                "set [daemon] socket_directory to a directory you may write"
+            ) from None
+        with contextlib.suppress(OSError):
+            os.chown(directory, -1, gid)
+    if not directory.is_dir():
+        raise DaemonError(f"socket directory {directory} is not a directory")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise DaemonError(f"socket directory {directory} is not writable; set [daemon] socket_directory")
+    return directory
+
+
+def bind_unix_socket(path: Path, gid: int) -> tuple[socket.socket, int]:
+    """Bind and listen on the control socket, replacing a stale one.
+
+    Returns
+    -------
+    (socket, inode)
+        The listening socket, and the inode of its file (to remove only our own at exit).
+
+    Raises
+    ------
+    DaemonError
+        If another daemon answers on ``path``, or ``path`` is something other than
+        a socket, or it cannot be bound.
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        mode = os.lstat(path).st_mode
+        if not stat.S_ISSOCK(mode):
+            raise DaemonError(f"{path} exists and is not a socket; remove it or set [daemon] socket_directory")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(1.0)
+        try:
+            probe.connect(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            log_event("stale_socket_replaced", socket=str(path))
+        except OSError as exc:
+            if exc.errno == errno.ETIMEDOUT or isinstance(exc, TimeoutError):
+                raise DaemonError(f"another mpitof daemon is listening on {path} (busy); stop it first") from None
+            raise DaemonError(f"cannot check the existing socket {path}: {exc.strerror or exc}") from None
+        else:
+            raise DaemonError(
+                f"another mpitof daemon is listening on {path}; stop it first (systemctl stop mpitof) "
+                "or set another [daemon] socket_directory"
+            )
+        finally:
+            probe.close()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old_umask = os.umask(0o177)  # no moment with a mode wider than 0600
+    try:
+        sock.bind(str(path))
+    except OSError as exc:
+        sock.close()
+        raise DaemonError(f"cannot bind the control socket {path}: {exc.strerror}") from None
+    finally:
+        os.umask(old_umask)
+    try:
+        os.chown(path, -1, gid)
+    except OSError as exc:
+        log_event("socket_group_unchanged", level=30, socket=str(path), gid=gid, error=exc.strerror)
+    os.chmod(path, 0o660)
+    sock.listen(128)
+    sock.setblocking(False)
+    return sock, os.stat(path).st_ino
+
+
+def bind_tcp_socket(host: str, port: int) -> socket.socket:
+    """Bind and listen on the optional TCP port.
+
+    Raises
+    ------
+    DaemonError
+        If the address is taken or cannot be bound.
+    """
+    try:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.create_server((host, port), family=family, backlog=128, reuse_port=False)
+    except OSError as exc:
+        raise DaemonError(f"cannot listen on TCP {host}:{port}: {exc.strerror}") from None
+    sock.setblocking(False)
+    return sock
+
+
+def _remove_socket(path: Path, inode: int) -> None:
+    try:
+        if os.stat(path).st_ino == inode:
+            os.unlink(path)
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------- running
+
+
+def daemon_paths(config: Config) -> dict[str, Path]:
+    """Where the daemon of ``config`` keeps things: ``socket``, ``data_root``,
+    ``state`` and ``lock`` (absolute paths)."""
+    d = config.daemon
+    data_root = Path(d.data_root or config.output.directory).expanduser().resolve()
+    socket_dir = Path(d.socket_directory).expanduser().absolute()
+    state = Path(d.state_directory).expanduser().absolute() if d.state_directory else data_root / ".mpitof"
+    lock_dir = Path(d.lock_directory).expanduser().absolute() if d.lock_directory else socket_dir
+    return {
+        "socket": socket_dir / SOCKET_NAME,
+        "data_root": data_root,
+        "state": state,
+        "lock": lock_path(lock_dir, config.device_url),
+    }
+
+
+def run_daemon(config: Config, *, notifier: Notifier | None = None) -> int:
+    """Run the daemon in the foreground until SIGTERM or SIGINT; return the exit code.
+
+    Raises
+    ------
+    DaemonError
+        Another daemon owns the device or the socket; the socket cannot be bound.
+    ConfigError
+        TCP enabled without a usable token file; an unknown allowed group.
+    StorageError
+        The data root or the state directory cannot be written.
+    """
+    from mpitof.capture.output import prepare_directory
+
+    d = config.daemon
+    setup_logging(access_log=d.access_log)
+    notifier = notifier or Notifier()
+    paths = daemon_paths(config)
+    gid = resolve_group(d.allowed_group)
+    token = None
+    if d.tcp_enabled:
+        if d.tcp_token_file is None:
+            raise ConfigError("[daemon] tcp_enabled needs tcp_token_file (a file holding the bearer token)")
+        token = read_token(d.tcp_token_file)
+    prepare_directory(paths["data_root"])
+    prepare_socket_directory(paths["socket"].parent, gid)
+    if not hasattr(socket, "SO_PEERCRED"):
+        log_event("no_peer_credentials", level=30, note="access is controlled by the socket's mode and group only")
+    lock = DeviceLock(paths["lock"], config.device_url)
+    lock.acquire()
+    service: CaptureService | None = None
+    sockets: list[socket.socket] = []
+    inode = -1
+    try:
+        unix_sock, inode = bind_unix_socket(paths["socket"], gid)
+        sockets.append(unix_sock)
+        if d.tcp_enabled:
+            tcp = bind_tcp_socket(d.tcp_host, d.tcp_port)
+            sockets.append(tcp)
+            log_event("tcp_listening", host=d.tcp_host, port=tcp.getsockname()[1], auth="bearer token")
+        journal = Journal(paths["state"])
+        service = CaptureService(config, data_root=paths["data_root"], journal=journal, socket_path=paths["socket"])
+        log_event(
+            "starting",
+            pid=os.getpid(),
+            device=config.device_url,
+            socket=str(paths["socket"]),
+            data_root=str(paths["data_root"]),
+            journal=str(journal.path),
+            resume_incomplete=d.resume_incomplete,
+        )
+        service.start()
+        app = create_app(service, policy=PeerPolicy(gid), max_body_bytes=d.max_body_bytes, token=token)
+        server = DaemonServer(
+            uvicorn.Config(
+                app,
+                http=PeerCredProtocol,
+                ws="none",
+                lifespan="off",
+                loop="asyncio",
+                log_config=None,
+                access_log=d.access_log,
+                timeout_keep_alive=5,
+                timeout_graceful_shutdown=1,
+                server_header=False,
+            ),
+            service=service,
+            notifier=notifier,
+        )
+        _install_signal_handlers(server, service, notifier)
+        server.run(sockets=sockets)
+    finally:
+        clean = True
+        if service is not None:
+            notifier.notify(STOPPING=1, STATUS="stopping: closing files")
+            clean = service.close(d.stop_timeout_s)
+        for sock in sockets:
+            with contextlib.suppress(OSError):
+                sock.close()
+        if inode >= 0:
+            _remove_socket(paths["socket"], inode)
+        lock.release()
+        log_event("stopped", clean=clean)
+        notifier.close()
+    return 0
+
+
+def _install_signal_handlers(server: DaemonServer, service: CaptureService, notifier: Notifier) -> None:
+    def handler(signum: int, _frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if service.stopping:
+            log_event("signal_again", signal=name)
+            return
+        log_event("signal", signal=name)
+        notifier.notify(STOPPING=1, STATUS=f"stopping ({name}): finishing the frame in flight")
+        service.request_stop()
+        server.should_exit = True
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)

@@ -1,0 +1,1056 @@
+"""The capture service: the queue of sweep plans, the capture thread that owns the
+camera, and the solver thread that feeds the worker process.
+
+Threads
+-------
+* The **capture thread** is the only one that touches the camera.  It takes the
+  next ready plan from the queue, captures one sweep of it with
+  :func:`~mpitof.capture.sweep.run_sweep` (or finishes a file with
+  :func:`~mpitof.capture.sweep.resume_sweep`), and hands the completed file to the
+  solver queue.  On a device error it closes the camera, re-opens it with
+  exponential backoff and resumes the file at the missing frequencies; on a storage
+  error it pauses the queue.
+* The **solver thread** sends each completed file to the
+  :class:`~mpitof.daemon.worker.SolverWorker` process and records the result, so a
+  sweep is decomposed while the next one is captured.  A failed decomposition fails
+  only that sweep's ``solve``.
+* The HTTP threads call the public methods below, which validate, take the lock
+  briefly and return API models.
+
+Every state change of a plan is appended to the :class:`~mpitof.daemon.state.Journal`
+(never per frame), so a restart after ``kill -9`` finds what was running.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from mpitof import __version__
+from mpitof.config import Config, parse_frequencies
+from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
+from mpitof.daemon import metrics
+from mpitof.daemon.jobs import Job, Plan, Run, Solve
+from mpitof.daemon.logs import log_event
+from mpitof.daemon.models import (
+    DaemonStatus,
+    DeviceStatus,
+    IncompleteFile,
+    Ping,
+    QueueStatus,
+    SolverStatus,
+    SweepInfo,
+    SweepList,
+    SweepRequest,
+)
+from mpitof.daemon.security import PathRefused, resolve_output_path
+from mpitof.daemon.state import Journal, scan_incomplete
+from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
+from mpitof.errors import (
+    CalibrationError,
+    CaptureInterrupted,
+    ConfigError,
+    DaemonError,
+    DeviceError,
+    MpitofError,
+    SettingError,
+    StorageError,
+)
+
+#: Seconds the capture thread sleeps at most before it looks at the queue again.
+_IDLE_WAIT_S = 0.5
+
+CameraFactory = Callable[[], Any]
+
+
+def _refuse(status: int, code: str, message: str) -> DaemonError:
+    return DaemonError(message, status_code=status, code=code)
+
+
+def _file_status(path: Path) -> tuple[str, int, int] | None:
+    """``(status, captured, planned)`` of a sweep file, or None if it is not one."""
+    from mpitof.capture.store import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            status = h5["entry"].attrs.get("status", "")
+            status = status.decode() if isinstance(status, bytes) else str(status)
+            captured = h5["entry/sweep/captured"][...]
+            return status, int(captured.sum()), int(captured.size)
+    except (StorageError, OSError, KeyError):
+        return None
+
+
+class CaptureService:
+    """The daemon's queue, capture thread and solver thread.
+
+    Parameters
+    ----------
+    config : Config
+        The effective configuration.
+    data_root : Path
+        Absolute, resolved directory for sweep files.
+    journal : Journal
+        Where plan records are kept.
+    socket_path : Path
+        Shown in the status.
+    camera_factory : callable, optional
+        Opens the camera (default: :func:`mpitof.open_camera` on the configured
+        device with the configured timeouts).
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        *,
+        data_root: Path,
+        journal: Journal,
+        socket_path: Path,
+        camera_factory: CameraFactory | None = None,
+    ):
+        self.config = config
+        self.settings = config.daemon
+        self.data_root = Path(data_root)
+        self.socket_path = Path(socket_path)
+        self.device_url = config.device_url
+        self._journal = journal
+        self._open_camera = camera_factory or self._default_camera_factory
+        self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._solve_wake = threading.Condition(self._lock)
+        self._stopping = threading.Event()
+        self._jobs: dict[int, Job] = {}
+        self._queue: collections.deque[int] = collections.deque()
+        self._solve_queue: collections.deque[tuple[Job, Run]] = collections.deque()
+        self._next_id = 1
+        self._paused = False
+        self._pause_reason: str | None = None
+        self._current: Job | None = None
+        self._current_stop: threading.Event | None = None
+        self._solving: Run | None = None
+        self._camera: Any = None
+        self._device: dict[str, Any] = {}
+        self._device_error: str | None = None
+        self._opened_once = False
+        self._driver_closed: dict[str, int] = {}
+        self._driver_live: dict[str, int] = {}
+        self.counters = metrics.Counters()
+        self.incomplete: list[IncompleteFile] = []
+        self.start_time = time.time()
+        self._calibration: Any = None
+        self._worker = SolverWorker()
+        self._capture_thread = threading.Thread(target=self._capture_main, name="mpitof-capture", daemon=True)
+        self._solver_thread = threading.Thread(target=self._solver_main, name="mpitof-solver", daemon=True)
+
+    # ------------------------------------------------------------------ life cycle
+
+    def start(self) -> None:
+        """Recover from the journal and the data root, then start both threads.
+
+        Raises
+        ------
+        CalibrationError, StorageError
+            If the configured calibration cannot be read, or the journal cannot be
+            written.
+        """
+        if self.config.solver.calibration is not None:
+            from mpitof.calibration import load_calibration
+
+            self._calibration = load_calibration(self.config.solver.calibration)
+        self._recover()
+        self._capture_thread.start()
+        self._solver_thread.start()
+
+    def request_stop(self) -> None:
+        """Begin the shutdown: the frame in flight is finished, then everything stops."""
+        with self._lock:
+            if self._stopping.is_set():
+                return
+            self._stopping.set()
+            if self._current_stop is not None:
+                self._current_stop.set()
+            self._wake.notify_all()
+            self._solve_wake.notify_all()
+        log_event("stopping")
+
+    @property
+    def stopping(self) -> bool:
+        """Whether a shutdown was requested."""
+        return self._stopping.is_set()
+
+    def close(self, timeout_s: float) -> bool:
+        """Stop, wait for the threads (at most ``timeout_s``), close the camera and journal.
+
+        Returns
+        -------
+        bool
+            True if both threads ended in time (every file closed consistently).
+        """
+        self.request_stop()
+        deadline = time.monotonic() + timeout_s
+        for thread in (self._capture_thread, self._solver_thread):
+            if thread.is_alive():
+                thread.join(max(0.0, deadline - time.monotonic()))
+        clean = not (self._capture_thread.is_alive() or self._solver_thread.is_alive())
+        if not clean:
+            log_event("stop_timeout", level=30, timeout_s=timeout_s)
+            self._worker.stop()
+        with self._lock:
+            self._compact_journal()
+            self._journal.close()
+        return clean
+
+    def healthy(self) -> bool:
+        """Whether the capture and solver threads are alive (for the systemd watchdog)."""
+        return self._capture_thread.is_alive() and self._solver_thread.is_alive()
+
+    def _default_camera_factory(self) -> Any:
+        import mpitof
+
+        return mpitof.open_camera(
+            self.device_url,
+            timeout_s=self.config.device.timeout_s,
+            retries=self.config.device.retries,
+            reconnect_timeout_s=self.settings.link_reconnect_timeout_s,
+        )
+
+    # ------------------------------------------------------------------ public API
+
+    def submit(self, request: SweepRequest) -> SweepInfo:
+        """Validate a plan and queue it.
+
+        Raises
+        ------
+        DaemonError
+            ``status_code`` 400 (``invalid_plan``: frequencies, integration time or
+            components outside what the board or solver allows), 403
+            (``path_refused``: output outside the data root), 409 (``exists``: the
+            file exists or another queued plan claims it), 429 (``queue_full``) or
+            503 (``stopping``).
+        """
+        if self.stopping:
+            raise _refuse(503, "stopping", "the daemon is stopping; submit again after it restarts")
+        plan, resume_run = self._resolve(request)
+        with self._lock:
+            if len(self._queue) >= self.settings.queue_size:
+                self.counters.refused_queue_full += 1
+                raise _refuse(
+                    429,
+                    "queue_full",
+                    f"the queue is full ({self.settings.queue_size} plans waiting); retry after a sweep finishes",
+                )
+            claimed = self._claimed_paths()
+            wanted = resume_run.path if resume_run else self._explicit_path(plan)
+            if wanted is not None and wanted in claimed:
+                raise _refuse(409, "exists", f"{wanted} is already claimed by queued plan {claimed[wanted]}")
+            job = Job(id=self._next_id, plan=plan, label=request.label, submitted_time=time.time())
+            self._next_id += 1
+            if resume_run is not None:
+                job.add_run(resume_run)
+            self._jobs[job.id] = job
+            self._queue.append(job.id)
+            self.counters.submitted += 1
+            self._journal_job(job)
+            self._wake.notify_all()
+            info = job.info(self.data_root)
+        log_event(
+            "sweep_queued",
+            job=job.id,
+            frequencies=len(plan.frequency_index),
+            integration_time_us=plan.integration_time_us,
+            repeat=plan.repeat,
+            resume=plan.resume,
+        )
+        return info
+
+    def list_sweeps(self, *, limit: int = 100, state: str | None = None) -> SweepList:
+        """The most recent ``limit`` plans (optionally only those in ``state``), oldest first."""
+        with self._lock:
+            jobs = [j for j in self._jobs.values() if state is None or j.state == state]
+            chosen = jobs[-limit:] if limit else []
+            return SweepList(sweeps=[j.info(self.data_root) for j in chosen], total=len(jobs))
+
+    def get_sweep(self, job_id: int) -> SweepInfo:
+        """One plan with the progress of its sweeps.
+
+        Raises
+        ------
+        DaemonError
+            404 (``not_found``) for an unknown or forgotten id.
+        """
+        with self._lock:
+            return self._job(job_id).info(self.data_root)
+
+    def cancel(self, job_id: int) -> SweepInfo:
+        """Cancel a plan: drop it from the queue, or stop its sweep after the frame in
+        flight (the file is kept, marked ``aborted``).
+
+        Raises
+        ------
+        DaemonError
+            404 for an unknown id, 409 (``conflict``) if it has already ended.
+        """
+        with self._lock:
+            job = self._job(job_id)
+            if job.final:
+                raise _refuse(409, "conflict", f"sweep {job_id} has already ended ({job.state})")
+            job.cancel_requested = True
+            if job is self._current:
+                if self._current_stop is not None:
+                    self._current_stop.set()
+            else:
+                if job.id in self._queue:
+                    self._queue.remove(job.id)
+                run = job.current_run
+                if run is not None:
+                    run.state = "aborted" if run.needs_resume else "failed"
+                    run.error = "cancelled"
+                    run.finished_time = time.time()
+                self._finish_job(job, "cancelled", "cancelled by request")
+            self._journal_job(job)
+            info = job.info(self.data_root)
+        log_event("sweep_cancel", job=job_id)
+        return info
+
+    def pause(self) -> QueueStatus:
+        """Start no new sweep until :meth:`resume` (the running one finishes)."""
+        with self._lock:
+            if not self._paused:
+                self._paused = True
+                self._pause_reason = "paused by request"
+                log_event("queue_paused", reason=self._pause_reason)
+            return self._queue_status()
+
+    def resume(self) -> QueueStatus:
+        """Start sweeps again (also after a storage error paused the queue)."""
+        with self._lock:
+            if self._paused:
+                log_event("queue_resumed", after=self._pause_reason)
+            self._paused = False
+            self._pause_reason = None
+            self._wake.notify_all()
+            return self._queue_status()
+
+    def ping(self) -> Ping:
+        """Who answers on this socket."""
+        return Ping(
+            ok=True, version=__version__, pid=os.getpid(), device_url=self.device_url, data_root=str(self.data_root)
+        )
+
+    def status(self) -> DaemonStatus:
+        """Daemon, device, queue and solver status with the driver counters."""
+        with self._lock:
+            info = self._device
+            return DaemonStatus(
+                version=__version__,
+                pid=os.getpid(),
+                uptime_s=round(time.time() - self.start_time, 3),
+                state="stopping" if self.stopping else "running",
+                socket=str(self.socket_path),
+                data_root=str(self.data_root),
+                device=DeviceStatus(
+                    url=self.device_url,
+                    connected=self._camera is not None,
+                    source=info.get("source"),
+                    serial_number=info.get("serial_number"),
+                    firmware_version=info.get("firmware_version"),
+                    max_frequency_index=info.get("max_frequency_index"),
+                    min_integration_time_us=info.get("min_integration_time_us"),
+                    max_integration_time_us=info.get("max_integration_time_us"),
+                    error=self._device_error,
+                    reopens=self.counters.device_reopens,
+                ),
+                queue=self._queue_status(),
+                solver=SolverStatus(
+                    worker_pid=self._worker.pid,
+                    backlog=self._solve_backlog(),
+                    running=str(self._solving.path) if self._solving is not None else None,
+                    done=self.counters.solves.get("done", 0),
+                    failed=self.counters.solves.get("failed", 0),
+                    seconds_total=round(self.counters.solve_seconds_sum, 6),
+                ),
+                driver=self._driver_totals(),
+                frames_total=self.counters.frames,
+                sweeps_total=dict(self.counters.sweeps),
+                incomplete=list(self.incomplete),
+            )
+
+    def status_line(self) -> str:
+        """One line for systemd's ``STATUS=``."""
+        with self._lock:
+            if self._paused:
+                state = f"paused ({self._pause_reason})"
+            elif self._current is not None:
+                run = self._current.current_run
+                done = f" {run.frames_done}/{run.frames_total} frames" if run else ""
+                state = f"capturing sweep {self._current.id}{done}"
+            elif self._camera is None:
+                state = "waiting for the device"
+            else:
+                state = "idle"
+            return (
+                f"{state}; {len(self._queue)} queued, {self._solve_backlog()} to solve, "
+                f"{self.counters.frames} frames captured"
+            )
+
+    def metrics_text(self) -> str:
+        """The Prometheus text exposition."""
+        with self._lock:
+            counters = dataclasses.replace(
+                self.counters, sweeps=dict(self.counters.sweeps), solves=dict(self.counters.solves)
+            )
+            return metrics.render(
+                counters,
+                driver=self._driver_totals(),
+                queue_depth=len(self._queue),
+                queue_capacity=self.settings.queue_size,
+                paused=self._paused,
+                device_connected=self._camera is not None,
+                solve_backlog=self._solve_backlog(),
+                start_time_s=self.start_time,
+            )
+
+    # ------------------------------------------------------------------ validation
+
+    def _resolve(self, request: SweepRequest) -> tuple[Plan, Run | None]:
+        """Fill in the defaults and check the plan against the board and the data root."""
+        solver = self.config.solver
+        solve = solver.enabled if request.solve is None else request.solve
+        k = request.max_components or solver.max_components
+        method = request.method or solver.method
+        if request.resume is not None:
+            return self._resolve_resume(request, solve=solve, k=k, method=method)
+        with self._lock:
+            info = dict(self._device)
+        top = int(info.get("max_frequency_index") or MAX_FREQUENCY_INDEX)
+        spec = request.frequencies if request.frequencies is not None else self.config.sweep.frequencies
+        try:
+            indices = parse_frequencies(spec, max_index=top)
+        except ConfigError as exc:
+            raise _refuse(400, "invalid_plan", str(exc)) from None
+        t_us = request.integration_time_us or self.config.sweep.integration_time_us
+        lo = float(info.get("min_integration_time_us") or MIN_INTEGRATION_TIME_US)
+        hi = float(info.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
+        if not lo <= t_us <= hi:
+            raise _refuse(
+                400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us"
+            )
+        if solve and len(indices) < 2 * k + 1:
+            raise _refuse(
+                400,
+                "invalid_plan",
+                f"{k} components need at least {2 * k + 1} frequencies (2K+1), the plan has {len(indices)}; "
+                "lower max_components or set solve=false",
+            )
+        if solve and self._calibration is not None and info.get("serial_number"):
+            from mpitof.calibration import check_plan
+
+            try:
+                check_plan(self._calibration, serial_number=info["serial_number"], frequency_index=indices)
+            except CalibrationError as exc:
+                raise _refuse(400, "invalid_plan", str(exc)) from None
+        if request.output is not None:
+            directory = request.output.endswith("/")
+            try:
+                path = resolve_output_path(self.data_root, request.output, directory=directory)
+            except PathRefused as exc:
+                raise _refuse(403, "path_refused", str(exc)) from None
+            if not directory and os.path.lexists(path):
+                raise _refuse(409, "exists", f"{request.output} already exists in the data root; sweeps are never overwritten")
+        plan = Plan(
+            frequencies=spec,
+            frequency_index=indices,
+            integration_time_us=float(t_us),
+            repeat=None if request.continuous else request.repeat,
+            interval_s=float(request.interval_s),
+            solve=bool(solve),
+            max_components=int(k),
+            method=str(method),
+            output=request.output,
+        )
+        return plan, None
+
+    def _resolve_resume(self, request: SweepRequest, *, solve: bool, k: int, method: str) -> tuple[Plan, Run]:
+        assert request.resume is not None
+        try:
+            path = resolve_output_path(self.data_root, request.resume)
+        except PathRefused as exc:
+            raise _refuse(403, "path_refused", str(exc)) from None
+        found = _file_status(path)
+        if found is None:
+            raise _refuse(400, "invalid_plan", f"{request.resume} is not an mpitof sweep file in the data root")
+        status, captured, planned = found
+        if status == "complete":
+            raise _refuse(409, "conflict", f"{request.resume} is already complete; nothing to resume")
+        from mpitof.capture.store import open_sweep_file
+
+        with open_sweep_file(path) as h5:
+            indices = [int(n) for n in h5["entry/sweep/frequency_index"][...]]
+            t_us = float(h5["entry"].attrs["planned_integration_time_us"])
+        if solve and len(indices) < 2 * k + 1:
+            raise _refuse(400, "invalid_plan", f"{k} components need at least {2 * k + 1} frequencies (2K+1)")
+        plan = Plan(
+            frequencies=",".join(str(n) for n in indices),
+            frequency_index=indices,
+            integration_time_us=t_us,
+            repeat=1,
+            interval_s=0.0,
+            solve=bool(solve),
+            max_components=int(k),
+            method=str(method),
+            output=None,
+            resume=request.resume,
+        )
+        run = Run(number=1, path=path, frames_total=planned, frames_done=captured, needs_resume=True)
+        return plan, run
+
+    def _explicit_path(self, plan: Plan) -> Path | None:
+        if plan.output is None or plan.output.endswith("/"):
+            return None
+        return resolve_output_path(self.data_root, plan.output)
+
+    def _claimed_paths(self) -> dict[Path, int]:
+        claimed: dict[Path, int] = {}
+        for job in self._jobs.values():
+            if job.final:
+                continue
+            run = job.current_run
+            if run is not None:
+                claimed[run.path] = job.id
+            elif not job.runs:
+                path = self._explicit_path(job.plan)
+                if path is not None:
+                    claimed[path] = job.id
+        return claimed
+
+    def _job(self, job_id: int) -> Job:
+        job = self._jobs.get(int(job_id))
+        if job is None:
+            raise _refuse(404, "not_found", f"no sweep {job_id} (unknown, or forgotten after [daemon] history_size)")
+        return job
+
+    # ------------------------------------------------------------------ bookkeeping (lock held)
+
+    def _queue_status(self) -> QueueStatus:
+        return QueueStatus(
+            paused=self._paused,
+            pause_reason=self._pause_reason,
+            depth=len(self._queue),
+            capacity=self.settings.queue_size,
+            current=self._current.id if self._current is not None else None,
+        )
+
+    def _solve_backlog(self) -> int:
+        return len(self._solve_queue) + (1 if self._solving is not None else 0)
+
+    def _driver_totals(self) -> dict[str, int]:
+        keys = dict.fromkeys([*metrics.DRIVER_HELP, *self._driver_closed, *self._driver_live])
+        return {k: int(self._driver_closed.get(k, 0)) + int(self._driver_live.get(k, 0)) for k in keys}
+
+    def _journal_job(self, job: Job) -> None:
+        try:
+            self._journal.append(job.record())
+        except StorageError as exc:
+            log_event("journal_write_failed", level=40, job=job.id, error=str(exc))
+        if self._journal.lines > 4 * len(self._jobs) + 1_000:
+            self._compact_journal()
+
+    def _compact_journal(self) -> None:
+        try:
+            self._journal.compact(job.record() for job in self._jobs.values())
+        except StorageError as exc:
+            log_event("journal_write_failed", level=40, error=str(exc))
+
+    def _finish_job(self, job: Job, state: str, error: str | None = None) -> None:
+        job.state = state
+        job.finished_time = time.time()
+        if error is not None:
+            job.error = error
+        self._prune()
+
+    def _hold_for_restart(self, job: Job) -> None:
+        """The daemon stops during ``job``: the journal keeps it queued, and the next
+        start resumes or reports its sweep as ``[daemon] resume_incomplete`` says."""
+        job.state = "queued"
+        job.error = "interrupted by the daemon's stop; resumed or reported at the next start"
+
+    def _prune(self) -> None:
+        finished = [j.id for j in self._jobs.values() if j.final]
+        extra = len(finished) - self.settings.history_size
+        for job_id in finished[: max(0, extra)]:
+            del self._jobs[job_id]
+
+    # ------------------------------------------------------------------ recovery
+
+    def _recover(self) -> None:
+        """Rebuild the queue from the journal; resume or report what a crash interrupted."""
+        records = self._journal.load()
+        policy = self.settings.resume_incomplete
+        known_paths: set[Path] = set()
+        with self._lock:
+            for job_id in sorted(records):
+                try:
+                    job = Job.from_record(records[job_id])
+                except (KeyError, TypeError, ValueError) as exc:
+                    log_event("journal_record_skipped", level=30, job=job_id, error=str(exc))
+                    continue
+                self._next_id = max(self._next_id, job.id + 1)
+                self._jobs[job.id] = job
+                known_paths.update(r.path for r in job.runs)
+                for run in job.runs:
+                    if run.state == "complete" and run.solve.state in ("pending", "running", "interrupted"):
+                        if run.path.exists():
+                            run.solve.state = "pending"
+                            self._solve_queue.append((job, run))
+                        else:
+                            run.solve = Solve(state="failed", error="the file vanished before it was decomposed")
+                if job.final:
+                    continue
+                self._recover_job(job, policy)
+                self._journal_job(job)
+            for path, status, missing in scan_incomplete(self.data_root, skip=self._journal.directory):
+                if path in known_paths:
+                    continue
+                self.incomplete.append(
+                    IncompleteFile(
+                        path=str(path),
+                        status=status,
+                        missing=missing,
+                        job=None,
+                        action="reported",
+                        hint=f"mpitof capture --resume {path}  (or POST /v1/sweeps with resume)",
+                    )
+                )
+            self._prune()
+            self._compact_journal()
+        for item in self.incomplete:
+            log_event("incomplete_sweep", path=item.path, status=item.status, missing=item.missing, action=item.action)
+        if self._queue:
+            log_event("queue_restored", plans=len(self._queue))
+
+    def _recover_job(self, job: Job, policy: str) -> None:
+        if job.cancel_requested:
+            run = job.current_run
+            if run is not None:
+                run.state = "aborted"
+            self._finish_job(job, "cancelled", "cancelled by request")
+            return
+        run = job.current_run
+        if run is not None and (run.attempts > 0 or run.needs_resume):
+            found = _file_status(run.path)
+            if found is None:
+                run.needs_resume = False  # the file was never created: start the sweep afresh
+                run.frames_done = 0
+            elif found[0] == "complete":
+                run.state, run.frames_done = "complete", found[1]
+                run.finished_time = time.time()
+                run.needs_resume = False
+                job.runs_done += 1
+                self.counters.bump("sweeps", "complete")
+                if job.plan.solve:
+                    run.solve.state = "pending"
+                    self._solve_queue.append((job, run))
+                if not job.more_runs:
+                    self._finish_job(job, "done")
+                    return
+            else:
+                run.frames_done = found[1]
+                hint = f"mpitof capture --resume {run.path}"
+                if policy == "resume":
+                    run.needs_resume = True
+                    run.state = "pending"
+                    job.error = None
+                    self.incomplete.append(
+                        IncompleteFile(
+                            path=str(run.path), status=found[0], missing=found[2] - found[1], job=job.id,
+                            action="resumed", hint=hint,
+                        )
+                    )
+                    job.state = "queued"
+                    self._queue.appendleft(job.id)
+                    return
+                run.state = "incomplete"
+                run.finished_time = time.time()
+                run.error = f"interrupted; left as it is ([daemon] resume_incomplete = report): {hint}"
+                job.runs_done += 1
+                self.counters.bump("sweeps", "incomplete")
+                self.incomplete.append(
+                    IncompleteFile(
+                        path=str(run.path), status=found[0], missing=found[2] - found[1], job=job.id,
+                        action="reported", hint=hint,
+                    )
+                )
+                if not job.more_runs:
+                    self._finish_job(job, "interrupted", run.error)
+                    return
+        job.state = "waiting" if job.not_before and job.not_before > time.time() else "queued"
+        self._queue.append(job.id)
+
+    # ------------------------------------------------------------------ capture thread
+
+    def _capture_main(self) -> None:
+        try:
+            while not self.stopping:
+                if self._camera is None and not self._open_device():
+                    continue
+                job = self._next_job()
+                if job is not None:
+                    self._run_job(job)
+        except BaseException:  # noqa: BLE001 - log the bug; the watchdog sees the thread die
+            log_event("capture_thread_crashed", level=50, exc_info=True)
+            raise
+        finally:
+            self._close_camera()
+
+    def _open_device(self) -> bool:
+        """Open the camera, retrying with exponential backoff; False if stopping first."""
+        delay = self.settings.reopen_backoff_s
+        while not self.stopping:
+            try:
+                camera = self._open_camera()
+            except MpitofError as exc:
+                with self._lock:
+                    self._device_error = str(exc)
+                log_event("device_unavailable", level=30, url=self.device_url, error=str(exc), retry_in_s=delay)
+                self._stopping.wait(delay)
+                delay = min(delay * 2, self.settings.reopen_max_backoff_s)
+                continue
+            info = camera.info
+            meta = dict(camera.device_metadata()) if hasattr(camera, "device_metadata") else {}
+            with self._lock:
+                self._camera = camera
+                self._device = {
+                    **meta,
+                    "max_frequency_index": int(info.max_frequency_index),
+                    "min_integration_time_us": float(info.min_integration_time_us),
+                    "max_integration_time_us": float(info.max_integration_time_us),
+                    "serial_number": info.serial_number,
+                    "firmware_version": info.firmware_version,
+                }
+                self._driver_live = {}
+                if self._opened_once:
+                    self.counters.device_reopens += 1
+                self._opened_once = True
+                reopen = self.counters.device_reopens
+            log_event("device_opened", url=self.device_url, serial_number=info.serial_number, reopens=reopen)
+            return True
+        return False
+
+    def _close_camera(self) -> None:
+        with self._lock:
+            camera, self._camera = self._camera, None
+            for key, value in self._driver_live.items():
+                self._driver_closed[key] = self._driver_closed.get(key, 0) + int(value)
+            self._driver_live = {}
+        if camera is not None:
+            try:
+                camera.close()
+            except Exception as exc:  # noqa: BLE001 - a dead link may fail to close
+                log_event("device_close_failed", level=30, error=str(exc))
+
+    def _next_job(self) -> Job | None:
+        """The next ready plan, or None after a short wait (paused, empty, not yet due)."""
+        with self._lock:
+            if self.stopping:
+                return None
+            wait_s = _IDLE_WAIT_S
+            if not self._paused and self._queue:
+                now = time.time()
+                for job_id in self._queue:
+                    job = self._jobs[job_id]
+                    if job.not_before is None or job.not_before <= now:
+                        self._queue.remove(job_id)
+                        job.state = "capturing"
+                        self._current = job
+                        return job
+                    wait_s = min(wait_s, job.not_before - now)
+            self._wake.wait(max(0.01, wait_s))
+            return None
+
+    def _new_run_path(self, job: Job) -> Path:
+        """Where the next sweep of ``job`` goes (checked inside the data root again)."""
+        from mpitof.capture.output import next_sweep_path
+
+        template = self.config.output.filename_template
+        output = job.plan.output
+        if output is None:
+            return next_sweep_path(self.data_root, template)
+        if output.endswith("/"):
+            return next_sweep_path(resolve_output_path(self.data_root, output, directory=True), template)
+        path = resolve_output_path(self.data_root, output)
+        from mpitof.capture.output import prepare_directory
+
+        prepare_directory(path.parent)
+        if os.path.lexists(path):
+            raise PathRefused(f"{output} already exists in the data root; sweeps are never overwritten")
+        return path
+
+    def _file_config(self, job: Job) -> dict[str, Any]:
+        data = self.config.model_dump(mode="json")
+        data["sweep"] = {"frequencies": job.plan.frequencies, "integration_time_us": job.plan.integration_time_us}
+        data["solver"].update(
+            enabled=job.plan.solve, max_components=job.plan.max_components, method=job.plan.method
+        )
+        return data
+
+    def _run_job(self, job: Job) -> None:
+        """One capture attempt of the current (or a new) sweep of ``job``."""
+        from mpitof.capture.sweep import resume_sweep, run_sweep
+
+        with self._lock:
+            run = job.current_run
+            stop = threading.Event()
+            self._current_stop = stop
+            if job.cancel_requested or self.stopping:
+                stop.set()
+        if run is None:
+            try:
+                path = self._new_run_path(job)
+            except StorageError as exc:
+                self._after_attempt(job, None, "storage", exc, 0)
+                return
+            except PathRefused as exc:
+                self._after_attempt(job, None, "refused", exc, 0)
+                return
+            with self._lock:
+                run = Run(number=job.runs_done + 1, path=path, frames_total=len(job.plan.frequency_index))
+                job.add_run(run)
+        with self._lock:
+            run.state = "capturing"
+            run.attempts += 1
+            if run.started_time is None:
+                run.started_time = time.time()
+            on_disk = run.frames_done if run.needs_resume else 0
+            run.frames_done = on_disk
+            self._journal_job(job)
+            camera = self._camera
+        log_event(
+            "sweep_resumed" if run.needs_resume else "sweep_started",
+            job=job.id, run=run.number, path=str(run.path), frames_on_disk=on_disk, attempt=run.attempts,
+        )
+        if run.needs_resume:
+            found = _file_status(run.path)
+            if found is not None:
+                on_disk = found[1]
+
+        def progress(event: Any) -> None:
+            stats = camera.stats.model_dump() if hasattr(camera, "stats") else {}
+            with self._lock:
+                run.frames_done = on_disk + event.done
+                run.frequency_index = int(event.frame.frequency_index)
+                run.frequency_hz = float(event.frame.frequency_hz)
+                run.frames_captured += 1
+                run.stalled_attempts = 0
+                self.counters.frames += 1
+                self._driver_live = stats
+
+        start = time.perf_counter()
+        outcome, error = "complete", None
+        try:
+            if run.needs_resume:
+                resume_sweep(camera, run.path, progress=progress, stop=stop)
+            else:
+                run_sweep(
+                    camera,
+                    job.plan.frequency_index,
+                    job.plan.integration_time_us,
+                    path=run.path,
+                    config=self._file_config(job),
+                    progress=progress,
+                    stop=stop,
+                )
+        except CaptureInterrupted as exc:
+            outcome, error = "interrupted", exc
+        except DeviceError as exc:
+            outcome, error = "device", exc
+        except StorageError as exc:
+            outcome, error = "storage", exc
+        except (SettingError, ConfigError, CalibrationError) as exc:
+            outcome, error = "refused", exc
+        except MpitofError as exc:
+            outcome, error = "failed", exc
+        except Exception as exc:  # noqa: BLE001 - a bug fails this plan, never the daemon
+            log_event("sweep_bug", level=40, job=job.id, exc_info=True)
+            outcome, error = "failed", exc
+        finally:
+            with self._lock:
+                run.capture_time_s += time.perf_counter() - start
+                if camera is not None and hasattr(camera, "stats"):
+                    self._driver_live = camera.stats.model_dump()
+        self._after_attempt(job, run, outcome, error, on_disk)
+
+    def _after_attempt(self, job: Job, run: Run | None, outcome: str, error: Exception | None, on_disk: int) -> None:
+        """Record how a capture attempt ended and decide what comes next."""
+        close_camera = False
+        message = None if error is None else str(error)
+        with self._lock:
+            self._current = None
+            self._current_stop = None
+            now = time.time()
+            if run is not None and outcome != "complete":
+                run.error = message
+            if outcome == "complete":
+                assert run is not None
+                run.state, run.finished_time, run.needs_resume, run.error = "complete", now, False, None
+                run.frames_done = run.frames_total
+                job.runs_done += 1
+                self.counters.bump("sweeps", "complete")
+                if job.plan.solve:
+                    run.solve.state = "pending"
+                    self._solve_queue.append((job, run))
+                    self._solve_wake.notify_all()
+                if job.cancel_requested:
+                    self._finish_job(job, "cancelled", "cancelled by request")
+                elif job.more_runs:
+                    start = run.started_time or now
+                    job.not_before = start + job.plan.interval_s if job.plan.interval_s > 0 else None
+                    job.state = "waiting" if job.not_before and job.not_before > now else "queued"
+                    self._queue.append(job.id)
+                else:
+                    self._finish_job(job, "done")
+            elif outcome == "interrupted":
+                assert run is not None
+                run.needs_resume = run.path.exists()
+                if job.cancel_requested:
+                    run.state, run.finished_time = "aborted", now
+                    job.runs_done += 1
+                    self.counters.bump("sweeps", "aborted")
+                    self._finish_job(job, "cancelled", "cancelled by request")
+                else:
+                    run.state = "pending"
+                    self.counters.bump("sweeps", "aborted")
+                    self._hold_for_restart(job)
+            elif outcome == "device":
+                close_camera = True
+                self.counters.device_errors += 1
+                self._device_error = message
+                if run is not None:
+                    run.needs_resume = run.path.exists()
+                    run.stalled_attempts = 0 if run.frames_done > on_disk else run.stalled_attempts + 1
+                if self.stopping:
+                    if run is not None:
+                        run.state = "pending"
+                    self._hold_for_restart(job)
+                elif run is not None and run.stalled_attempts >= self.settings.resume_attempts:
+                    run.state, run.finished_time = "failed", now
+                    job.runs_done += 1
+                    self.counters.bump("sweeps", "failed")
+                    job.failure = "device"
+                    self._finish_job(
+                        job, "failed", f"{run.stalled_attempts} device errors in a row without a new frame: {message}"
+                    )
+                elif job.cancel_requested:
+                    if run is not None:
+                        run.state = "aborted"
+                    self._finish_job(job, "cancelled", "cancelled by request")
+                else:
+                    if run is not None:
+                        run.state = "pending"
+                    job.state = "queued"
+                    self._queue.appendleft(job.id)
+            elif outcome == "storage":
+                self.counters.storage_errors += 1
+                if run is not None:
+                    found = _file_status(run.path)
+                    run.needs_resume = found is not None
+                    if found is not None:
+                        run.frames_done = found[1]
+                    run.state = "pending"
+                self._paused = True
+                self._pause_reason = f"storage error: {message}"
+                if self.stopping:
+                    self._hold_for_restart(job)
+                else:
+                    job.state = "queued"
+                    self._queue.appendleft(job.id)
+            else:  # refused, failed
+                job.failure = "plan" if outcome == "refused" else "error"
+                if run is not None:
+                    run.state, run.finished_time = "failed", now
+                    job.runs_done += 1
+                    self.counters.bump("sweeps", "failed")
+                self._finish_job(job, "failed", message)
+            self._journal_job(job)
+            self._wake.notify_all()
+        fields: dict[str, Any] = {"job": job.id, "outcome": outcome}
+        if run is not None:
+            fields.update(run=run.number, path=str(run.path), frames=run.frames_done, total=run.frames_total)
+        if message:
+            fields["error"] = message
+        level = 20 if outcome in ("complete", "interrupted") else 30
+        log_event("sweep_" + outcome, level=level, **fields)
+        if outcome == "storage":
+            log_event("queue_paused", level=30, reason=self._pause_reason)
+        if close_camera:
+            self._close_camera()
+
+    # ------------------------------------------------------------------ solver thread
+
+    def _solver_main(self) -> None:
+        try:
+            self._worker.start()
+            while True:
+                with self._lock:
+                    while not self._solve_queue and not self.stopping:
+                        self._solve_wake.wait(_IDLE_WAIT_S)
+                    if self.stopping:
+                        break
+                    job, run = self._solve_queue.popleft()
+                    run.solve.state = "running"
+                    self._solving = run
+                    self._journal_job(job)
+                request = {
+                    "path": str(run.path),
+                    "max_components": job.plan.max_components,
+                    "method": job.plan.method,
+                    "noise_sigma": self.config.solver.noise_sigma,
+                    "calibration": str(self.config.solver.calibration) if self.config.solver.calibration else None,
+                }
+                log_event("solve_started", job=job.id, run=run.number, path=str(run.path))
+                try:
+                    reply = self._worker.solve(request, self._stopping)
+                except WorkerInterrupted:
+                    with self._lock:
+                        run.solve.state = "interrupted"
+                        self._solving = None
+                        self.counters.bump("solves", "interrupted")
+                        self._journal_job(job)
+                    log_event("solve_interrupted", job=job.id, run=run.number, path=str(run.path))
+                    break
+                self._record_solve(job, run, reply)
+        except BaseException:  # noqa: BLE001 - log the bug; the watchdog sees the thread die
+            log_event("solver_thread_crashed", level=50, exc_info=True)
+            raise
+        finally:
+            self._worker.stop()
+
+    def _record_solve(self, job: Job, run: Run, reply: dict[str, Any]) -> None:
+        wall = float(reply.get("wall_time_s") or 0.0)
+        with self._lock:
+            self._solving = None
+            run.solve.time_s = round(wall, 6)
+            if reply.get("ok"):
+                run.solve.state = "done"
+                run.solve.summary = [str(line) for line in reply.get("summary", [])]
+                run.solve.error = None
+                self.counters.bump("solves", "done")
+            else:
+                run.solve.state = "failed"
+                run.solve.error = str(reply.get("error", "unknown error"))
+                self.counters.bump("solves", "failed")
+            self.counters.solve_seconds_sum += wall
+            self.counters.solve_seconds_count += 1
+            self._journal_job(job)
+        fields: dict[str, Any] = {"job": job.id, "run": run.number, "path": str(run.path), "wall_time_s": round(wall, 3)}
+        if reply.get("warnings"):
+            fields["warnings"] = reply["warnings"]
+        if reply.get("ok"):
+            log_event("solve_done", solve_time_s=reply.get("solve_time_s"), **fields)
+        else:
+            log_event("solve_failed", level=30, error=run.solve.error, traceback=reply.get("traceback"), **fields)

@@ -1,0 +1,176 @@
+"""The solver worker: a separate process that decomposes completed sweep files.
+
+The daemon's capture thread never waits for the solver: each completed sweep is
+handed to :class:`SolverWorker`, whose process (started with the ``spawn`` method,
+so it shares no threads or locks with the daemon) runs
+:func:`mpitof.capture.decompose.decompose_file` on it while the next sweep is
+captured.  Jobs and results cross the pipe as JSON text, never as pickles.  A job
+that fails, or a worker that dies, fails that sweep's decomposition only: the
+worker is started again for the next one.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+import warnings
+from typing import Any
+
+#: Seconds a stopping worker gets before it is killed.
+_STOP_GRACE_S = 1.0
+
+
+class WorkerInterrupted(Exception):
+    """The worker was stopped (daemon shutdown) while it decomposed a sweep."""
+
+
+def _worker_main(conn: Any) -> None:  # pragma: no cover - runs in the child process
+    """Entry point of the worker process: answer one JSON job at a time."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the daemon, which stops us
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: temporary files are removed
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.errors import MpitofError
+
+    import mpitof.solver  # noqa: F401 - import the heavy part before the first job
+
+    while True:
+        try:
+            text = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        job = json.loads(text)
+        if job.get("op") == "exit":
+            return
+        start = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                summary = decompose_file(
+                    job["path"],
+                    max_components=int(job["max_components"]),
+                    method=str(job["method"]),
+                    noise_sigma=job.get("noise_sigma"),
+                    calibration=job.get("calibration"),
+                )
+                reply: dict[str, Any] = {
+                    "ok": True,
+                    "summary": summary.lines(),
+                    "solve_time_s": summary.solve_time_s,
+                }
+            except MpitofError as exc:
+                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            except Exception as exc:  # noqa: BLE001 - a solver bug fails this sweep only
+                reply = {
+                    "ok": False,
+                    "error": f"internal error: {type(exc).__name__}: {exc}",
+                    "traceback": traceback.format_exc(),
+                }
+        reply["wall_time_s"] = time.perf_counter() - start
+        reply["warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught})[:10]
+        conn.send_bytes(json.dumps(reply).encode())
+
+
+class SolverWorker:
+    """One solver process, started on demand and again after it dies.
+
+    Not thread-safe: one thread (the daemon's solver thread) uses it.
+    """
+
+    def __init__(self) -> None:
+        self._ctx = multiprocessing.get_context("spawn")
+        self._proc: Any = None
+        self._conn: Any = None
+
+    @property
+    def pid(self) -> int | None:
+        """Pid of the worker process, if it runs."""
+        return self._proc.pid if self._proc is not None and self._proc.is_alive() else None
+
+    def start(self) -> None:
+        """Start the process if it is not running (it imports the solver at once)."""
+        if self._proc is not None and self._proc.is_alive():
+            return
+        self._discard()
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(target=_worker_main, args=(child,), name="mpitof-solver", daemon=True)
+        proc.start()
+        child.close()
+        self._proc, self._conn = proc, parent
+
+    def solve(self, job: dict[str, Any], stop: threading.Event) -> dict[str, Any]:
+        """Decompose one file and return the worker's reply.
+
+        Parameters
+        ----------
+        job : dict
+            ``path``, ``max_components``, ``method``, ``noise_sigma``, ``calibration``
+            (JSON-able values only).
+        stop : threading.Event
+            When set, the worker is stopped and :class:`WorkerInterrupted` raised.
+
+        Returns
+        -------
+        dict
+            ``ok``; with ``summary`` and ``solve_time_s``, or ``error``; and
+            ``wall_time_s`` and ``warnings``.  A worker that died is reported as
+            ``ok=False`` with its exit code.
+        """
+        self.start()
+        try:
+            self._conn.send_bytes(json.dumps(job).encode())
+        except OSError as exc:
+            self._discard()
+            return {"ok": False, "error": f"the solver worker is gone ({exc})", "wall_time_s": 0.0}
+        start = time.perf_counter()
+        while True:
+            if stop.is_set():
+                self.stop()
+                raise WorkerInterrupted(job["path"])
+            try:
+                if self._conn.poll(0.1):
+                    return json.loads(self._conn.recv_bytes())
+            except (EOFError, OSError):
+                pass
+            if not self._proc.is_alive():
+                code = self._proc.exitcode
+                self._discard()
+                return {
+                    "ok": False,
+                    "error": f"the solver worker died (exit code {code})",
+                    "wall_time_s": time.perf_counter() - start,
+                }
+
+    def stop(self) -> None:
+        """Stop the process: ask it, then terminate, then kill.  Idempotent."""
+        proc = self._proc
+        if proc is None:
+            return
+        if proc.is_alive():
+            try:
+                self._conn.send_bytes(b'{"op": "exit"}')
+            except OSError:
+                pass
+            proc.join(0.05)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(_STOP_GRACE_S)
+        if proc.is_alive():
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.join(_STOP_GRACE_S)
+        self._discard()
+
+    def _discard(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+        if self._proc is not None and not self._proc.is_alive():
+            self._proc.close()
+        self._proc = self._conn = None
