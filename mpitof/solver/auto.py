@@ -25,12 +25,15 @@ flagged ``merged``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Executor
+
 import numpy as np
 
 from mpitof.solver.detect import strongest_peak
 from mpitof.solver.model import Block, SweepModel
 from mpitof.solver.order import choose_order, threshold_factor
-from mpitof.solver.refine import refine
+from mpitof.solver.refine import Refined, concat_refined, refine
 from mpitof.solver.result import BlockResult
 
 #: Paths closer than this many Rayleigh widths are merged.
@@ -39,6 +42,15 @@ MERGE_RAYLEIGH = 0.1
 CANCELLATION = 10.0
 #: A pixel whose residual is this many times its threshold leaves a stage early.
 EXIT_FACTOR = 2.0
+#: Iterations of a stage before a pixel may leave it early.
+MIN_ITER_BEFORE_EXIT = 0
+#: Pixels with a residual between eps0 and this many times eps0 get the cyclic
+#: re-detection (at the last stage: every pixel above eps0).
+POLISH_BAND = 4.0
+
+
+#: Pixels per work chunk: the unit of vectorised work (cache-sized) and of threads.
+CHUNK_PIXELS = 1024
 
 
 def solve_block(
@@ -49,6 +61,8 @@ def solve_block(
     sigma2: np.ndarray | None,
     false_alarm: float,
     max_iter: int,
+    pool: Executor | None = None,
+    chunk_pixels: int = CHUNK_PIXELS,
 ) -> BlockResult:
     """Decompose one block of pixels by the default method.
 
@@ -66,6 +80,11 @@ def solve_block(
         False-alarm probability of the stopping rule.
     max_iter : int
         Iteration cap of each refinement.
+    pool : concurrent.futures.Executor, optional
+        Runs the chunks of each stage in parallel.
+    chunk_pixels : int, optional
+        Pixels per chunk.  The pixels left after each stage are regrouped into
+        full chunks, so later stages work on dense batches.
 
     Returns
     -------
@@ -95,23 +114,21 @@ def solve_block(
         if idx.size == 0:
             break
         sub = block.take(idx)
-        resid = _nominal_residual(model, sub, theta_prev, a_prev)
-        if model.weighted:
-            resid = resid * model.w2[:, None]
-        new = strongest_peak(model, resid)
-        theta0 = np.vstack([theta_prev, new[None, :]])
-        exit_above = None
-        if known and k < kmax:
-            exit_above = EXIT_FACTOR * thr[k][idx]
-        ref = refine(
-            model,
-            sub,
-            theta0,
-            sigma2=None if not known else sigma2[idx],
-            max_iter=max_iter,
-            exit_above=exit_above,
-            min_iter_before_exit=1,
-        )
+        s2 = None if not known else sigma2[idx]
+        exit_above = EXIT_FACTOR * thr[k][idx] if known and k < kmax else None
+
+        def task(part: slice, sub=sub, s2=s2, exit_above=exit_above, tp=theta_prev, ap=a_prev):
+            return _detect_and_refine(
+                model,
+                sub.take(part),
+                tp[:, part],
+                ap[:, part],
+                sigma2=None if s2 is None else s2[part],
+                exit_above=None if exit_above is None else exit_above[part],
+                max_iter=max_iter,
+            )
+
+        ref = concat_refined(_map_chunks(task, idx.size, chunk_pixels, pool))
         target = out if known else BlockResult.empty(kmax, size)
         if not known:
             stages.append(target)
@@ -119,19 +136,32 @@ def solve_block(
         if degenerate is not None and degenerate.any():
             sel = np.flatnonzero(degenerate)
             fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
-            ref2 = refine(
-                model,
-                sub.take(sel),
-                fix,
-                sigma2=None if not known else sigma2[idx[sel]],
-                max_iter=max_iter,
-            )
+            fix_block = sub.take(sel)
+            fix_s2 = None if not known else sigma2[idx[sel]]
+
+            def refit(part: slice, fb=fix_block, fx=fix, fs=fix_s2):
+                return refine(
+                    model, fb.take(part), fx[:, part],
+                    sigma2=None if fs is None else fs[part], max_iter=max_iter,
+                )
+
+            ref2 = concat_refined(_map_chunks(refit, sel.size, chunk_pixels, pool))
             where = idx[sel]
             previous = out if known else stages[k - 1]
             previous.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
             out.merged[where] = True
             last_stage[where] = k - 1
         ok = np.ones(idx.size, dtype=bool) if degenerate is None else ~degenerate
+        if known:
+            # A residual a little above the noise may be a local optimum, not a
+            # missing path: re-detect each path against the others (cyclic
+            # re-detection) before concluding.
+            band = np.inf if k == kmax else POLISH_BAND * thr[k][idx]
+            suspect = ok & (ref.residual > thr[k][idx]) & (ref.residual < band)
+            if suspect.any():
+                sel = np.flatnonzero(suspect)
+                better = _polish(model, sub.take(sel), ref.take(sel), sigma2[idx[sel]], max_iter)
+                ref = ref.put(sel, better)
         target.store(
             idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],
             ref.converged[ok],
@@ -147,6 +177,64 @@ def solve_block(
     if known:
         return out
     return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+
+
+def _detect_and_refine(
+    model: SweepModel,
+    block: Block,
+    theta_prev: np.ndarray,
+    a_prev: np.ndarray,
+    *,
+    sigma2: np.ndarray | None,
+    exit_above: np.ndarray | None,
+    max_iter: int,
+) -> Refined:
+    """One stage for one chunk: add the strongest residual path, refine all."""
+    resid = _nominal_residual(model, block, theta_prev, a_prev)
+    if model.weighted:
+        resid = resid * model.w2[:, None]
+    new = strongest_peak(model, resid)
+    theta0 = np.vstack([theta_prev, new[None, :]])
+    return refine(
+        model,
+        block,
+        theta0,
+        sigma2=sigma2,
+        max_iter=max_iter,
+        exit_above=exit_above,
+        min_iter_before_exit=MIN_ITER_BEFORE_EXIT,
+    )
+
+
+def _polish(
+    model: SweepModel, block: Block, ref: Refined, sigma2: np.ndarray, max_iter: int
+) -> Refined:
+    """Cyclic re-detection: move each path in turn to the strongest peak of the
+    residual left by the others, refine all jointly, keep what lowers the residual."""
+    best = ref
+    k = ref.theta.shape[0]
+    for i in range(k):
+        others = [j for j in range(k) if j != i]
+        resid = _nominal_residual(model, block, best.theta[others], best.a[others])
+        if model.weighted:
+            resid = resid * model.w2[:, None]
+        theta0 = best.theta.copy()
+        theta0[i] = strongest_peak(model, resid)
+        trial = refine(model, block, theta0, sigma2=sigma2, max_iter=max_iter)
+        gain = trial.residual < best.residual
+        if gain.any():
+            best = best.put(np.flatnonzero(gain), trial.take(np.flatnonzero(gain)))
+    return best
+
+
+def _map_chunks(
+    fn: Callable[[slice], Refined], size: int, chunk: int, pool: Executor | None
+) -> list[Refined]:
+    """``fn`` over consecutive slices of ``range(size)``, in order."""
+    parts = [slice(s, min(s + chunk, size)) for s in range(0, size, chunk)]
+    if pool is None or len(parts) < 2:
+        return [fn(p) for p in parts]
+    return list(pool.map(fn, parts))
 
 
 def _nominal_residual(model: SweepModel, block: Block, theta: np.ndarray, a: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import os
@@ -19,8 +20,8 @@ from mpitof.solver.result import BlockResult, Decomposition
 from mpitof.solver.smallsolve import inverse_diagonal
 
 METHODS = ("auto", "omp")
-#: Default pixels per block of the default method (bounded memory, cache-sized).
-DEFAULT_BLOCK_PIXELS = 1024
+#: Default pixels per block of the default method (a whole 160 x 120 frame).
+DEFAULT_BLOCK_PIXELS = 32768
 #: Default pixels per block of the OMP baseline.
 DEFAULT_OMP_BLOCK_PIXELS = 256
 #: Largest ``max_components`` (the count is stored as uint8).
@@ -79,10 +80,13 @@ def decompose(
     false_alarm : float, optional
         Per-pixel probability of adding a spurious path (default 1e-3), in (0, 1).
     block_pixels : int, optional
-        Pixels solved together, >= 1 (bounds memory: about 20 kB per pixel for
-        ``"auto"``, 1 MB for ``"omp"`` with L = 62832).
+        Pixels held in memory at once, >= 1 (about 2 kB per pixel for ``"auto"``,
+        default 32768; 1 MB per pixel for ``"omp"`` with L = 62832, default 256).
+        ``"auto"`` works through a block in chunks of 1024 pixels and regroups the
+        pixels left after each stage into full chunks.
     workers : int, optional
-        Threads working on blocks, >= 1 (default: the CPU count, at most 2).
+        Threads, >= 1 (default: the CPU count, at most 2): over the chunks of each
+        stage for ``"auto"``, over blocks for ``"omp"``.
     omp_columns : int, optional
         L, dictionary columns of ``"omp"`` (default 62832), >= the grid span.
     max_iterations : int, optional
@@ -156,8 +160,10 @@ def decompose(
     h = _check_calibration(calibration, n_freq)
     excl = _check_mask(mask, z.shape)
 
-    model = SweepModel(grid, weights=None if h is None else np.abs(h) ** 2)
+    model = _model(grid, None if h is None else np.abs(h) ** 2)
     out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
+
+    pool = ThreadPoolExecutor(max_workers=n_workers) if n_workers > 1 else None
 
     def run(start: int) -> None:
         stop = min(start + block, n_pix)
@@ -182,7 +188,7 @@ def decompose(
         s2 = None if sigma is None else sigma[start:stop][rows] ** 2
         if method == "auto":
             res = auto.solve_block(
-                model, blk, kmax, sigma2=s2, false_alarm=fa, max_iter=iters
+                model, blk, kmax, sigma2=s2, false_alarm=fa, max_iter=iters, pool=pool
             )
         else:
             res = omp.solve_block(
@@ -191,13 +197,33 @@ def decompose(
         out.put(start + rows, res, grid, blk)
 
     starts = range(0, n_pix, block)
-    if n_workers > 1 and len(starts) > 1:
-        with ThreadPoolExecutor(max_workers=n_workers) as pool:
+    try:
+        if method == "omp" and pool is not None and len(starts) > 1:
             list(pool.map(run, starts))
-    else:
-        for s in starts:
-            run(s)
+        else:
+            for s in starts:
+                run(s)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return out.finish(pix_shape, method, kmax, grid)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_model(key: bytes, weights_key: bytes | None, f0: float) -> SweepModel:
+    freq = np.frombuffer(key, dtype=np.float64)
+    weights = None if weights_key is None else np.frombuffer(weights_key, dtype=np.float64)
+    return SweepModel(FrequencyGrid.from_frequencies(freq, base_frequency_hz=f0), weights=weights)
+
+
+def _model(grid: FrequencyGrid, weights: np.ndarray | None) -> SweepModel:
+    """The sweep model for a grid, reused across calls (its tables cost ~20 ms)."""
+    key = np.ascontiguousarray(grid.frequency_hz, dtype=np.float64).tobytes()
+    wkey = None if weights is None else np.ascontiguousarray(weights, dtype=np.float64).tobytes()
+    model = _cached_model(key, wkey, grid.base_frequency_hz)
+    if model.grid.step != grid.step or model.grid.span != grid.span:  # other rtol, same grid
+        return SweepModel(grid, weights=weights)
+    return model
 
 
 class _Output:

@@ -21,9 +21,12 @@ from mpitof.solver.smallsolve import solve_hermitian
 #: Largest step per iteration, in Rayleigh widths of theta.
 MAX_STEP_RAYLEIGH = 0.5
 #: A pixel has converged when every step is below this fraction of its theta std...
-STEP_STD_FRACTION = 0.02
+STEP_STD_FRACTION = 0.05
 #: ...or below this absolute value, radians (noise-free data).
 STEP_ABS_TOL = 1e-10
+#: A pixel leaves early only if the predicted reduction is below this fraction of
+#: its residual (see ``exit_above``).
+EXIT_PREDICTED_FRACTION = 0.25
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN = 1e-9
 _LAMBDA_GIVE_UP = 1e8
@@ -63,6 +66,28 @@ class Refined:
     converged: np.ndarray
     history: list[np.ndarray] | None
 
+    def take(self, index: np.ndarray) -> Refined:
+        """The result for pixels ``index`` (history dropped)."""
+        return Refined(
+            theta=self.theta[:, index],
+            a=self.a[:, index],
+            residual=self.residual[index],
+            hessian=self.hessian[..., index],
+            gram=self.gram[..., index],
+            iterations=self.iterations[index],
+            converged=self.converged[index],
+            history=None,
+        )
+
+    def put(self, index: np.ndarray, other: Refined) -> Refined:
+        """A copy with pixels ``index`` replaced by ``other`` (history dropped)."""
+        out = {}
+        for name in ("theta", "a", "residual", "hessian", "gram", "iterations", "converged"):
+            arr = getattr(self, name).copy()
+            arr[..., index] = getattr(other, name)
+            out[name] = arr
+        return Refined(history=None, **out)
+
 
 def refine(
     model: SweepModel,
@@ -86,14 +111,15 @@ def refine(
         Starting phases.
     sigma2 : (A,) float64 ndarray, optional
         Noise power ``E|n|^2`` per sample, used for the convergence test (a step
-        below 2 % of the theta standard deviation ends the pixel).  Without it
+        below 5 % of the theta standard deviation ends the pixel).  Without it
         the residual per sample stands in for it.
     max_iter : int, optional
         Iteration cap.
     exit_above : (A,) float64 ndarray, optional
         After ``min_iter_before_exit`` iterations, a pixel leaves unconverged when
         its residual minus the reduction the Gauss-Newton model predicts for the
-        next step is above this: it needs more components, not more steps.
+        next step is above this, and that reduction is under a quarter of the
+        residual: it needs more components, not more steps.
     record_history : bool, optional
         Keep the residual energy of every pixel after every iteration.
 
@@ -153,7 +179,11 @@ def refine(
             # that leaves the residual above the limit, more paths are needed.
             h_step = np.einsum("ija,ja->ia", hess, step)
             predicted = np.sum(step * (2.0 * grad - h_step), axis=0)
-            hopeless = ev.residual - predicted > exit_lim[idx]
+            # Far from a minimum the quadratic model under-predicts: only trust it
+            # when it promises little.
+            hopeless = (ev.residual - predicted > exit_lim[idx]) & (
+                predicted < EXIT_PREDICTED_FRACTION * ev.residual
+            )
             if np.any(hopeless):
                 finish(hopeless, np.zeros(idx.size, dtype=bool), it - 1)
                 keep = ~hopeless
@@ -205,4 +235,20 @@ def refine(
         iterations=out_iter,
         converged=out_conv,
         history=history,
+    )
+
+
+def concat_refined(parts: list[Refined]) -> Refined:
+    """Join the results of consecutive pixel chunks (histories are dropped)."""
+    if len(parts) == 1:
+        return parts[0]
+    return Refined(
+        theta=np.concatenate([p.theta for p in parts], axis=-1),
+        a=np.concatenate([p.a for p in parts], axis=-1),
+        residual=np.concatenate([p.residual for p in parts]),
+        hessian=np.concatenate([p.hessian for p in parts], axis=-1),
+        gram=np.concatenate([p.gram for p in parts], axis=-1),
+        iterations=np.concatenate([p.iterations for p in parts]),
+        converged=np.concatenate([p.converged for p in parts]),
+        history=None,
     )
