@@ -6,16 +6,23 @@ For each block of pixels, stage k (k = 1 .. K):
 1. the strongest path left in the residual of the (k-1)-path fit is found by a
    zero-padded FFT on the nominal grid (:mod:`mpitof.solver.detect`);
 2. all k paths are refined jointly, off the grid and with the actual
-   frequencies, by variable projection (:mod:`mpitof.solver.refine`);
-3. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`) stops
-   with k paths and leaves the active set; the others go on to stage k + 1.
+   frequencies, by variable projection (:mod:`mpitof.solver.refine`).  A pixel
+   whose residual the Gauss-Newton model predicts to stay well above the noise
+   leaves the stage at once (it needs another path, not more steps);
+3. a pixel whose residual is slightly above the noise may sit in a local optimum:
+   each of its paths is re-detected against the others (cyclic re-detection) and
+   the best fit kept;
+4. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`) stops
+   with k paths and leaves the active set; the others go on to stage k + 1,
+   regrouped into full chunks so that later stages work on dense batches.
 
 This is Newtonized orthogonal matching pursuit (Mamandipoor, Ramasamy & Madhow,
-IEEE Trans. Signal Process. 64(19), 2016) with a full variable-projection
-refinement (Golub & Pereyra, SIAM J. Numer. Anal. 10, 1973; Kaufman, BIT 15, 1975)
-in place of its cyclic Newton steps; at moderate SNR it reaches the Cramer-Rao
-bound of the off-grid model (Stoica & Nehorai, IEEE Trans. ASSP 37(5), 1989), which
-the on-grid OMP of the paper cannot.
+IEEE Trans. Signal Process. 64(19), 2016: greedy detection on an oversampled FFT,
+Newton refinement, cyclic re-detection, a noise-based stopping rule) with a full
+joint variable-projection refinement (Golub & Pereyra, SIAM J. Numer. Anal. 10,
+1973; Kaufman, BIT 15, 1975) in place of its per-path Newton steps.  At moderate
+SNR it reaches the Cramer-Rao bound of the off-grid model (Stoica & Nehorai, IEEE
+Trans. ASSP 37(5), 1989), which the on-grid OMP of the paper cannot.
 
 Two paths that the fit drives onto each other (closer than
 ``MERGE_RAYLEIGH`` Rayleigh widths, or cancelling each other) are not resolvable

@@ -124,7 +124,15 @@ def decompose(
     and returned as float32; real or integer input is an error (use
     :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel marks the
     pixel ``invalid`` (count 0); the other pixels are solved.  Results are
-    deterministic (independent of ``workers`` and ``block_pixels``).
+    deterministic: bit-identical for any ``workers``, and equal to rounding
+    (~1e-12) for other ``block_pixels``.
+
+    Cost follows the scene: dark pixels stop before any fit, and a pixel leaves the
+    working set as soon as its residual is within the noise, so a frame of mostly
+    single-path pixels costs a fraction of an all-three-path frame.  With
+    ``noise_sigma=None`` every pixel goes to K paths (the noise is judged from the
+    K-path residual), and the order is chosen afterwards: pass
+    ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
     """
     z = _check_z(z)
     grid = FrequencyGrid.from_frequencies(

@@ -10,8 +10,12 @@ phase and a complex amplitude).  The stopping threshold for k paths is
     \\varepsilon_0(k) = \\frac{\\sigma^2}{2}\\, \\chi^2_{2N-3k}{}^{-1}(1 - p_{fa}),
 
 so a pixel whose true model has k paths gets a spurious (k+1)-th with probability
-``p_fa`` (default 1e-3).  For N = 77 this is ``eps0 ~ 1.31 N sigma^2`` at k = 0 and
-``~1.28 N sigma^2`` at k = 2: the paper's eps0 of 1.25-1.3 N sigma^2, made exact.
+``p_fa`` (default 1e-3; a dark pixel is taken for a signal with the same
+probability).  For N = 77 this is ``eps0 = 1.39 N sigma^2`` at k = 0 and
+``1.34 N sigma^2`` at k = 2; ``p_fa = 1e-2`` gives 1.28 and 1.24: the paper's eps0 of
+1.25-1.3 N sigma^2 with a stated false-alarm rate.  The chi-square law is
+asymptotic (local linearisation of the fit); the measured rates match it (see
+``tests/test_solver_order.py``).
 
 When no noise level is given, each pixel's own residual after the largest fit
 stands in for it (:func:`sigma2_from_residual`), which turns the rule into a

@@ -97,7 +97,7 @@ def refine(
     sigma2: np.ndarray | None = None,
     max_iter: int = 30,
     exit_above: np.ndarray | None = None,
-    min_iter_before_exit: int = 2,
+    min_iter_before_exit: int = 0,
     record_history: bool = False,
 ) -> Refined:
     """Refine K components jointly for every pixel of a block.
@@ -110,13 +110,13 @@ def refine(
     theta0 : (K, A) float64 ndarray
         Starting phases.
     sigma2 : (A,) float64 ndarray, optional
-        Noise power ``E|n|^2`` per sample, used for the convergence test (a step
-        below 5 % of the theta standard deviation ends the pixel).  Without it
-        the residual per sample stands in for it.
+        Noise power ``E|n|^2`` per sample, used for the convergence test: a pixel
+        ends when its next step would be below 5 % of its theta standard deviation
+        (that step is not taken).  Without it the residual per sample stands in.
     max_iter : int, optional
         Iteration cap.
     exit_above : (A,) float64 ndarray, optional
-        After ``min_iter_before_exit`` iterations, a pixel leaves unconverged when
+        After ``min_iter_before_exit`` iterations (default 0), a pixel leaves unconverged when
         its residual minus the reduction the Gauss-Newton model predicts for the
         next step is above this, and that reduction is under a quarter of the
         residual: it needs more components, not more steps.
@@ -164,6 +164,11 @@ def refine(
         out_iter[where] = it
         out_conv[where] = conv[sel]
 
+    def compact(keep: np.ndarray) -> None:
+        nonlocal idx, sub, ev, hess, grad, lam
+        idx, sub, ev = idx[keep], sub.take(keep), ev.take(keep)
+        hess, grad, lam = hess[:, :, keep], grad[:, keep], lam[keep]
+
     for it in range(1, max_iter + 1):
         diag = np.stack([hess[i, i] for i in range(k)])  # (K, A)
         floor = 1e-12 * np.max(np.abs(diag), axis=0) + 1e-300
@@ -174,6 +179,16 @@ def refine(
         big = np.max(np.abs(step), axis=0)
         scale = np.minimum(1.0, max_step / np.maximum(big, np.finfo(np.float64).tiny))
         step *= scale
+        # Converged: the next step is small against the pixel's own theta std,
+        # so it is not worth an evaluation.
+        if noise is None:
+            s2 = np.maximum(ev.residual, 0.0) / np.maximum(sub.count, 1)
+        else:
+            s2 = noise[idx]
+        std = np.sqrt(0.5 * s2) / np.sqrt(np.maximum(np.abs(diag), np.finfo(np.float64).tiny))
+        tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
+        conv = np.all(np.abs(step) <= tol, axis=0) | (lam > _LAMBDA_GIVE_UP)
+        leave = conv.copy()
         if exit_lim is not None and it - 1 >= min_iter_before_exit:
             # Reduction the Gauss-Newton model predicts for this step; if even
             # that leaves the residual above the limit, more paths are needed.
@@ -181,17 +196,16 @@ def refine(
             predicted = np.sum(step * (2.0 * grad - h_step), axis=0)
             # Far from a minimum the quadratic model under-predicts: only trust it
             # when it promises little.
-            hopeless = (ev.residual - predicted > exit_lim[idx]) & (
+            leave |= (ev.residual - predicted > exit_lim[idx]) & (
                 predicted < EXIT_PREDICTED_FRACTION * ev.residual
             )
-            if np.any(hopeless):
-                finish(hopeless, np.zeros(idx.size, dtype=bool), it - 1)
-                keep = ~hopeless
-                if not np.any(keep):
-                    break
-                idx, sub, ev = idx[keep], sub.take(keep), ev.take(keep)
-                hess, grad, lam = hess[:, :, keep], grad[:, keep], lam[keep]
-                step, diag = step[:, keep], diag[:, keep]
+        if np.any(leave):
+            finish(leave, conv, it - 1)
+            keep = ~leave
+            if not np.any(keep):
+                break
+            compact(keep)
+            step = step[:, keep]
         trial = model.evaluate(sub, ev.theta + step)
         accept = np.isfinite(trial.residual) & (trial.residual <= ev.residual)
         if np.all(accept):
@@ -207,25 +221,9 @@ def refine(
             row = np.full(total, np.nan)
             row[idx] = ev.residual
             history.append(row)
-        # Convergence: the step is small against the pixel's own theta std.
-        if noise is None:
-            s2 = np.maximum(ev.residual, 0.0) / np.maximum(sub.count, 1)
-        else:
-            s2 = noise[idx]
-        std = np.sqrt(0.5 * s2) / np.sqrt(np.maximum(diag, np.finfo(np.float64).tiny))
-        tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
-        small = np.all(np.abs(step) <= tol, axis=0)
-        conv = small | (lam > _LAMBDA_GIVE_UP)
-        leave = conv.copy()
-        if it == max_iter:
-            leave[:] = True
-        if np.any(leave):
-            finish(leave, conv, it)
-            keep = ~leave
-            if not np.any(keep):
-                break
-            idx, sub, ev = idx[keep], sub.take(keep), ev.take(keep)
-            hess, grad, lam = hess[:, :, keep], grad[:, keep], lam[keep]
+    else:
+        # Iteration cap: the pixels still active end unconverged.
+        finish(np.ones(idx.size, dtype=bool), np.zeros(idx.size, dtype=bool), max_iter)
     return Refined(
         theta=out_theta,
         a=out_a,
