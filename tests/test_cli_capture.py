@@ -164,3 +164,49 @@ def test_unwritable_output(tmp_path):
     assert proc.returncode == 4
     assert "already exists" in one_line_error(proc)
     assert blocker.read_text() == "not a directory"
+
+
+def test_full_disk_is_one_line_and_resume_finishes(tmp_path):
+    """A file-size limit (EFBIG, as a full disk gives ENOSPC) in a real subprocess."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    from clihelp import cli_env
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000))
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "mpitof", "capture", "--device", "emulator://paper?seed=2", "-f", "40", "--no-solve", "-q", "-o", "x.h5"],
+        cwd=tmp_path, env=cli_env(), preexec_fn=limit, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 4, proc.stderr
+    line = one_line_error(proc)
+    assert "file size limit" in line and "safe in the file" in line and "--resume" in line
+    partial = load_sweep(tmp_path / "x.h5")
+    assert 0 < len(partial) < 40
+    proc = mpitof("capture", "--resume", "x.h5", "--device", "emulator://paper?seed=2", "--no-solve", "-q", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    whole = load_sweep(tmp_path / "x.h5")
+    assert whole.complete and len(whole) == 40
+    np.testing.assert_array_equal(whole.raw[: len(partial)], partial.raw)
+
+
+def test_example_script_runs(tmp_path):
+    import subprocess
+    import sys
+
+    from clihelp import REPO, cli_env
+
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "examples" / "integration_series.py"), "--frequencies", "1:5", "--times-ms", "5,20", "--out", "series"],
+        cwd=tmp_path, env=cli_env(), capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "SNR" in proc.stdout
+    for t in ("5ms", "20ms"):
+        sweep = load_sweep(tmp_path / "series" / f"series-{t}.h5")
+        assert sweep.complete and sweep.integration_time_us[0] == pytest.approx(float(t[:-2]) * 1000, rel=1e-3)

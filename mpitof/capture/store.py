@@ -101,6 +101,8 @@ class SweepWriter:
         self._captured = sweep["captured"]
         self._fields = {name: sweep[name] for name in FRAME_FIELDS}
         self.captured = np.asarray(self._captured[...], dtype=bool)
+        #: The write error that ended this writer, if one did.
+        self.failure: StorageError | None = None
 
     # ------------------------------------------------------------------ creation
 
@@ -266,20 +268,34 @@ class SweepWriter:
         except (OSError, RuntimeError) as exc:  # h5py reports failed flushes as RuntimeError
             done = int(self.captured.sum())
             err = _storage_error("write frame n=%d to" % index, self.path, exc)
-            raise StorageError(
+            self.failure = StorageError(
                 f"{err}; the {done} frame(s) written before are safe in the file; "
                 f"free space and run: mpitof capture --resume {self.path}"
-            ) from None
+            )
+            self._abandon()
+            raise self.failure from None
         self.captured[pos] = True
 
     # ------------------------------------------------------------------ closing
 
-    def close(self) -> None:
-        """Close the file without changing its status (for error paths)."""
+    def _abandon(self) -> None:
+        """After a write error: let go of the file without writing anything more.
+
+        The frames flagged before the error are already on disk; the metadata HDF5
+        still caches cannot be written anyway, and trying again (or letting the
+        dataset objects outlive a failed close) only adds errors.
+        """
+        self._raw = self._captured = None  # type: ignore[assignment]
+        self._fields = {}
         try:
             self._h5.close()
-        except Exception:  # noqa: BLE001 - closing after a write error may fail again
+        except (OSError, RuntimeError):
             pass
+
+    def close(self) -> None:
+        """Close the file without changing its status (for error paths)."""
+        if self._h5.id.valid:
+            self._abandon()
 
     def finish(self, status: str) -> None:
         """Close the SWMR writer and set ``/entry@status`` and ``@end_time``.
@@ -295,7 +311,14 @@ class SweepWriter:
             raise StorageError(
                 f"{self.path}: cannot mark complete, frames {self.missing_indices} are missing"
             )
-        self._h5.close()
+        if self.failure is not None:
+            raise self.failure
+        try:
+            self._h5.close()
+        except (OSError, RuntimeError) as exc:
+            self.failure = _storage_error("close", self.path, exc)
+            self._abandon()
+            raise self.failure from None
 
         def mark(h5: h5py.File) -> None:
             h5["entry"].attrs["status"] = status

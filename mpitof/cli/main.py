@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from mpitof import __version__, errors
@@ -74,13 +75,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"mpitof {args.command}: error: {exc}", file=sys.stderr)
+        if isinstance(exc, errors.StorageError):
+            # After a failed write HDF5 still holds metadata it cannot flush; its
+            # clean-up at interpreter exit would only fail again (and can crash).
+            # Everything that could reach the disk is there: leave at once.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exit_code_for(exc))
         return exit_code_for(exc)
     except KeyboardInterrupt:
         print(f"mpitof {args.command}: interrupted", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return exitcodes.OK
 
