@@ -8,9 +8,10 @@ stack of pixels and components, without a complex exponential per sample:
 * ``exp(-1j theta n)`` on the nominal integer grid comes from two small tables of
   powers and one outer product (:meth:`SweepModel.conj_basis`);
 * the PLL error ``delta_n = nu_n - n`` (|delta| < 0.005) enters exactly through a
-  Taylor series ``exp(-1j theta delta) = sum_q theta^q (-1j delta)^q / q!`` whose
-  ``(-1j delta)^q / q!`` are folded into the weights of one matrix product per
-  quantity; the order is picked per call so that the series is exact to ~1e-14.
+  Taylor series ``exp(-1j theta delta) = sum_q (-1j theta)^q delta^q / q!`` whose
+  real ``delta^q / q!`` are folded into the weights of one real matrix product per
+  evaluation (on the float view of the complex data: half the work of a complex
+  product); the order is picked per call so that the series is exact to ~1e-13.
   If the grid is far off (large ``theta delta``) the model uses direct exponentials.
 
 Arrays are *pixel-last* (samples, components, pixels), so every vectorised step
@@ -31,7 +32,7 @@ from mpitof.solver.grid import FrequencyGrid
 from mpitof.solver.smallsolve import cho_solve, cholesky
 
 #: Target truncation error of the PLL-error Taylor series.
-_TAYLOR_TOL = 1e-14
+_TAYLOR_TOL = 1e-13
 #: Beyond this Taylor order the model uses direct exponentials instead.
 _MAX_TAYLOR_ORDER = 12
 #: Length of the low power table (the outer-product trick).
@@ -103,10 +104,10 @@ class SweepModel:
         for q1 in range(1, self.max_order + 2):
             q = np.arange(q1)
             if self.exact:
-                series = np.ones((q1, self.width), dtype=np.complex128)
+                series = np.ones((q1, self.width))
             else:
                 fact = np.array([math.factorial(int(i)) for i in q], dtype=np.float64)
-                series = (-1j * delta[None, :]) ** q[:, None] / fact[:, None]
+                series = delta[None, :] ** q[:, None] / fact[:, None]
             series = series * w2[None, :]
             nu_pow = [series * (nu[None, :] ** p) for p in range(3)]
             #: (2 q1, width): rows of sum z conj(e) and sum nu z conj(e).
@@ -234,9 +235,11 @@ class SweepModel:
         q1 = order + 1
         ec = self.conj_basis(theta, self._scratch("data", (width, k, count)))
         ec *= block.z[:, None, :]
-        y = (self._data_weights[order] @ ec.reshape(width, k * count)).reshape(2 * q1, k, count)
-        b = _horner(y[:q1], theta)
-        t1 = _horner(y[q1:], theta)
+        flat = ec.reshape(width, k * count).view(np.float64)
+        y = (self._data_weights[order] @ flat).view(np.complex128).reshape(2 * q1, k, count)
+        step = -1j * theta
+        b = _horner(y[:q1], step)
+        t1 = _horner(y[q1:], step)
         gram = np.empty((3, k, k, count), dtype=np.complex128)
         for i in range(k):
             gram[:, i, i, :] = block.diag
@@ -278,10 +281,10 @@ class SweepModel:
         pc = self.conj_basis(diff, self._scratch("pairs", (self.width, n_pairs, count)))
         if weight is not None:
             pc *= weight[:, None, :]
-        yp = (self._pair_weights[order] @ pc.reshape(self.width, -1)).reshape(
-            3, q1, n_pairs, count
-        )
-        return np.stack([_horner(yp[p], diff) for p in range(3)])
+        flat = pc.reshape(self.width, -1).view(np.float64)
+        yp = (self._pair_weights[order] @ flat).view(np.complex128).reshape(3, q1, n_pairs, count)
+        step = -1j * diff
+        return np.stack([_horner(yp[p], step) for p in range(3)])
 
     def gram_pairs(self, diff: np.ndarray) -> np.ndarray:
         """Gram sums ``sum nu^p exp(-1j nu diff)`` of pixels that use every sample.
