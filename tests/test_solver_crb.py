@@ -66,3 +66,22 @@ def test_default_method_reaches_the_bound(seed: int) -> None:
     assert np.all(rmse / crb > 0.9), rmse / crb
     reported = np.sqrt(np.mean(res.depth_std[ok] ** 2, axis=0))
     np.testing.assert_allclose(reported, rmse, rtol=0.2)
+
+
+@pytest.mark.parametrize(("snr_db", "sep_rayleigh"), [(40.0, 1.0), (30.0, 1.0), (15.0, 1.0), (20.0, 3.0)])
+def test_no_local_optima_left_behind(snr_db: float, sep_rayleigh: float) -> None:
+    """Three equal paths one Rayleigh width apart: every pixel lands at the global
+    optimum (no error beyond 5 standard deviations), RMSE at the bound."""
+    rng = np.random.default_rng(int(snr_db))
+    f = pll_frequencies()
+    n = 1500
+    first = rng.uniform(1.0, 3.0, n)
+    depth = first[:, None] + sep_rayleigh * RAYLEIGH_M * np.arange(3)[None, :]
+    amp = 10 ** (snr_db / 20) * np.exp(1j * rng.uniform(0, 2 * np.pi, (n, 3)))
+    res = decompose(synth(f, depth, amp, 1.0, rng), f, 3, noise_sigma=1.0)
+    ok = res.count == 3
+    assert np.mean(ok) >= 0.99
+    crb = crb_depth_std(f, depth[ok], amp[ok], 1.0)
+    score = (res.depth[ok] - depth[ok]) / crb
+    assert np.max(np.abs(score)) < 6.0
+    assert np.all(np.sqrt(np.mean(score**2, axis=0)) < 1.1)

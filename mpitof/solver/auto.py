@@ -167,7 +167,12 @@ def solve_block(
             suspect = ok & (ref.residual > thr[k][idx]) & (ref.residual < band)
             if suspect.any():
                 sel = np.flatnonzero(suspect)
-                better = _polish(model, sub.take(sel), ref.take(sel), sigma2[idx[sel]], max_iter)
+                p_block, p_ref, p_s2 = sub.take(sel), ref.take(sel), sigma2[idx[sel]]
+
+                def polish(part: slice, pb=p_block, pr=p_ref, ps=p_s2):
+                    return _polish(model, pb.take(part), pr.take(part), ps[part], max_iter)
+
+                better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
                 ref = ref.put(sel, better)
         target.store(
             idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],

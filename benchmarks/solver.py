@@ -1,0 +1,229 @@
+"""The sparse solver against its targets: speed, accuracy against the Cramer-Rao
+bound, honest error bars, and cost that follows scene complexity.
+
+    python benchmarks/solver.py            # full run (a few minutes)
+    python benchmarks/solver.py --quick    # a short run
+
+For each method (the default ``auto`` and the paper's ``omp`` with L = 62832) at
+several SNRs and separations of three paths, the run prints:
+
+* run time per full 160 x 120 x 77 frame (``omp`` is timed on a subset of the
+  pixels and scaled: it takes minutes per frame);
+* depth RMSE per path, and RMSE / CRB per path, with the CRB from the Fisher
+  information at the true parameters of every pixel (RMS over pixels);
+* the reported ``depth_std`` (RMS) over the empirical RMSE.
+
+Then the speed of the paper's scene from the emulator (both methods, same run),
+the ratio of a 90 %-single-path frame to an all-three-path frame, and a PNG of run
+time against error.  SNR is per path and per sample, ``|a|^2 / E|n|^2``; all three
+paths have the same SNR.  Targets (issue 4): ``auto`` <= 0.5 s per K = 3 frame on
+two cores, >= 100x faster than ``omp``, RMSE <= 1.1 CRB at >= 15 dB and >= 1
+Rayleigh, ``depth_std`` within 20 % of the RMSE, 90 %-single >= 2x faster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from mpitof.constants import BASE_FREQUENCY_HZ, SPEED_OF_LIGHT_M_S
+from mpitof.emulator.pll import best_setting
+from mpitof.emulator.response import SystemResponse
+from mpitof.emulator.scene import Scene
+from mpitof.emulator.sensor import SensorModel
+from mpitof.solver import crb_depth_std, decompose, estimate_noise_sigma, phasors
+
+FRAME = (120, 160)
+N_PIXELS = FRAME[0] * FRAME[1]
+RAYLEIGH_M = SPEED_OF_LIGHT_M_S / (2 * BASE_FREQUENCY_HZ * 77)
+FREQ = np.array([best_setting(round(n * BASE_FREQUENCY_HZ), 50_000_000).frequency_hz for n in range(1, 78)])
+SIGMA = 1.0
+
+
+def three_paths(rng: np.random.Generator, pixels: int, snr_db: float, sep_rayleigh: float):
+    """Three paths ``sep`` Rayleigh apart (first at 1-3 m), equal SNR, random phases."""
+    first = rng.uniform(1.0, 3.0, pixels)
+    depth = first[:, None] + sep_rayleigh * RAYLEIGH_M * np.arange(3)[None, :]
+    amp = 10 ** (snr_db / 20) * SIGMA * np.exp(1j * rng.uniform(0, 2 * np.pi, (pixels, 3)))
+    return depth, amp
+
+
+def synth(rng: np.random.Generator, depth: np.ndarray, amp: np.ndarray) -> np.ndarray:
+    d = np.nan_to_num(depth)
+    a = np.where(np.isfinite(depth), amp, 0.0)
+    z = np.einsum("pk,pkf->pf", a, np.exp(1j * (4 * np.pi / SPEED_OF_LIGHT_M_S) * d[..., None] * FREQ))
+    noise = rng.standard_normal(z.shape) + 1j * rng.standard_normal(z.shape)
+    return z + SIGMA / np.sqrt(2) * noise
+
+
+def timed(fn, repeat: int):
+    best, out = np.inf, None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+def accuracy(res, depth: np.ndarray, amp: np.ndarray) -> dict:
+    found = res.count == 3
+    if not found.any():
+        return {"found": 0.0, "rmse": np.full(3, np.nan), "ratio": np.full(3, np.nan),
+                "std_ratio": np.full(3, np.nan)}
+    err = res.depth[found] - depth[found]
+    rmse = np.sqrt(np.mean(err**2, axis=0))
+    crb = np.sqrt(np.mean(crb_depth_std(FREQ, depth[found], amp[found], SIGMA) ** 2, axis=0))
+    std = np.sqrt(np.mean(res.depth_std[found] ** 2, axis=0))
+    return {"found": float(found.mean()), "rmse": rmse, "ratio": rmse / crb, "std_ratio": std / rmse}
+
+
+def sweep_table(args, rng: np.random.Generator) -> list[dict]:
+    rows = []
+    print("\n== Accuracy and speed per configuration (three paths, SNR per path) ==")
+    print(f"{'method':6} {'SNR':>4} {'sep':>4} {'s/frame':>8} {'found':>6}  "
+          f"{'RMSE per path [mm]':>26}  {'RMSE/CRB per path':>20}  {'depth_std/RMSE':>17}")
+    for snr in args.snr:
+        for sep in args.sep:
+            depth, amp = three_paths(rng, args.pixels, snr, sep)
+            z = synth(rng, depth, amp)
+            for method in ("auto", "omp"):
+                if method == "omp" and not args.omp_configs:
+                    continue
+                if method == "auto":
+                    t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=SIGMA), args.repeat)
+                    per_frame = t * N_PIXELS / args.pixels
+                else:
+                    sub = slice(0, args.omp_pixels)
+                    t, res = timed(
+                        lambda: decompose(z[sub], FREQ, 3, method="omp", noise_sigma=SIGMA), 1
+                    )
+                    per_frame = t * N_PIXELS / args.omp_pixels
+                    depth_s, amp_s = depth[sub], amp[sub]
+                acc = accuracy(res, depth if method == "auto" else depth_s,
+                               amp if method == "auto" else amp_s)
+                rows.append({"method": method, "snr": snr, "sep": sep, "time": per_frame, **acc})
+                print(f"{method:6} {snr:4.0f} {sep:4.1f} {per_frame:8.3f} {acc['found']:6.3f}  "
+                      f"{_fmt(acc['rmse'] * 1e3, 8.2)}  {_fmt(acc['ratio'], 6.2)}  "
+                      f"{_fmt(acc['std_ratio'], 5.2)}")
+    return rows
+
+
+def _fmt(values: np.ndarray, spec: float) -> str:
+    w, p = str(spec).split(".")
+    return " ".join(f"{v:{w}.{p}f}" for v in values)
+
+
+def paper_speed(args) -> dict:
+    print("\n== The paper's scene (emulator, 47 ms, no system response), full frame ==")
+    model = SensorModel(Scene.load("paper"), seed=1, response=SystemResponse.none())
+    raw = np.stack([model.render(f, 47_000.0, frequency_index=i) for i, f in enumerate(FREQ)])
+    z = phasors(raw)
+    t_sigma, sigma = timed(lambda: estimate_noise_sigma(raw), args.repeat)
+    out = {}
+    for workers in (1, 2):
+        t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=sigma, workers=workers), args.repeat)
+        out[f"auto_w{workers}"] = t
+    t_none, _ = timed(lambda: decompose(z, FREQ, 3), 1)
+    # OMP on a subset from both halves (three and two paths), scaled to the frame.
+    cols = args.omp_pixels // 4
+    zs = np.concatenate([z[:2, :cols], z[:2, -cols:]], axis=1)
+    ss = np.concatenate([sigma[:2, :cols], sigma[:2, -cols:]], axis=1)
+    t_omp, _ = timed(lambda: decompose(zs, FREQ, 3, method="omp", noise_sigma=ss), 1)
+    omp_frame = t_omp * N_PIXELS / zs[..., 0].size
+    width = res.count.shape[1]
+    left = np.mean(res.count[:, : width // 2] == 3)
+    right = np.mean(res.count[:, width // 2 :] == 2)
+    print(f"estimate_noise_sigma(raw)             {t_sigma:8.3f} s")
+    print(f"auto, noise from raw, 1 worker        {out['auto_w1']:8.3f} s/frame")
+    print(f"auto, noise from raw, 2 workers       {out['auto_w2']:8.3f} s/frame")
+    print(f"auto, noise estimated from residuals  {t_none:8.3f} s/frame")
+    print(f"omp (L = 62832), {zs[..., 0].size} pixels, scaled  {omp_frame:8.1f} s/frame")
+    best = min(out.values())
+    print(f"speed-up auto / omp                   {omp_frame / best:8.0f} x")
+    print(f"counts: left half == 3 {left:.4f}, right half == 2 {right:.4f}")
+    print(f"sweep capture time 77 x 47 ms = {77 * 0.047:.2f} s; auto is "
+          f"{77 * 0.047 / best:.0f} x faster than capture")
+    return {"auto": best, "omp": omp_frame}
+
+
+def complexity_ratio(args, rng: np.random.Generator) -> float:
+    print("\n== Cost follows complexity: 90 % single-path frame vs all-three-path frame ==")
+    times = {}
+    for name, frac_three in (("all three paths", 1.0), ("90 % single path", 0.1)):
+        depth, amp = three_paths(rng, N_PIXELS, 25.0, 1.5)
+        single = rng.random(N_PIXELS) >= frac_three
+        depth[single, 1:] = np.nan
+        z = synth(rng, depth, amp)
+        t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=SIGMA), args.repeat)
+        expected = np.where(single, 1, 3)
+        times[name] = t
+        print(f"{name:18} {t:8.3f} s/frame   count correct {np.mean(res.count == expected):.4f}")
+    ratio = times["all three paths"] / times["90 % single path"]
+    print(f"ratio {ratio:.2f} x")
+    return ratio
+
+
+def figure(rows: list[dict], path: Path) -> None:
+    fig = Figure(figsize=(7.0, 4.2))
+    ax = fig.subplots()
+    for method, marker in (("auto", "o"), ("omp", "s")):
+        pts = [r for r in rows if r["method"] == method and np.isfinite(r["rmse"]).all()]
+        if not pts:
+            continue
+        t = [r["time"] for r in pts]
+        e = [float(np.sqrt(np.mean(r["rmse"] ** 2))) * 1e3 for r in pts]
+        sc = ax.scatter(t, e, c=[r["snr"] for r in pts], cmap="viridis", marker=marker,
+                        label=method, edgecolors="k", vmin=10, vmax=40)
+    fig.colorbar(sc, ax=ax, label="SNR per path [dB]")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("run time per 160 x 120 x 77 frame [s]")
+    ax.set_ylabel("depth RMSE over the three paths [mm]")
+    ax.set_title("solver: run time against error")
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110)
+    print(f"\nwrote {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer configurations, one repeat")
+    parser.add_argument("--out", type=Path, default=Path("out/solver-benchmark.png"))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    if args.quick:
+        args.snr, args.sep = [15.0, 30.0], [1.0, 2.0]
+        args.pixels, args.omp_pixels, args.repeat = 4000, 16, 1
+    else:
+        args.snr, args.sep = [10.0, 15.0, 20.0, 30.0, 40.0], [0.5, 1.0, 1.5, 2.0, 3.0]
+        args.pixels, args.omp_pixels, args.repeat = N_PIXELS, 48, 3
+    args.omp_configs = True
+    rng = np.random.default_rng(args.seed)
+    print(f"cpu count {os.cpu_count()}; numpy {np.__version__}; BLAS threads not controlled "
+          "(threadpoolctl not installed)")
+    rows = sweep_table(args, rng)
+    speed = paper_speed(args)
+    ratio = complexity_ratio(args, rng)
+    figure(rows, args.out)
+    print("\n== Against the targets ==")
+    ok = [r for r in rows if r["method"] == "auto" and r["snr"] >= 15 and r["sep"] >= 1.0]
+    worst = max(float(np.max(r["ratio"])) for r in ok) if ok else float("nan")
+    std_dev = max(float(np.max(np.abs(r["std_ratio"] - 1))) for r in ok) if ok else float("nan")
+    print(f"auto s per K=3 paper frame   {speed['auto']:.3f}   (target <= 0.5)")
+    print(f"auto / omp speed-up          {speed['omp'] / speed['auto']:.0f} x   (target >= 100)")
+    print(f"worst RMSE/CRB (>=15 dB, >=1 R) {worst:.3f}   (target <= 1.1)")
+    print(f"worst |depth_std/RMSE - 1|   {std_dev:.3f}   (target <= 0.2)")
+    print(f"90 %-single speed ratio      {ratio:.2f} x   (target >= 2)")
+
+
+if __name__ == "__main__":
+    main()
