@@ -20,6 +20,19 @@ asymptotic (local linearisation of the fit); the measured rates match it (see
 When no noise level is given, each pixel's own residual after the largest fit
 stands in for it (:func:`sigma2_from_residual`), which turns the rule into a
 likelihood-ratio test against the largest model.
+
+Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB):
+
+=============================  ==================  =================
+                               sigma given         sigma estimated
+=============================  ==================  =================
+spurious path (0, 1, 2 paths)  0.08, 0.07, 0.13 %  0 of 60,000
+weak 2nd path found, -6 dB     17 %                26 %
+weak 2nd path found, -3 dB     74 %                95 %
+weak 2nd path found, 0 dB      100 %               100 %
+=============================  ==================  =================
+
+(dB: per-sample SNR ``|a|^2 / sigma^2`` of the weak path beside one at 20 dB.)
 """
 
 from __future__ import annotations
