@@ -139,6 +139,21 @@ def solve_block(
         target = out if known else BlockResult.empty(kmax, size)
         if not known:
             stages.append(target)
+        if known:
+            # A residual a little above the noise may be a local optimum, not a
+            # missing path: re-detect each path against the others (cyclic
+            # re-detection) before concluding.
+            band = np.inf if k == kmax else POLISH_BAND * thr[k][idx]
+            suspect = (ref.residual > thr[k][idx]) & (ref.residual < band)
+            if suspect.any():
+                sel = np.flatnonzero(suspect)
+                p_block, p_ref, p_s2 = sub.take(sel), ref.take(sel), sigma2[idx[sel]]
+
+                def polish(part: slice, pb=p_block, pr=p_ref, ps=p_s2):
+                    return _polish(model, pb.take(part), pr.take(part), ps[part], max_iter)
+
+                better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
+                ref = ref.put(sel, better)
         degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) if k > 1 else None
         if degenerate is not None and degenerate.any():
             sel = np.flatnonzero(degenerate)
@@ -159,21 +174,6 @@ def solve_block(
             out.merged[where] = True
             last_stage[where] = k - 1
         ok = np.ones(idx.size, dtype=bool) if degenerate is None else ~degenerate
-        if known:
-            # A residual a little above the noise may be a local optimum, not a
-            # missing path: re-detect each path against the others (cyclic
-            # re-detection) before concluding.
-            band = np.inf if k == kmax else POLISH_BAND * thr[k][idx]
-            suspect = ok & (ref.residual > thr[k][idx]) & (ref.residual < band)
-            if suspect.any():
-                sel = np.flatnonzero(suspect)
-                p_block, p_ref, p_s2 = sub.take(sel), ref.take(sel), sigma2[idx[sel]]
-
-                def polish(part: slice, pb=p_block, pr=p_ref, ps=p_s2):
-                    return _polish(model, pb.take(part), pr.take(part), ps[part], max_iter)
-
-                better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
-                ref = ref.put(sel, better)
         target.store(
             idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],
             ref.converged[ok],
@@ -234,6 +234,8 @@ def _polish(
         theta0[i] = strongest_peak(model, resid)
         trial = refine(model, block, theta0, sigma2=sigma2, max_iter=max_iter)
         gain = trial.residual < best.residual
+        if k > 1:
+            gain &= ~_degenerate(model, trial.theta, trial.a, block, trial.residual)
         if gain.any():
             best = best.put(np.flatnonzero(gain), trial.take(np.flatnonzero(gain)))
     return best
