@@ -32,7 +32,7 @@ from clihelp import cli_env
 from clihelp import mpitof as run_cli
 from mpitof.capture.sweep import load_sweep
 from mpitof.constants import BASE_FREQUENCY_HZ
-from mpitof.daemon.client import DaemonClient
+from mpitof.daemon.client import DaemonClient, probe_socket
 from mpitof.errors import DaemonError
 
 #: How long a test waits for anything the daemon should do (a functional bound, not a benchmark).
@@ -126,7 +126,11 @@ class Daemon:
         start = time.monotonic()
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
-        code = self.proc.wait(timeout=timeout)
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"the daemon did not stop within {timeout} s:\n{self.log()}") from None
         return code, time.monotonic() - start
 
     def kill(self) -> None:
@@ -171,7 +175,7 @@ def start_daemon(
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise AssertionError(f"the daemon exited with {proc.returncode}:\n{daemon.log()}")
-        if daemon.socket.is_socket():
+        if daemon.socket.is_socket() and probe_socket(daemon.socket) == "accepting":
             with daemon.client(timeout_s=2.0) as client, contextlib.suppress(DaemonError):
                 client.ping()
                 return daemon

@@ -11,6 +11,7 @@ the HTTP status and the error code of the JSON answer.
 from __future__ import annotations
 
 import errno
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -133,6 +134,24 @@ def _reason(exc: BaseException) -> str:
     return str(exc) or type(exc).__name__
 
 
+def probe_socket(path: Path) -> str:
+    """Whether something accepts on the Unix socket ``path``: ``"accepting"``,
+    ``"refused"`` (a stale socket, or none), or ``"denied"`` (no permission).
+
+    A plain connect, closed at once; httpcore leaks the socket of a refused
+    connection, so clients look before they ask.
+    """
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(2.0)
+    try:
+        probe.connect(str(path))
+    except OSError as exc:
+        return "denied" if exc.errno in (errno.EACCES, errno.EPERM) else "refused"
+    finally:
+        probe.close()
+    return "accepting"
+
+
 def find_daemon(config: Config, *, path: Path | None = None, timeout_s: float = 10.0) -> DaemonClient | None:
     """A client of the daemon that owns ``config``'s device, or None when none runs.
 
@@ -149,33 +168,24 @@ def find_daemon(config: Config, *, path: Path | None = None, timeout_s: float = 
     path = path or socket_path(config)
     if not path.is_socket():
         return None
+    state = probe_socket(path)
+    if state == "refused":
+        return None
+    refusal = (
+        f"a capture daemon runs at {path} but refuses you (%s); ask to join its group, "
+        "or pass --no-daemon and another --device"
+    )
+    if state == "denied":
+        raise DaemonError(refusal % "permission denied on the socket", code="forbidden")
     client = DaemonClient(path, timeout_s=timeout_s)
     try:
         info = client.ping()
     except DaemonError as exc:
         client.close()
-        if exc.status_code == 403 or _permission_denied(path):
-            raise DaemonError(
-                f"a capture daemon runs at {path} but refuses you: {exc}; ask to join its group, "
-                "or pass --no-daemon and another --device",
-                status_code=exc.status_code,
-                code="forbidden",
-            ) from None
+        if exc.status_code == 403:
+            raise DaemonError(refusal % exc, status_code=403, code="forbidden") from None
         return None
     if config.device_configured and info.get("device_url") != config.device_url:
         client.close()
         return None
     return client
-
-
-def _permission_denied(path: Path) -> bool:
-    import socket as _socket
-
-    probe = _socket.socket(_socket.AF_UNIX, _socket.SOCK_STREAM)
-    try:
-        probe.connect(str(path))
-    except OSError as exc:
-        return exc.errno in (errno.EACCES, errno.EPERM)
-    finally:
-        probe.close()
-    return False

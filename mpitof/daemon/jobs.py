@@ -84,11 +84,15 @@ class Run:
     """The file exists with some frames: the next attempt resumes it."""
     stalled_attempts: int = dataclasses.field(default=0, compare=False)
     """Device errors in a row without a new frame (not journaled)."""
+    detach: bool = dataclasses.field(default=False, compare=False)
+    """A failed write left this process holding a broken HDF5 handle on the file:
+    copy it to a new inode before resuming (not journaled)."""
 
     def record(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["path"] = str(self.path)
         data.pop("stalled_attempts")
+        data.pop("detach")
         return data
 
     @classmethod

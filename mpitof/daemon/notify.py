@@ -46,7 +46,7 @@ class Notifier:
         -------
         bool
             False when disabled or when the datagram could not be sent (systemd
-            gone); notifications never raise.
+            gone, or its queue full); notifications never raise or block.
         """
         if self._address is None:
             return False
@@ -54,6 +54,9 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # Never wait: a reader that does not keep up must not stall the daemon
+                # (the notification is dropped instead).
+                self._sock.setblocking(False)
             self._sock.sendto(text.encode(), self._address)
         except OSError:
             return False

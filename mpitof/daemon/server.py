@@ -26,6 +26,7 @@ import os
 import signal
 import socket
 import stat
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,10 +44,11 @@ from mpitof.daemon.notify import Notifier
 from mpitof.daemon.security import Peer, PeerPolicy, peer_credentials, read_token, resolve_group
 from mpitof.daemon.service import CaptureService
 from mpitof.daemon.state import Journal
+from mpitof.daemon.writer import damaged_handles
 from mpitof.errors import ConfigError, DaemonError
 
-#: Seconds between ``STATUS=`` updates to systemd.
-_STATUS_PERIOD_S = 2.0
+#: Shortest time between two ``STATUS=`` updates to systemd, seconds (sent when it changes).
+_STATUS_PERIOD_S = 0.5
 #: A peer whose credentials could not be read: refused by every policy.
 _UNKNOWN_PEER = Peer(pid=-1, uid=-1, gid=-1, groups=frozenset())
 
@@ -335,6 +337,12 @@ def run_daemon(config: Config, *, notifier: Notifier | None = None) -> int:
         lock.release()
         log_event("stopped", clean=clean)
         notifier.close()
+    if damaged_handles():
+        # Every file is consistent on disk; only HDF5 objects damaged by a failed
+        # write (full disk) remain in memory, and the interpreter's teardown would
+        # free them and crash (see mpitof.daemon.writer).
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

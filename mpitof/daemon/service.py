@@ -52,6 +52,7 @@ from mpitof.daemon.models import (
 from mpitof.daemon.security import PathRefused, resolve_output_path
 from mpitof.daemon.state import Journal, scan_incomplete
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
+from mpitof.daemon.writer import detach_file, reopen_sweep, start_sweep
 from mpitof.errors import (
     CalibrationError,
     CaptureInterrupted,
@@ -168,15 +169,17 @@ class CaptureService:
         self._solver_thread.start()
 
     def request_stop(self) -> None:
-        """Begin the shutdown: the frame in flight is finished, then everything stops."""
-        with self._lock:
-            if self._stopping.is_set():
-                return
-            self._stopping.set()
-            if self._current_stop is not None:
-                self._current_stop.set()
-            self._wake.notify_all()
-            self._solve_wake.notify_all()
+        """Begin the shutdown: the frame in flight is finished, then everything stops.
+
+        Safe in a signal handler: it takes no lock (``_run_job`` checks the flag after
+        publishing its stop event, so one of the two always sees the other).
+        """
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        current = self._current_stop
+        if current is not None:
+            current.set()
         log_event("stopping")
 
     @property
@@ -193,6 +196,9 @@ class CaptureService:
             True if both threads ended in time (every file closed consistently).
         """
         self.request_stop()
+        with self._lock:
+            self._wake.notify_all()
+            self._solve_wake.notify_all()
         deadline = time.monotonic() + timeout_s
         for thread in (self._capture_thread, self._solver_thread):
             if thread.is_alive():
@@ -801,7 +807,8 @@ class CaptureService:
 
     def _run_job(self, job: Job) -> None:
         """One capture attempt of the current (or a new) sweep of ``job``."""
-        from mpitof.capture.sweep import resume_sweep, run_sweep
+        from mpitof.capture.store import STATUS_COMPLETE
+        from mpitof.capture.sweep import run_sweep
 
         with self._lock:
             run = job.current_run
@@ -830,6 +837,13 @@ class CaptureService:
             run.frames_done = on_disk
             self._journal_job(job)
             camera = self._camera
+        if run.detach:
+            try:
+                detach_file(run.path)
+            except OSError as exc:
+                self._after_attempt(job, run, "storage", StorageError(f"cannot copy {run.path}: {exc.strerror}"), on_disk)
+                return
+            run.detach = False
         log_event(
             "sweep_resumed" if run.needs_resume else "sweep_started",
             job=job.id, run=run.number, path=str(run.path), frames_on_disk=on_disk, attempt=run.attempts,
@@ -854,17 +868,14 @@ class CaptureService:
         outcome, error = "complete", None
         try:
             if run.needs_resume:
-                resume_sweep(camera, run.path, progress=progress, stop=stop)
+                writer, indices, t_us = reopen_sweep(camera, run.path)
+                if not indices:
+                    writer.finish(STATUS_COMPLETE)
             else:
-                run_sweep(
-                    camera,
-                    job.plan.frequency_index,
-                    job.plan.integration_time_us,
-                    path=run.path,
-                    config=self._file_config(job),
-                    progress=progress,
-                    stop=stop,
-                )
+                indices, t_us = job.plan.frequency_index, job.plan.integration_time_us
+                writer = start_sweep(camera, indices, t_us, run.path, self._file_config(job))
+            if indices:
+                run_sweep(camera, indices, t_us, writer=writer, progress=progress, stop=stop)
         except CaptureInterrupted as exc:
             outcome, error = "interrupted", exc
         except DeviceError as exc:
@@ -957,10 +968,9 @@ class CaptureService:
             elif outcome == "storage":
                 self.counters.storage_errors += 1
                 if run is not None:
-                    found = _file_status(run.path)
-                    run.needs_resume = found is not None
-                    if found is not None:
-                        run.frames_done = found[1]
+                    # Do not open the file here: this process still holds the writer's
+                    # broken handle on it (see _detach_file).
+                    run.needs_resume = run.detach = run.path.exists()
                     run.state = "pending"
                 self._paused = True
                 self._pause_reason = f"storage error: {message}"
