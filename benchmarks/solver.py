@@ -28,6 +28,7 @@ import os
 import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -172,21 +173,29 @@ def complexity_ratio(args, rng: np.random.Generator) -> float:
 def figure(rows: list[dict], path: Path) -> None:
     fig = Figure(figsize=(7.0, 4.2))
     ax = fig.subplots()
+    norm = matplotlib.colors.Normalize(vmin=10, vmax=40)
+    cmap = matplotlib.colormaps["viridis"]
     for method, marker in (("auto", "o"), ("omp", "s")):
         pts = [r for r in rows if r["method"] == method and np.isfinite(r["rmse"]).all()]
-        if not pts:
-            continue
-        t = [r["time"] for r in pts]
-        e = [float(np.sqrt(np.mean(r["rmse"] ** 2))) * 1e3 for r in pts]
-        sc = ax.scatter(t, e, c=[r["snr"] for r in pts], cmap="viridis", marker=marker,
-                        label=method, edgecolors="k", vmin=10, vmax=40)
-    fig.colorbar(sc, ax=ax, label="SNR per path [dB]")
+        for resolved in (True, False):
+            sel = [r for r in pts if (r["sep"] >= 1.0) == resolved]
+            if not sel:
+                continue
+            t = [r["time"] for r in sel]
+            e = [float(np.sqrt(np.mean(r["rmse"] ** 2))) * 1e3 for r in sel]
+            colors = [cmap(norm(r["snr"])) for r in sel]
+            label = f"{method}, {'>= 1' if resolved else '< 1'} Rayleigh"
+            if resolved:
+                ax.scatter(t, e, c=colors, marker=marker, edgecolors="k", label=label)
+            else:
+                ax.scatter(t, e, facecolors="none", edgecolors=colors, marker=marker, label=label)
+    fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="SNR per path [dB]")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("run time per 160 x 120 x 77 frame [s]")
     ax.set_ylabel("depth RMSE over the three paths [mm]")
     ax.set_title("solver: run time against error")
-    ax.legend(frameon=False)
+    ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
