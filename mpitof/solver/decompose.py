@@ -168,7 +168,7 @@ def decompose(
     h = _check_calibration(calibration, n_freq)
     excl = _check_mask(mask, z.shape)
 
-    model = _model(grid, None if h is None else np.abs(h) ** 2)
+    model = _model(grid, None if h is None else np.abs(h) ** 2, frequency_rtol)
     out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
 
     pool = ThreadPoolExecutor(max_workers=n_workers) if n_workers > 1 else None
@@ -218,20 +218,18 @@ def decompose(
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_model(key: bytes, weights_key: bytes | None, f0: float) -> SweepModel:
+def _cached_model(key: bytes, weights_key: bytes | None, f0: float, rtol: float) -> SweepModel:
     freq = np.frombuffer(key, dtype=np.float64)
     weights = None if weights_key is None else np.frombuffer(weights_key, dtype=np.float64)
-    return SweepModel(FrequencyGrid.from_frequencies(freq, base_frequency_hz=f0), weights=weights)
+    grid = FrequencyGrid.from_frequencies(freq, base_frequency_hz=f0, frequency_rtol=rtol)
+    return SweepModel(grid, weights=weights)
 
 
-def _model(grid: FrequencyGrid, weights: np.ndarray | None) -> SweepModel:
+def _model(grid: FrequencyGrid, weights: np.ndarray | None, rtol: float) -> SweepModel:
     """The sweep model for a grid, reused across calls (its tables cost ~20 ms)."""
     key = np.ascontiguousarray(grid.frequency_hz, dtype=np.float64).tobytes()
     wkey = None if weights is None else np.ascontiguousarray(weights, dtype=np.float64).tobytes()
-    model = _cached_model(key, wkey, grid.base_frequency_hz)
-    if model.grid.step != grid.step or model.grid.span != grid.span:  # other rtol, same grid
-        return SweepModel(grid, weights=weights)
-    return model
+    return _cached_model(key, wkey, grid.base_frequency_hz, float(rtol))
 
 
 class _Output:
