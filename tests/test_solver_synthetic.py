@@ -222,3 +222,17 @@ def test_per_pixel_noise_sigma_is_used_and_reported() -> None:
     res = decompose(synth(f, depth, amp, sigma, rng), f, 3, noise_sigma=sigma)
     np.testing.assert_allclose(res.noise_sigma, sigma)
     assert np.all(res.count == 2)
+
+
+def test_one_pixel_no_pixels_and_a_loose_grid() -> None:
+    f = nominal_frequencies()
+    depth, amp = np.array([[3.0, 9.0]]), np.array([[10.0, 5.0j]])
+    one = decompose(synth(f, depth, amp)[0], f, 2, noise_sigma=TINY_SIGMA)
+    assert one.depth.shape == (2,) and one.count.shape == () and one.count == 2
+    np.testing.assert_allclose(one.depth, [3.0, 9.0], atol=1e-6)
+    none = decompose(np.zeros((0, 4, f.size), dtype=complex), f, 2, noise_sigma=1.0)
+    assert none.depth.shape == (0, 4, 2) and none.count.shape == (0, 4)
+    # Frequencies 0.4 % off the grid: accepted with a looser tolerance, still exact.
+    off = f * 1.004
+    res = decompose(synth(off, depth, amp), off, 2, noise_sigma=TINY_SIGMA, frequency_rtol=0.01)
+    np.testing.assert_allclose(res.depth, depth, atol=1e-6)
