@@ -33,10 +33,9 @@ from pathlib import Path
 from typing import Any
 
 from mpitof import __version__
-from mpitof.config import Config, parse_frequencies
-from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
+from mpitof.config import Config
 from mpitof.daemon import metrics
-from mpitof.daemon.jobs import Job, Plan, Run, Solve
+from mpitof.daemon.jobs import Job, Run
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.models import (
     DaemonStatus,
@@ -49,15 +48,16 @@ from mpitof.daemon.models import (
     SweepList,
     SweepRequest,
 )
+from mpitof.daemon.plans import explicit_output, file_status, refuse, resolve_plan
+from mpitof.daemon.recovery import recover
 from mpitof.daemon.security import PathRefused, resolve_output_path
-from mpitof.daemon.state import Journal, scan_incomplete
+from mpitof.daemon.state import Journal
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
 from mpitof.daemon.writer import detach_file, reopen_sweep, start_sweep
 from mpitof.errors import (
     CalibrationError,
     CaptureInterrupted,
     ConfigError,
-    DaemonError,
     DeviceError,
     MpitofError,
     SettingError,
@@ -68,24 +68,6 @@ from mpitof.errors import (
 _IDLE_WAIT_S = 0.5
 
 CameraFactory = Callable[[], Any]
-
-
-def _refuse(status: int, code: str, message: str) -> DaemonError:
-    return DaemonError(message, status_code=status, code=code)
-
-
-def _file_status(path: Path) -> tuple[str, int, int] | None:
-    """``(status, captured, planned)`` of a sweep file, or None if it is not one."""
-    from mpitof.capture.store import open_sweep_file
-
-    try:
-        with open_sweep_file(path) as h5:
-            status = h5["entry"].attrs.get("status", "")
-            status = status.decode() if isinstance(status, bytes) else str(status)
-            captured = h5["entry/sweep/captured"][...]
-            return status, int(captured.sum()), int(captured.size)
-    except (StorageError, OSError, KeyError):
-        return None
 
 
 class CaptureService:
@@ -241,20 +223,30 @@ class CaptureService:
             503 (``stopping``).
         """
         if self.stopping:
-            raise _refuse(503, "stopping", "the daemon is stopping; submit again after it restarts")
-        plan, resume_run = self._resolve(request)
+            raise refuse(503, "stopping", "the daemon is stopping; submit again after it restarts")
+        with self._lock:
+            device = dict(self._device)
+            claimed = self._claimed_paths()
+        plan, resume_run = resolve_plan(
+            request,
+            config=self.config,
+            data_root=self.data_root,
+            device=device,
+            calibration=self._calibration,
+            claimed=claimed,
+        )
         with self._lock:
             if len(self._queue) >= self.settings.queue_size:
                 self.counters.refused_queue_full += 1
-                raise _refuse(
+                raise refuse(
                     429,
                     "queue_full",
                     f"the queue is full ({self.settings.queue_size} plans waiting); retry after a sweep finishes",
                 )
             claimed = self._claimed_paths()
-            wanted = resume_run.path if resume_run else self._explicit_path(plan)
+            wanted = resume_run.path if resume_run else explicit_output(self.data_root, plan)
             if wanted is not None and wanted in claimed:
-                raise _refuse(409, "exists", f"{wanted} is already claimed by queued plan {claimed[wanted]}")
+                raise refuse(409, "exists", f"{wanted} is already claimed by queued plan {claimed[wanted]}")
             job = Job(id=self._next_id, plan=plan, label=request.label, submitted_time=time.time())
             self._next_id += 1
             if resume_run is not None:
@@ -305,7 +297,7 @@ class CaptureService:
         with self._lock:
             job = self._job(job_id)
             if job.final:
-                raise _refuse(409, "conflict", f"sweep {job_id} has already ended ({job.state})")
+                raise refuse(409, "conflict", f"sweep {job_id} has already ended ({job.state})")
             job.cancel_requested = True
             if job is self._current:
                 if self._current_stop is not None:
@@ -422,104 +414,7 @@ class CaptureService:
                 start_time_s=self.start_time,
             )
 
-    # ------------------------------------------------------------------ validation
-
-    def _resolve(self, request: SweepRequest) -> tuple[Plan, Run | None]:
-        """Fill in the defaults and check the plan against the board and the data root."""
-        solver = self.config.solver
-        solve = solver.enabled if request.solve is None else request.solve
-        k = request.max_components or solver.max_components
-        method = request.method or solver.method
-        if request.resume is not None:
-            return self._resolve_resume(request, solve=solve, k=k, method=method)
-        with self._lock:
-            info = dict(self._device)
-        top = int(info.get("max_frequency_index") or MAX_FREQUENCY_INDEX)
-        spec = request.frequencies if request.frequencies is not None else self.config.sweep.frequencies
-        try:
-            indices = parse_frequencies(spec, max_index=top)
-        except ConfigError as exc:
-            raise _refuse(400, "invalid_plan", str(exc)) from None
-        t_us = request.integration_time_us or self.config.sweep.integration_time_us
-        lo = float(info.get("min_integration_time_us") or MIN_INTEGRATION_TIME_US)
-        hi = float(info.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
-        if not lo <= t_us <= hi:
-            raise _refuse(
-                400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us"
-            )
-        if solve and len(indices) < 2 * k + 1:
-            raise _refuse(
-                400,
-                "invalid_plan",
-                f"{k} components need at least {2 * k + 1} frequencies (2K+1), the plan has {len(indices)}; "
-                "lower max_components or set solve=false",
-            )
-        if solve and self._calibration is not None and info.get("serial_number"):
-            from mpitof.calibration import check_plan
-
-            try:
-                check_plan(self._calibration, serial_number=info["serial_number"], frequency_index=indices)
-            except CalibrationError as exc:
-                raise _refuse(400, "invalid_plan", str(exc)) from None
-        if request.output is not None:
-            directory = request.output.endswith("/")
-            try:
-                path = resolve_output_path(self.data_root, request.output, directory=directory)
-            except PathRefused as exc:
-                raise _refuse(403, "path_refused", str(exc)) from None
-            if not directory and os.path.lexists(path):
-                raise _refuse(409, "exists", f"{request.output} already exists in the data root; sweeps are never overwritten")
-        plan = Plan(
-            frequencies=spec,
-            frequency_index=indices,
-            integration_time_us=float(t_us),
-            repeat=None if request.continuous else request.repeat,
-            interval_s=float(request.interval_s),
-            solve=bool(solve),
-            max_components=int(k),
-            method=str(method),
-            output=request.output,
-        )
-        return plan, None
-
-    def _resolve_resume(self, request: SweepRequest, *, solve: bool, k: int, method: str) -> tuple[Plan, Run]:
-        assert request.resume is not None
-        try:
-            path = resolve_output_path(self.data_root, request.resume)
-        except PathRefused as exc:
-            raise _refuse(403, "path_refused", str(exc)) from None
-        found = _file_status(path)
-        if found is None:
-            raise _refuse(400, "invalid_plan", f"{request.resume} is not an mpitof sweep file in the data root")
-        status, captured, planned = found
-        if status == "complete":
-            raise _refuse(409, "conflict", f"{request.resume} is already complete; nothing to resume")
-        from mpitof.capture.store import open_sweep_file
-
-        with open_sweep_file(path) as h5:
-            indices = [int(n) for n in h5["entry/sweep/frequency_index"][...]]
-            t_us = float(h5["entry"].attrs["planned_integration_time_us"])
-        if solve and len(indices) < 2 * k + 1:
-            raise _refuse(400, "invalid_plan", f"{k} components need at least {2 * k + 1} frequencies (2K+1)")
-        plan = Plan(
-            frequencies=",".join(str(n) for n in indices),
-            frequency_index=indices,
-            integration_time_us=t_us,
-            repeat=1,
-            interval_s=0.0,
-            solve=bool(solve),
-            max_components=int(k),
-            method=str(method),
-            output=None,
-            resume=request.resume,
-        )
-        run = Run(number=1, path=path, frames_total=planned, frames_done=captured, needs_resume=True)
-        return plan, run
-
-    def _explicit_path(self, plan: Plan) -> Path | None:
-        if plan.output is None or plan.output.endswith("/"):
-            return None
-        return resolve_output_path(self.data_root, plan.output)
+    # ------------------------------------------------------------------ lookups (lock held)
 
     def _claimed_paths(self) -> dict[Path, int]:
         claimed: dict[Path, int] = {}
@@ -530,7 +425,7 @@ class CaptureService:
             if run is not None:
                 claimed[run.path] = job.id
             elif not job.runs:
-                path = self._explicit_path(job.plan)
+                path = explicit_output(self.data_root, job.plan)
                 if path is not None:
                     claimed[path] = job.id
         return claimed
@@ -538,7 +433,7 @@ class CaptureService:
     def _job(self, job_id: int) -> Job:
         job = self._jobs.get(int(job_id))
         if job is None:
-            raise _refuse(404, "not_found", f"no sweep {job_id} (unknown, or forgotten after [daemon] history_size)")
+            raise refuse(404, "not_found", f"no sweep {job_id} (unknown, or forgotten after [daemon] history_size)")
         return job
 
     # ------------------------------------------------------------------ bookkeeping (lock held)
@@ -596,107 +491,26 @@ class CaptureService:
 
     def _recover(self) -> None:
         """Rebuild the queue from the journal; resume or report what a crash interrupted."""
-        records = self._journal.load()
-        policy = self.settings.resume_incomplete
-        known_paths: set[Path] = set()
+        found = recover(
+            self._journal.load(),
+            policy=self.settings.resume_incomplete,
+            data_root=self.data_root,
+            state_directory=self._journal.directory,
+        )
         with self._lock:
-            for job_id in sorted(records):
-                try:
-                    job = Job.from_record(records[job_id])
-                except (KeyError, TypeError, ValueError) as exc:
-                    log_event("journal_record_skipped", level=30, job=job_id, error=str(exc))
-                    continue
-                self._next_id = max(self._next_id, job.id + 1)
-                self._jobs[job.id] = job
-                known_paths.update(r.path for r in job.runs)
-                for run in job.runs:
-                    if run.state == "complete" and run.solve.state in ("pending", "running", "interrupted"):
-                        if run.path.exists():
-                            run.solve.state = "pending"
-                            self._solve_queue.append((job, run))
-                        else:
-                            run.solve = Solve(state="failed", error="the file vanished before it was decomposed")
-                if job.final:
-                    continue
-                self._recover_job(job, policy)
-                self._journal_job(job)
-            for path, status, missing in scan_incomplete(self.data_root, skip=self._journal.directory):
-                if path in known_paths:
-                    continue
-                self.incomplete.append(
-                    IncompleteFile(
-                        path=str(path),
-                        status=status,
-                        missing=missing,
-                        job=None,
-                        action="reported",
-                        hint=f"mpitof capture --resume {path}  (or POST /v1/sweeps with resume)",
-                    )
-                )
+            self._jobs = found.jobs
+            self._queue.extend(found.queue)
+            self._solve_queue.extend(found.solves)
+            self._next_id = found.next_id
+            self.incomplete = found.incomplete
+            for result, count in found.sweeps.items():
+                self.counters.sweeps[result] = self.counters.sweeps.get(result, 0) + count
             self._prune()
             self._compact_journal()
         for item in self.incomplete:
             log_event("incomplete_sweep", path=item.path, status=item.status, missing=item.missing, action=item.action)
         if self._queue:
             log_event("queue_restored", plans=len(self._queue))
-
-    def _recover_job(self, job: Job, policy: str) -> None:
-        if job.cancel_requested:
-            run = job.current_run
-            if run is not None:
-                run.state = "aborted"
-            self._finish_job(job, "cancelled", "cancelled by request")
-            return
-        run = job.current_run
-        if run is not None and (run.attempts > 0 or run.needs_resume):
-            found = _file_status(run.path)
-            if found is None:
-                run.needs_resume = False  # the file was never created: start the sweep afresh
-                run.frames_done = 0
-            elif found[0] == "complete":
-                run.state, run.frames_done = "complete", found[1]
-                run.finished_time = time.time()
-                run.needs_resume = False
-                job.runs_done += 1
-                self.counters.bump("sweeps", "complete")
-                if job.plan.solve:
-                    run.solve.state = "pending"
-                    self._solve_queue.append((job, run))
-                if not job.more_runs:
-                    self._finish_job(job, "done")
-                    return
-            else:
-                run.frames_done = found[1]
-                hint = f"mpitof capture --resume {run.path}"
-                if policy == "resume":
-                    run.needs_resume = True
-                    run.state = "pending"
-                    job.error = None
-                    self.incomplete.append(
-                        IncompleteFile(
-                            path=str(run.path), status=found[0], missing=found[2] - found[1], job=job.id,
-                            action="resumed", hint=hint,
-                        )
-                    )
-                    job.state = "queued"
-                    self._queue.appendleft(job.id)
-                    return
-                run.state = "incomplete"
-                run.finished_time = time.time()
-                run.error = f"interrupted; left as it is ([daemon] resume_incomplete = report): {hint}"
-                job.runs_done += 1
-                self.counters.bump("sweeps", "incomplete")
-                self.incomplete.append(
-                    IncompleteFile(
-                        path=str(run.path), status=found[0], missing=found[2] - found[1], job=job.id,
-                        action="reported", hint=hint,
-                    )
-                )
-                if not job.more_runs:
-                    self._finish_job(job, "interrupted", run.error)
-                    return
-        job.state = "waiting" if job.not_before and job.not_before > time.time() else "queued"
-        self._queue.append(job.id)
 
     # ------------------------------------------------------------------ capture thread
 
@@ -849,7 +663,7 @@ class CaptureService:
             job=job.id, run=run.number, path=str(run.path), frames_on_disk=on_disk, attempt=run.attempts,
         )
         if run.needs_resume:
-            found = _file_status(run.path)
+            found = file_status(run.path)
             if found is not None:
                 on_disk = found[1]
 

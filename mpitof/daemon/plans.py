@@ -1,0 +1,182 @@
+"""Turning a submitted :class:`~mpitof.daemon.models.SweepRequest` into a checked
+:class:`~mpitof.daemon.jobs.Plan`: defaults from the configuration, limits from the
+board, output paths inside the data root.
+
+Every refusal is a :class:`~mpitof.errors.DaemonError` whose ``status_code`` and
+``code`` the API answers with.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from mpitof.config import Config, parse_frequencies
+from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
+from mpitof.daemon.jobs import Plan, Run
+from mpitof.daemon.models import SweepRequest
+from mpitof.daemon.security import PathRefused, resolve_output_path
+from mpitof.errors import CalibrationError, ConfigError, DaemonError, StorageError
+
+
+def refuse(status: int, code: str, message: str) -> DaemonError:
+    """The error for a refused request (``status_code`` and ``code`` set)."""
+    return DaemonError(message, status_code=status, code=code)
+
+
+def file_status(path: Path) -> tuple[str, int, int] | None:
+    """``(status, frames captured, frames planned)`` of a sweep file, or None if it is
+    not a readable mpitof sweep."""
+    from mpitof.capture.store import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            status = h5["entry"].attrs.get("status", "")
+            status = status.decode() if isinstance(status, bytes) else str(status)
+            captured = h5["entry/sweep/captured"][...]
+            return status, int(captured.sum()), int(captured.size)
+    except (StorageError, OSError, KeyError):
+        return None
+
+
+def explicit_output(data_root: Path, plan: Plan) -> Path | None:
+    """The file a plan names (None for auto-numbered files)."""
+    if plan.output is None or plan.output.endswith("/"):
+        return None
+    return resolve_output_path(data_root, plan.output)
+
+
+def resolve_plan(
+    request: SweepRequest,
+    *,
+    config: Config,
+    data_root: Path,
+    device: dict[str, Any],
+    calibration: Any = None,
+    claimed: dict[Path, int] | None = None,
+) -> tuple[Plan, Run | None]:
+    """Fill in the defaults and check a request.
+
+    Parameters
+    ----------
+    request : SweepRequest
+        The validated body.
+    config : Config
+        Defaults for the unset fields.
+    data_root : Path
+        Outputs must resolve inside it.
+    device : dict
+        The board's limits (``max_frequency_index``, ``min_integration_time_us``,
+        ``max_integration_time_us``, ``serial_number``); empty before the device was
+        ever opened (the nominal limits apply, the board checks again at capture).
+    calibration : Calibration, optional
+        Checked against the plan's frequencies and the board's serial number.
+    claimed : dict, optional
+        Files already claimed by queued plans (path -> plan id).
+
+    Returns
+    -------
+    (Plan, Run or None)
+        For a resume request, the run that finishes the file.
+
+    Raises
+    ------
+    DaemonError
+        400 ``invalid_plan``, 403 ``path_refused``, 409 ``exists`` or ``conflict``.
+    """
+    solver = config.solver
+    solve = solver.enabled if request.solve is None else request.solve
+    k = request.max_components or solver.max_components
+    method = request.method or solver.method
+    if request.resume is not None:
+        return _resolve_resume(request, data_root=data_root, solve=solve, k=k, method=method, claimed=claimed or {})
+    top = int(device.get("max_frequency_index") or MAX_FREQUENCY_INDEX)
+    spec = request.frequencies if request.frequencies is not None else config.sweep.frequencies
+    try:
+        indices = parse_frequencies(spec, max_index=top)
+    except ConfigError as exc:
+        raise refuse(400, "invalid_plan", str(exc)) from None
+    t_us = request.integration_time_us or config.sweep.integration_time_us
+    lo = float(device.get("min_integration_time_us") or MIN_INTEGRATION_TIME_US)
+    hi = float(device.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
+    if not lo <= t_us <= hi:
+        raise refuse(400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us")
+    _check_components(solve, k, len(indices))
+    if solve and calibration is not None and device.get("serial_number"):
+        from mpitof.calibration import check_plan
+
+        try:
+            check_plan(calibration, serial_number=device["serial_number"], frequency_index=indices)
+        except CalibrationError as exc:
+            raise refuse(400, "invalid_plan", str(exc)) from None
+    plan = Plan(
+        frequencies=spec,
+        frequency_index=indices,
+        integration_time_us=float(t_us),
+        repeat=None if request.continuous else request.repeat,
+        interval_s=float(request.interval_s),
+        solve=bool(solve),
+        max_components=int(k),
+        method=str(method),
+        output=request.output,
+    )
+    if request.output is not None:
+        directory = request.output.endswith("/")
+        try:
+            path = resolve_output_path(data_root, request.output, directory=directory)
+        except PathRefused as exc:
+            raise refuse(403, "path_refused", str(exc)) from None
+        if not directory:
+            if os.path.lexists(path):
+                raise refuse(409, "exists", f"{request.output} already exists in the data root; sweeps are never overwritten")
+            if claimed and path in claimed:
+                raise refuse(409, "exists", f"{request.output} is already claimed by queued plan {claimed[path]}")
+    return plan, None
+
+
+def _check_components(solve: bool, k: int, n_freq: int) -> None:
+    if solve and n_freq < 2 * k + 1:
+        raise refuse(
+            400,
+            "invalid_plan",
+            f"{k} components need at least {2 * k + 1} frequencies (2K+1), the plan has {n_freq}; "
+            "lower max_components or set solve=false",
+        )
+
+
+def _resolve_resume(
+    request: SweepRequest, *, data_root: Path, solve: bool, k: int, method: str, claimed: dict[Path, int]
+) -> tuple[Plan, Run]:
+    assert request.resume is not None
+    try:
+        path = resolve_output_path(data_root, request.resume)
+    except PathRefused as exc:
+        raise refuse(403, "path_refused", str(exc)) from None
+    if path in claimed:  # checked before opening it: its writer may hold it
+        raise refuse(409, "conflict", f"{request.resume} belongs to plan {claimed[path]}, which will finish it")
+    found = file_status(path)
+    if found is None:
+        raise refuse(400, "invalid_plan", f"{request.resume} is not an mpitof sweep file in the data root")
+    status, captured, planned = found
+    if status == "complete":
+        raise refuse(409, "conflict", f"{request.resume} is already complete; nothing to resume")
+    from mpitof.capture.store import open_sweep_file
+
+    with open_sweep_file(path) as h5:
+        indices = [int(n) for n in h5["entry/sweep/frequency_index"][...]]
+        t_us = float(h5["entry"].attrs["planned_integration_time_us"])
+    _check_components(solve, k, len(indices))
+    plan = Plan(
+        frequencies=",".join(str(n) for n in indices),
+        frequency_index=indices,
+        integration_time_us=t_us,
+        repeat=1,
+        interval_s=0.0,
+        solve=bool(solve),
+        max_components=int(k),
+        method=str(method),
+        output=None,
+        resume=request.resume,
+    )
+    return plan, Run(number=1, path=path, frames_total=planned, frames_done=captured, needs_resume=True)
