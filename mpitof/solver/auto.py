@@ -52,7 +52,8 @@ EXIT_FACTOR = 2.0
 #: Iterations of a stage before a pixel may leave it early.
 MIN_ITER_BEFORE_EXIT = 0
 #: Pixels with a residual between eps0 and this many times eps0 get the cyclic
-#: re-detection (at the last stage: every pixel above eps0).
+#: re-detection (far above it, a path is missing or the model does not fit, as
+#: with an uncalibrated system response: re-detection would not help).
 POLISH_BAND = 4.0
 
 
@@ -143,8 +144,7 @@ def solve_block(
             # A residual a little above the noise may be a local optimum, not a
             # missing path: re-detect each path against the others (cyclic
             # re-detection) before concluding.
-            band = np.inf if k == kmax else POLISH_BAND * thr[k][idx]
-            suspect = (ref.residual > thr[k][idx]) & (ref.residual < band)
+            suspect = (ref.residual > thr[k][idx]) & (ref.residual < POLISH_BAND * thr[k][idx])
             if suspect.any():
                 sel = np.flatnonzero(suspect)
                 p_block, p_ref, p_s2 = sub.take(sel), ref.take(sel), sigma2[idx[sel]]
