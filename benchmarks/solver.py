@@ -131,6 +131,14 @@ def paper_speed(args) -> dict:
         t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=sigma, workers=workers), args.repeat)
         out[f"auto_w{workers}"] = t
     t_none, _ = timed(lambda: decompose(z, FREQ, 3), 1)
+    # The production path: the default system response, divided out (here with
+    # the true h(f), standing in for a calibration).
+    real = SensorModel(Scene.load("paper"), seed=1)
+    raw_h = np.stack([real.render(f, 47_000.0, frequency_index=i) for i, f in enumerate(FREQ)])
+    z_h, s_h = phasors(raw_h), estimate_noise_sigma(raw_h)
+    h = real.response.h(FREQ)
+    t_cal, res_cal = timed(lambda: decompose(z_h, FREQ, 3, noise_sigma=s_h, calibration=h), args.repeat)
+    t_uncal, res_uncal = timed(lambda: decompose(z_h, FREQ, 3, noise_sigma=s_h), 1)
     # OMP on a subset from both halves (three and two paths), scaled to the frame.
     cols = args.omp_pixels // 4
     zs = np.concatenate([z[:2, :cols], z[:2, -cols:]], axis=1)
@@ -144,6 +152,11 @@ def paper_speed(args) -> dict:
     print(f"auto, noise from raw, 1 worker        {out['auto_w1']:8.3f} s/frame")
     print(f"auto, noise from raw, 2 workers       {out['auto_w2']:8.3f} s/frame")
     print(f"auto, noise estimated from residuals  {t_none:8.3f} s/frame")
+    print(f"auto, system response + calibration   {t_cal:8.3f} s/frame   counts L==3 "
+          f"{np.mean(res_cal.count[:, :80] == 3):.4f} R==2 {np.mean(res_cal.count[:, 80:] == 2):.4f}")
+    print(f"auto, system response, uncalibrated   {t_uncal:8.3f} s/frame   (model mismatch: "
+          f"median residual {np.median(res_uncal.residual / (77 * s_h**2)):.0f} x N sigma^2, "
+          f"every pixel gets K paths)")
     print(f"omp (L = 62832), {zs[..., 0].size} pixels, scaled  {omp_frame:8.1f} s/frame")
     best = min(out.values())
     print(f"speed-up auto / omp                   {omp_frame / best:8.0f} x")
