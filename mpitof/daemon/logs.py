@@ -50,8 +50,10 @@ def setup_logging(*, access_log: bool = False, stream: Any = None) -> None:
         logger.handlers[:] = []
         logger.propagate = False
         logger.setLevel(logging.INFO)
-    for name in (LOGGER_NAME, "uvicorn"):
+    for name in (LOGGER_NAME, "uvicorn", "py.warnings"):
         logging.getLogger(name).addHandler(handler)
+    logging.getLogger("py.warnings").propagate = False
+    logging.captureWarnings(True)  # a warning is a log line too, never raw text on stderr
     logging.getLogger("uvicorn.error").propagate = True
     access = logging.getLogger("uvicorn.access")
     if access_log:

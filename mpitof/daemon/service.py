@@ -51,7 +51,7 @@ from mpitof.daemon.models import (
 from mpitof.daemon.plans import explicit_output, file_status, refuse, resolve_plan
 from mpitof.daemon.recovery import recover
 from mpitof.daemon.security import PathRefused, resolve_output_path
-from mpitof.daemon.state import Journal
+from mpitof.daemon.state import Journal, remove_stale_temporaries
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
 from mpitof.daemon.writer import detach_file, reopen_sweep, start_sweep
 from mpitof.errors import (
@@ -491,6 +491,8 @@ class CaptureService:
 
     def _recover(self) -> None:
         """Rebuild the queue from the journal; resume or report what a crash interrupted."""
+        for path in remove_stale_temporaries(self.data_root, skip=self._journal.directory):
+            log_event("stale_temporary_removed", path=str(path))
         found = recover(
             self._journal.load(),
             policy=self.settings.resume_incomplete,
@@ -856,6 +858,8 @@ class CaptureService:
 
     def _record_solve(self, job: Job, run: Run, reply: dict[str, Any]) -> None:
         wall = float(reply.get("wall_time_s") or 0.0)
+        if reply.get("dead_pid"):  # a worker killed while it rewrote the file leaves its copy
+            Path(f"{run.path}.tmp-{int(reply['dead_pid'])}").unlink(missing_ok=True)
         with self._lock:
             self._solving = None
             run.solve.time_s = round(wall, 6)

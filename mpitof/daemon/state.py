@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -177,3 +178,37 @@ def scan_incomplete(root: Path, *, skip: Path | None = None) -> list[tuple[Path,
             continue
         found.append((path, status, missing))
     return found
+
+
+_TEMPORARY = re.compile(r"\.tmp-(?:detach-)?(\d+)$")
+
+
+def remove_stale_temporaries(root: Path, *, skip: Path | None = None) -> list[Path]:
+    """Delete the temporary copies (``<sweep>.tmp-<pid>``) that a process killed while
+    it rewrote a sweep file left behind, when that process is gone.
+
+    The originals are intact (a rewrite replaces them only by an atomic rename).
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed = []
+    host = socket.gethostname()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        here = Path(dirpath)
+        dirnames[:] = [d for d in dirnames if not d.startswith(".") and (skip is None or here / d != skip)]
+        for name in filenames:
+            found = _TEMPORARY.search(name)
+            if found is None or not name[: found.start()].lower().endswith(SWEEP_SUFFIXES):
+                continue
+            pid = int(found.group(1))
+            if pid == os.getpid() or _writer_alive(pid, host):
+                continue
+            try:
+                (here / name).unlink()
+            except OSError:
+                continue
+            removed.append(here / name)
+    return removed

@@ -11,6 +11,7 @@ worker is started again for the next one.
 
 from __future__ import annotations
 
+import importlib
 import json
 import multiprocessing
 import os
@@ -37,7 +38,7 @@ def _worker_main(conn: Any) -> None:  # pragma: no cover - runs in the child pro
     from mpitof.capture.decompose import decompose_file
     from mpitof.errors import MpitofError
 
-    import mpitof.solver  # noqa: F401 - import the heavy part before the first job
+    importlib.import_module("mpitof.solver")  # the heavy part, before the first job
 
     while True:
         try:
@@ -119,7 +120,7 @@ class SolverWorker:
         dict
             ``ok``; with ``summary`` and ``solve_time_s``, or ``error``; and
             ``wall_time_s`` and ``warnings``.  A worker that died is reported as
-            ``ok=False`` with its exit code.
+            ``ok=False`` with its exit code, and its pid as ``dead_pid``.
         """
         self.start()
         try:
@@ -138,11 +139,12 @@ class SolverWorker:
             except (EOFError, OSError):
                 pass
             if not self._proc.is_alive():
-                code = self._proc.exitcode
+                code, pid = self._proc.exitcode, self._proc.pid
                 self._discard()
                 return {
                     "ok": False,
                     "error": f"the solver worker died (exit code {code})",
+                    "dead_pid": pid,
                     "wall_time_s": time.perf_counter() - start,
                 }
 
