@@ -72,6 +72,21 @@ def timed(fn, repeat: int):
     return best, out
 
 
+def timed_together(fns: dict, repeat: int) -> tuple[dict, dict, dict]:
+    """Best wall and CPU seconds of several calls, run interleaved, so that the
+    load of other processes on the machine hits all of them alike."""
+    wall = {k: np.inf for k in fns}
+    cpu = {k: np.inf for k in fns}
+    out = {}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            out[name] = fn()
+            wall[name] = min(wall[name], time.perf_counter() - w0)
+            cpu[name] = min(cpu[name], time.process_time() - c0)
+    return wall, cpu, out
+
+
 def accuracy(res, depth: np.ndarray, amp: np.ndarray) -> dict:
     found = res.count == 3
     if not found.any():
@@ -126,10 +141,22 @@ def paper_speed(args) -> dict:
     raw = np.stack([model.render(f, 47_000.0, frequency_index=i) for i, f in enumerate(FREQ)])
     z = phasors(raw)
     t_sigma, sigma = timed(lambda: estimate_noise_sigma(raw), args.repeat)
-    out = {}
-    for workers in (1, 2):
-        t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=sigma, workers=workers), args.repeat)
-        out[f"auto_w{workers}"] = t
+    # OMP on a subset from both halves (three and two paths), scaled to the frame.
+    cols = args.omp_pixels // 4
+    zs = np.concatenate([z[:2, :cols], z[:2, -cols:]], axis=1)
+    ss = np.concatenate([sigma[:2, :cols], sigma[:2, -cols:]], axis=1)
+    wall, cpu, runs = timed_together(
+        {
+            "auto_w1": lambda: decompose(z, FREQ, 3, noise_sigma=sigma, workers=1),
+            "auto_w2": lambda: decompose(z, FREQ, 3, noise_sigma=sigma, workers=2),
+            "omp": lambda: decompose(zs, FREQ, 3, method="omp", noise_sigma=ss, workers=1),
+        },
+        args.repeat,
+    )
+    res = runs["auto_w1"]
+    scale = N_PIXELS / zs[..., 0].size
+    omp_frame, omp_cpu = wall["omp"] * scale, cpu["omp"] * scale
+    out = {"auto_w1": wall["auto_w1"], "auto_w2": wall["auto_w2"]}
     t_none, _ = timed(lambda: decompose(z, FREQ, 3), 1)
     # The production path: the default system response, divided out (here with
     # the true h(f), standing in for a calibration).
@@ -139,27 +166,25 @@ def paper_speed(args) -> dict:
     h = real.response.h(FREQ)
     t_cal, res_cal = timed(lambda: decompose(z_h, FREQ, 3, noise_sigma=s_h, calibration=h), args.repeat)
     t_uncal, res_uncal = timed(lambda: decompose(z_h, FREQ, 3, noise_sigma=s_h), 1)
-    # OMP on a subset from both halves (three and two paths), scaled to the frame.
-    cols = args.omp_pixels // 4
-    zs = np.concatenate([z[:2, :cols], z[:2, -cols:]], axis=1)
-    ss = np.concatenate([sigma[:2, :cols], sigma[:2, -cols:]], axis=1)
-    t_omp, _ = timed(lambda: decompose(zs, FREQ, 3, method="omp", noise_sigma=ss), 1)
-    omp_frame = t_omp * N_PIXELS / zs[..., 0].size
     width = res.count.shape[1]
     left = np.mean(res.count[:, : width // 2] == 3)
     right = np.mean(res.count[:, width // 2 :] == 2)
     print(f"estimate_noise_sigma(raw)             {t_sigma:8.3f} s")
-    print(f"auto, noise from raw, 1 worker        {out['auto_w1']:8.3f} s/frame")
-    print(f"auto, noise from raw, 2 workers       {out['auto_w2']:8.3f} s/frame")
+    print(f"auto, noise from raw, 1 worker        {out['auto_w1']:8.3f} s/frame   "
+          f"(CPU {cpu['auto_w1']:.3f} s, BLAS threads included)")
+    print(f"auto, noise from raw, 2 workers       {out['auto_w2']:8.3f} s/frame   "
+          f"(CPU {cpu['auto_w2']:.3f} s)")
     print(f"auto, noise estimated from residuals  {t_none:8.3f} s/frame")
     print(f"auto, system response + calibration   {t_cal:8.3f} s/frame   counts L==3 "
           f"{np.mean(res_cal.count[:, :80] == 3):.4f} R==2 {np.mean(res_cal.count[:, 80:] == 2):.4f}")
     print(f"auto, system response, uncalibrated   {t_uncal:8.3f} s/frame   (model mismatch: "
           f"median residual {np.median(res_uncal.residual / (77 * s_h**2)):.0f} x N sigma^2, "
           f"every pixel gets K paths)")
-    print(f"omp (L = 62832), {zs[..., 0].size} pixels, scaled  {omp_frame:8.1f} s/frame")
+    print(f"omp (L = 62832), {zs[..., 0].size} pixels, scaled  {omp_frame:8.1f} s/frame   "
+          f"(CPU {omp_cpu:.1f} s)")
     best = min(out.values())
-    print(f"speed-up auto / omp                   {omp_frame / best:8.0f} x")
+    print(f"speed-up auto / omp                   {omp_frame / best:8.0f} x   "
+          f"(CPU time: {omp_cpu / cpu['auto_w1']:.0f} x)")
     print(f"counts: left half == 3 {left:.4f}, right half == 2 {right:.4f}")
     print(f"sweep capture time 77 x 47 ms = {77 * 0.047:.2f} s; auto is "
           f"{77 * 0.047 / best:.0f} x faster than capture")
@@ -168,18 +193,23 @@ def paper_speed(args) -> dict:
 
 def complexity_ratio(args, rng: np.random.Generator) -> float:
     print("\n== Cost follows complexity: 90 % single-path frame vs all-three-path frame ==")
-    times = {}
+    frames, expected = {}, {}
     for name, frac_three in (("all three paths", 1.0), ("90 % single path", 0.1)):
         depth, amp = three_paths(rng, N_PIXELS, 25.0, 1.5)
         single = rng.random(N_PIXELS) >= frac_three
         depth[single, 1:] = np.nan
-        z = synth(rng, depth, amp)
-        t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=SIGMA), args.repeat)
-        expected = np.where(single, 1, 3)
-        times[name] = t
-        print(f"{name:18} {t:8.3f} s/frame   count correct {np.mean(res.count == expected):.4f}")
-    ratio = times["all three paths"] / times["90 % single path"]
-    print(f"ratio {ratio:.2f} x")
+        frames[name] = synth(rng, depth, amp)
+        expected[name] = np.where(single, 1, 3)
+    wall, cpu, runs = timed_together(
+        {name: (lambda z=z: decompose(z, FREQ, 3, noise_sigma=SIGMA)) for name, z in frames.items()},
+        max(args.repeat, 3),
+    )
+    for name in frames:
+        correct = np.mean(runs[name].count == expected[name])
+        print(f"{name:18} {wall[name]:8.3f} s/frame (CPU {cpu[name]:.3f} s)   count correct {correct:.4f}")
+    ratio = wall["all three paths"] / wall["90 % single path"]
+    ratio_cpu = cpu["all three paths"] / cpu["90 % single path"]
+    print(f"ratio {ratio:.2f} x (CPU time {ratio_cpu:.2f} x)")
     return ratio
 
 

@@ -175,10 +175,12 @@ def decompose(
 
     def run(start: int) -> None:
         stop = min(start + block, n_pix)
-        zb = flat[start:stop].astype(np.complex128, copy=True)
+        zb = flat[start:stop]  # a view: never written to
+        if zb.dtype != np.complex128:
+            zb = zb.astype(np.complex128)
         if h is not None:
-            zb /= h
-        valid = np.all(np.isfinite(zb), axis=1)
+            zb = zb / h
+        valid = np.isfinite(zb).all(axis=1)
         keep = None
         if excl is not None:
             ex = excl[start:stop]
@@ -192,7 +194,7 @@ def decompose(
         out.invalid[start:stop] = ~valid
         if rows.size == 0:
             return
-        blk = Block.build(model, zb[rows], keep)
+        blk = Block.build(model, zb if rows.size == zb.shape[0] else zb[rows], keep)
         s2 = None if sigma is None else sigma[start:stop][rows] ** 2
         if method == "auto":
             res = auto.solve_block(

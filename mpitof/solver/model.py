@@ -439,17 +439,22 @@ class Block:
         out = np.zeros((model.width, n_px), dtype=np.complex128)
         pos = model.grid.positions
         if keep is None:
+            zu = z
             out[pos] = z.T
             weight = None
             diag = np.repeat((model.nu_powers @ model.present)[:, None], n_px, axis=1)
             count = np.full(n_px, model.grid.size, dtype=np.int64)
         else:
-            out[pos] = np.where(keep, z, 0.0).T
+            zu = np.where(keep, z, 0.0)
+            out[pos] = zu.T
             weight = np.zeros((model.width, n_px))
             weight[pos] = keep.T
             diag = model.nu_powers @ weight
             count = keep.sum(axis=1).astype(np.int64)
-        energy = model.w2 @ (out.real**2 + out.imag**2)
+        w = model.w2[pos]
+        energy = np.einsum("af,af,f->a", zu.real, zu.real, w) + np.einsum(
+            "af,af,f->a", zu.imag, zu.imag, w
+        )
         return cls(z=out, weight=weight, energy=energy, count=count, diag=diag)
 
     def take(self, index: np.ndarray) -> Block:
