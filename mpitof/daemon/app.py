@@ -246,12 +246,12 @@ def create_app(
         return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code)
 
     @app.get(f"{API_PREFIX}/ping", response_model=Ping, tags=["daemon"])
-    def ping() -> Ping:
+    async def ping() -> Ping:
         """Who answers on this socket."""
         return service.ping()
 
     @app.get(f"{API_PREFIX}/status", response_model=DaemonStatus, tags=["daemon"])
-    def status() -> DaemonStatus:
+    async def status() -> DaemonStatus:
         """Daemon, device, queue and solver status, with the driver's counters."""
         return service.status()
 
@@ -272,7 +272,7 @@ def create_app(
         )
 
     @app.get(f"{API_PREFIX}/sweeps", response_model=SweepList, tags=["sweeps"])
-    def list_sweeps(
+    async def list_sweeps(
         limit: int = Query(100, ge=0, le=10_000, description="most recent plans to list"),
         state: str | None = Query(None, max_length=20, description="only plans in this state"),
     ) -> SweepList:
@@ -280,7 +280,7 @@ def create_app(
         return service.list_sweeps(limit=limit, state=state)
 
     @app.get(f"{API_PREFIX}/sweeps/{{sweep_id}}", response_model=SweepInfo, responses={404: _ERRORS[404]}, tags=["sweeps"])
-    def get_sweep(sweep_id: int) -> SweepInfo:
+    async def get_sweep(sweep_id: int) -> SweepInfo:
         """One plan with the progress of each of its sweeps."""
         return service.get_sweep(sweep_id)
 
@@ -300,7 +300,7 @@ def create_app(
         return service.resume()
 
     @app.get("/metrics", response_class=PlainTextResponse, tags=["daemon"])
-    def metrics_text() -> PlainTextResponse:
+    async def metrics_text() -> PlainTextResponse:
         """Prometheus text format: frames, sweeps, retries, CRC errors, reconnects,
         queue depth, solver time."""
         return PlainTextResponse(service.metrics_text(), media_type=metrics.CONTENT_TYPE)

@@ -147,6 +147,7 @@ class CaptureService:
 
             self._calibration = load_calibration(self.config.solver.calibration)
         self._recover()
+        self._journal.start()
         self._capture_thread.start()
         self._solver_thread.start()
 
@@ -254,9 +255,10 @@ class CaptureService:
             self._jobs[job.id] = job
             self._queue.append(job.id)
             self.counters.submitted += 1
-            self._journal_job(job)
+            ticket = self._journal_job(job)
             self._wake.notify_all()
             info = job.info(self.data_root)
+        self._journal.wait(ticket)  # accepted means on disk: a crash now does not lose it
         log_event(
             "sweep_queued",
             job=job.id,
@@ -454,13 +456,16 @@ class CaptureService:
         keys = dict.fromkeys([*metrics.DRIVER_HELP, *self._driver_closed, *self._driver_live])
         return {k: int(self._driver_closed.get(k, 0)) + int(self._driver_live.get(k, 0)) for k in keys}
 
-    def _journal_job(self, job: Job) -> None:
+    def _journal_job(self, job: Job) -> int:
+        """Queue the job's record for the journal; return the ticket to wait on."""
         try:
-            self._journal.append(job.record())
-        except StorageError as exc:
+            ticket = self._journal.append(job.record())
+        except StorageError as exc:  # only before the journal's thread runs
             log_event("journal_write_failed", level=40, job=job.id, error=str(exc))
+            return 0
         if self._journal.lines > 4 * len(self._jobs) + 1_000:
             self._compact_journal()
+        return ticket
 
     def _compact_journal(self) -> None:
         try:

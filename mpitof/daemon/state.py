@@ -2,7 +2,8 @@
 
 The journal is a JSON-lines file, ``<state_directory>/journal.jsonl``: one line per
 change of a plan's state (not per frame), each the plan's whole record, appended
-and fsynced.  The last line of each plan wins.  A line torn by a crash is ignored.
+and fsynced (by a writer thread that commits every line queued meanwhile with one
+fsync).  The last line of each plan wins.  A line torn by a crash is ignored.
 At start-up the journal is compacted (rewritten atomically with the last record of
 each plan still kept), and again whenever it has grown well past that.
 
@@ -17,6 +18,7 @@ import json
 import os
 import re
 import socket
+import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -29,8 +31,22 @@ from mpitof.errors import StorageError
 MAX_SCANNED_FILES = 20_000
 
 
+class _Compaction:
+    """A queued request to replace the journal by these lines."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = lines
+
+
 class Journal:
     """The append-only, crash-safe journal of plan records.
+
+    Once :meth:`start` ran, appends are written by a thread of their own: a caller
+    only queues the line (cheap, so it may hold its own lock), and the thread writes
+    every line queued meanwhile with one ``fsync`` (group commit).
+    :meth:`wait` blocks until a given append is on disk, for the answers that
+    promise durability (an accepted plan).  Before :meth:`start` (and after
+    :meth:`close`) appends are written at once.
 
     Parameters
     ----------
@@ -40,7 +56,7 @@ class Journal:
     Raises
     ------
     StorageError
-        If the directory or the journal cannot be created.
+        If the directory cannot be created.
     """
 
     def __init__(self, directory: Path):
@@ -51,7 +67,14 @@ class Journal:
         except OSError as exc:
             raise StorageError(f"cannot create state directory {self.directory}: {exc.strerror}") from None
         self._fh: Any = None
+        self._cond = threading.Condition()
+        self._pending: list[tuple[int, str | _Compaction]] = []
+        self._queued = 0
+        self._written = 0
+        self._thread: threading.Thread | None = None
+        self._stop = False
         self.lines = 0
+        """Lines in the journal (written or queued)."""
 
     def load(self) -> dict[int, dict[str, Any]]:
         """The last record of each plan, by id (empty for a new journal)."""
@@ -70,32 +93,110 @@ class Journal:
                     log_event("journal_line_skipped", path=str(self.path), line=number)
         return records
 
-    def append(self, record: dict[str, Any]) -> None:
-        """Append one record and make it durable.
+    def start(self) -> None:
+        """Write from now on in a thread of its own."""
+        if self._thread is None:
+            self._stop = False
+            self._thread = threading.Thread(target=self._writer, name="mpitof-journal", daemon=True)
+            self._thread.start()
+
+    def append(self, record: dict[str, Any]) -> int:
+        """Queue one record (or write it at once without the thread); return its ticket.
 
         Raises
         ------
         StorageError
-            If the write fails (the caller keeps running on its memory).
+            Only without the thread, if the write fails.  The thread logs its
+            failures instead (``journal_write_failed``) and carries on.
         """
+        line = json.dumps(record, separators=(",", ":"), default=str)
+        return self._enqueue(line)
+
+    def compact(self, records: Iterable[dict[str, Any]]) -> int:
+        """Replace the journal by ``records``, after everything queued before (atomically:
+        a crash keeps the old file); return its ticket."""
+        lines = [json.dumps(r, separators=(",", ":"), default=str) for r in records]
+        return self._enqueue(_Compaction(lines))
+
+    def wait(self, ticket: int, timeout_s: float = 10.0) -> bool:
+        """Wait until the append or compaction ``ticket`` is on disk (or failed)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._written >= ticket, timeout_s)
+
+    def close(self) -> None:
+        """Write what is queued, stop the thread, close the file.  Idempotent."""
+        thread = self._thread
+        if thread is not None:
+            with self._cond:
+                self._stop = True
+                self._cond.notify_all()
+            thread.join()
+            self._thread = None
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    # -- writing ---------------------------------------------------------------------
+
+    def _enqueue(self, item: str | _Compaction) -> int:
+        with self._cond:
+            self._queued += 1
+            ticket = self._queued
+            self.lines = len(item.lines) if isinstance(item, _Compaction) else self.lines + 1
+            if self._thread is None:
+                try:
+                    self._write([(ticket, item)])
+                finally:
+                    self._written = ticket
+                return ticket
+            self._pending.append((ticket, item))
+            self._cond.notify_all()
+            return ticket
+
+    def _writer(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending or self._stop)
+                batch, self._pending = self._pending, []
+                if not batch and self._stop:
+                    return
+            try:
+                self._write(batch)
+            except StorageError as exc:
+                log_event("journal_write_failed", level=40, error=str(exc))
+            with self._cond:
+                self._written = batch[-1][0]
+                self._cond.notify_all()
+
+    def _write(self, batch: list[tuple[int, str | _Compaction]]) -> None:
+        """Write appends (one fsync per run of them) and compactions, in order."""
+        lines: list[str] = []
+        for _, item in batch:
+            if isinstance(item, _Compaction):
+                self._append_lines(lines)
+                lines = []
+                self._replace(item.lines)
+            else:
+                lines.append(item)
+        self._append_lines(lines)
+
+    def _append_lines(self, lines: list[str]) -> None:
+        if not lines:
+            return
         try:
             if self._fh is None:
                 self._fh = self.path.open("a", encoding="utf-8")
-            self._fh.write(json.dumps(record, separators=(",", ":"), default=str) + "\n")
+            self._fh.write("".join(line + "\n" for line in lines))
             self._fh.flush()
             os.fsync(self._fh.fileno())
         except OSError as exc:
             raise StorageError(f"cannot write journal {self.path}: {exc.strerror}") from None
-        self.lines += 1
 
-    def compact(self, records: Iterable[dict[str, Any]]) -> None:
-        """Replace the journal by ``records`` (atomically: a crash keeps the old one)."""
+    def _replace(self, lines: list[str]) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")
-        items = list(records)
         try:
             with tmp.open("w", encoding="utf-8") as fh:
-                for record in items:
-                    fh.write(json.dumps(record, separators=(",", ":"), default=str) + "\n")
+                fh.write("".join(line + "\n" for line in lines))
                 fh.flush()
                 os.fsync(fh.fileno())
             if self._fh is not None:
@@ -110,13 +211,6 @@ class Journal:
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             raise StorageError(f"cannot compact journal {self.path}: {exc.strerror}") from None
-        self.lines = len(items)
-
-    def close(self) -> None:
-        """Close the file.  Idempotent."""
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
 
 
 def _sweep_files(root: Path, skip: Path | None) -> Iterator[Path]:
