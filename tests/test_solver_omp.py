@@ -133,3 +133,16 @@ def test_omp_without_noise_level_picks_the_order_from_its_residual() -> None:
     # OMP's own residual keeps leakage, so only check it is sane and finite.
     assert np.all(res.count >= 2)
     assert np.all(np.isfinite(res.noise_sigma)) and np.all(res.noise_sigma > 0)
+
+
+def test_omp_with_calibration_weights() -> None:
+    f = nominal_frequencies()
+    atoms = np.array([[95], [40000]])
+    depth = atoms / 62832 * RANGE_M
+    amp = np.array([[100.0], [-40.0j]])
+    h = np.exp(1j * 0.3 * np.arange(77)) / np.sqrt(1 + (f / 80e6) ** 2)
+    z = synth(f, depth, amp) * h
+    res = decompose(z, f, 3, method="omp", noise_sigma=TINY_SIGMA, calibration=h)
+    assert np.all(res.count == 1)
+    np.testing.assert_allclose(res.depth[:, :1], depth, atol=1e-9)
+    np.testing.assert_allclose(res.amplitude[:, :1], np.abs(amp), rtol=1e-9)
