@@ -29,8 +29,9 @@ class Decomposition:
     count : (...) uint8 ndarray
         Number of paths found (0 for dark, invalid or fully masked pixels).
     residual : (...) float ndarray
-        Residual energy ``sum_f |z - model|^2`` over the samples used; NaN for
-        invalid pixels.
+        Residual energy ``sum_f |z - model|^2`` over the samples used (with a
+        calibration h: ``sum_f |z - h model|^2``, in the units of the raw ``z``);
+        the energy ``||z||^2`` for pixels without paths; NaN for invalid pixels.
     depth_std : (..., K) float ndarray
         One-sigma depth uncertainty, metres, from the Fisher information at the
         estimate (all paths and amplitudes jointly); NaN where absent.
