@@ -414,3 +414,25 @@ def test_status_and_queue_without_a_daemon(short_dir):
     proc = run_cli("capture", "--config", str(config), "-o", "direct.h5", "-q", "--no-solve", cwd=short_dir)
     assert proc.returncode == 0, proc.stderr and "queued on the capture daemon" not in proc.stderr
     assert (short_dir / "direct.h5").exists()
+
+
+def test_queue_cli_pause_cancel_resume(daemon):
+    def queue(*args: str):
+        return run_cli("queue", "--config", str(daemon.config), *args, cwd=daemon.directory)
+
+    paused = queue("--pause")
+    assert paused.returncode == 0 and paused.stdout.startswith("queue paused")
+    with daemon.client() as client:
+        job = client.submit({"frequencies": "2", "solve": False, "label": "to cancel"})
+        assert "to cancel" in queue().stdout
+        cancelled = queue("--cancel", str(job["id"]))
+        assert cancelled.returncode == 0 and f"sweep {job['id']}: cancelled" in cancelled.stdout
+        resumed = queue("--resume")
+        assert resumed.returncode == 0 and resumed.stdout.startswith("queue running")
+        assert client.status()["queue"]["paused"] is False
+    missing = queue("--cancel", "99999")
+    assert missing.returncode == 3 and "404 not_found" in missing.stderr and "Traceback" not in missing.stderr
+    listing = json.loads(queue("--json", "-n", "5").stdout)
+    assert len(listing["sweeps"]) <= 5 and listing["total"] >= 1
+    status = json.loads(run_cli("status", "--config", str(daemon.config), "--json", cwd=daemon.directory).stdout)
+    assert status["pid"] == daemon.proc.pid

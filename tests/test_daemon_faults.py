@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from clihelp import mpitof as run_cli
+from clihelp import popen
 from mpitof.capture.sweep import load_sweep
 from test_daemon import (
     reference_raw,
@@ -163,6 +164,30 @@ def test_kill_9_mid_sweep_then_restart(short_dir, reference, policy):
             assert check_frames(path, reference) == 30
     finally:
         assert daemon.stop()[0] == 0
+
+
+def test_interrupting_a_capture_through_the_daemon(short_dir, reference):
+    config = write_config(short_dir, device=REALTIME, frequencies="1:30", integration_time_us=20_000)
+    with running_daemon(short_dir, config=config) as daemon:
+        path = daemon.data / "int.h5"
+        with popen("capture", "--config", str(config), "-o", str(path), "--no-solve", cwd=short_dir) as proc:
+            wait_for(lambda: path.exists() and _frames_on_disk(path) >= 3, "3 frames")
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 130, err
+        assert "capture interrupted after" in err and f"--resume {path}" in err and "Traceback" not in err
+        with daemon.client() as client:
+            assert client.sweeps()["sweeps"][-1]["state"] == "cancelled"
+    with h5py.File(path, "r") as h5:
+        assert h5["entry"].attrs["status"] == "aborted"
+    assert 3 <= check_frames(path, reference) < 30
+
+
+def _frames_on_disk(path: Path) -> int:
+    try:
+        return len(load_sweep(path))
+    except Exception:  # noqa: BLE001 - being created
+        return 0
 
 
 @pytest.mark.parametrize(

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from mpitof.config import Config
+from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.daemon.client import DaemonClient
 from mpitof.errors import (
     CaptureInterrupted,
@@ -179,12 +180,10 @@ def _follow(
         job = _poll(client, job_id, run)
         run = job["runs"][-1] if job["runs"] else None
         if run is not None:
-            frame = types.SimpleNamespace(
-                frequency_index=run["frequency_index"], frequency_hz=run["frequency_hz"] or 0.0
-            )
+            plan = job["plan"]["frequency_index"]
             while shown < run["frames_done"] - on_disk:
                 shown += 1
-                progress(types.SimpleNamespace(done=shown, frame=frame))
+                progress(types.SimpleNamespace(done=shown, frame=_frame_seen(run, plan, on_disk, shown)))
         if job["state"] in _FINAL:
             return job, run
         if job["state"] == "queued" and run is not None and run["attempts"] > 0:
@@ -202,6 +201,17 @@ def _follow(
                         file=sys.stderr,
                     )
         time.sleep(POLL_S)
+
+
+def _frame_seen(run: dict[str, Any], plan: list[int], on_disk: int, done: int) -> Any:
+    """What the progress bar shows for the ``done``-th frame of this run: its index from
+    the plan (a new sweep captures in plan order), its frequency as read back for the
+    latest frame, else nominal."""
+    latest = done == run["frames_done"] - on_disk
+    if latest or on_disk or done > len(plan):
+        return types.SimpleNamespace(frequency_index=run["frequency_index"], frequency_hz=run["frequency_hz"] or 0.0)
+    n = plan[done - 1]
+    return types.SimpleNamespace(frequency_index=n, frequency_hz=n * BASE_FREQUENCY_HZ)
 
 
 def _raise_for(job: dict[str, Any], run: dict[str, Any] | None) -> None:
