@@ -91,7 +91,11 @@ class SolverWorker:
     @property
     def pid(self) -> int | None:
         """Pid of the worker process, if it runs."""
-        return self._proc.pid if self._proc is not None and self._proc.is_alive() else None
+        proc = self._proc  # read once: the solver thread may replace it meanwhile
+        try:
+            return proc.pid if proc is not None and proc.is_alive() else None
+        except ValueError:  # closed by the solver thread just now
+            return None
 
     def start(self) -> None:
         """Start the process if it is not running (it imports the solver at once)."""
