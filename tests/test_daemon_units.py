@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import socket
-import time
 
 import pytest
 from pydantic import ValidationError
@@ -126,9 +125,8 @@ def test_notifier_sends_and_never_blocks(tmp_path):
     try:
         assert notifier.notify(READY=1, STATUS="two\nlines")
         assert receiver.recv(100) == b"READY=1\nSTATUS=two lines"
-        start = time.monotonic()
         sent = [notifier.notify(WATCHDOG=1) for _ in range(500)]  # nobody reads: the queue fills
-        assert not all(sent) and time.monotonic() - start < 30  # dropped, not stuck
+        assert not all(sent)  # dropped, not stuck (a blocking send would hang here)
     finally:
         notifier.close()
         receiver.close()

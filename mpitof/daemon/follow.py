@@ -186,8 +186,8 @@ def _follow(
                 progress(types.SimpleNamespace(done=shown, frame=_frame_seen(run, plan, on_disk, shown)))
         if job["state"] in _FINAL:
             return job, run
-        if job["state"] == "queued" and run is not None and run["attempts"] > 0:
-            if run.get("error") and run["error"] not in said:  # a device or storage problem
+        if job["state"] in ("queued", "waiting"):
+            if run is not None and run.get("error") and run["error"] not in said:  # a device or storage problem
                 said.add(run["error"])
                 print(f"mpitof: the daemon retries sweep {job_id}: {run['error']}", file=sys.stderr)
             if time.monotonic() - last_status > 2.0:
