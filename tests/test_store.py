@@ -240,7 +240,7 @@ def test_write_error_is_clear_and_keeps_frames(tmp_path):
     path = tmp_path / "full.h5"
     script = textwrap.dedent(
         f"""
-        import resource, signal, sys
+        import os, resource, signal, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         from test_store import create, frame
@@ -253,14 +253,19 @@ def test_write_error_is_clear_and_keeps_frames(tmp_path):
                 print(n, flush=True)
         except StorageError as exc:
             print("ERROR", exc, flush=True)
+        from mpitof.capture.store import damaged_handles
+        print("DAMAGED", damaged_handles(), flush=True)
+        os._exit(0)
         """
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
-    assert lines[-1].startswith("ERROR"), out.stdout + out.stderr
-    assert "file size limit" in lines[-1] and "--resume" in lines[-1]
-    written = [int(x) for x in lines[:-1]]
+    assert lines[-1] == "DAMAGED 1"
+    assert lines[-2].startswith("ERROR"), out.stdout + out.stderr
+    assert "file size limit" in lines[-2] and "--resume" in lines[-2]
+    written = [int(x) for x in lines[:-2]]
     assert written, "some frames should fit under the limit"
     sweep = load_sweep(path)
     assert set(written) <= set(sweep.frequency_index.tolist())

@@ -55,6 +55,20 @@ FRAME_FIELDS: dict[str, tuple[str, Any]] = {
 }
 
 
+#: HDF5 files whose writer hit a write error; kept alive, never closed (see
+#: :meth:`SweepWriter._abandon`).
+_DAMAGED: list["SweepWriter"] = []
+
+
+def damaged_handles() -> int:
+    """How many HDF5 files this process holds after a failed write.
+
+    A process holding any must leave with ``os._exit``: the interpreter's
+    clean-up would free them, which can crash inside HDF5.
+    """
+    return len(_DAMAGED)
+
+
 def now_iso() -> str:
     """The current time as an ISO 8601 string with the UTC offset."""
     return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
@@ -239,6 +253,8 @@ class SweepWriter:
         ValueError
             If the frame's index is not in the plan or its shape is wrong.
         """
+        if self.failure is not None:
+            raise self.failure
         index = int(frame.frequency_index)
         pos = self._position.get(index)
         if pos is None:
@@ -279,23 +295,22 @@ class SweepWriter:
     # ------------------------------------------------------------------ closing
 
     def _abandon(self) -> None:
-        """After a write error: let go of the file without writing anything more.
+        """After a write error: never touch this file's HDF5 objects again.
 
-        The frames flagged before the error are already on disk; the metadata HDF5
-        still caches cannot be written anyway, and trying again (or letting the
-        dataset objects outlive a failed close) only adds errors.
+        With HDF5 1.14/2.0, closing a file that cannot be extended (ENOSPC, EFBIG)
+        fails half-way and leaves the library's object table damaged: a later
+        close, or freeing the objects, can crash the process.  So the objects are
+        kept alive in :data:`_DAMAGED` and the file is left exactly as a killed
+        writer leaves it: every frame flagged ``captured`` is safe and readable, and
+        ``mpitof capture --resume`` finishes it.  A process holding damaged
+        handles must end with ``os._exit`` (see :func:`damaged_handles`).
         """
-        self._raw = self._captured = None  # type: ignore[assignment]
-        self._fields = {}
-        try:
-            self._h5.close()
-        except (OSError, RuntimeError):
-            pass
+        _DAMAGED.append(self)
 
     def close(self) -> None:
         """Close the file without changing its status (for error paths)."""
-        if self._h5.id.valid:
-            self._abandon()
+        if self.failure is None and self._h5.id.valid:
+            self._h5.close()
 
     def finish(self, status: str) -> None:
         """Close the SWMR writer and set ``/entry@status`` and ``@end_time``.
@@ -315,7 +330,7 @@ class SweepWriter:
             raise self.failure
         try:
             self._h5.close()
-        except (OSError, RuntimeError) as exc:
+        except (OSError, RuntimeError) as exc:  # flushing the last metadata failed
             self.failure = _storage_error("close", self.path, exc)
             self._abandon()
             raise self.failure from None

@@ -75,10 +75,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"mpitof {args.command}: error: {exc}", file=sys.stderr)
-        if isinstance(exc, errors.StorageError):
-            # After a failed write HDF5 still holds metadata it cannot flush; its
-            # clean-up at interpreter exit would only fail again (and can crash).
-            # Everything that could reach the disk is there: leave at once.
+        from mpitof.capture.store import damaged_handles
+
+        if damaged_handles():
+            # After a failed write HDF5 holds metadata it cannot flush; freeing it
+            # at interpreter exit can crash.  Everything that could reach the disk
+            # is there: leave at once.
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(exit_code_for(exc))
