@@ -145,7 +145,7 @@ def launch(
 ) -> subprocess.Popen:
     log_path = directory / log_name
     with log_path.open("ab") as log:
-        return subprocess.Popen(
+        proc = subprocess.Popen(
             [sys.executable, "-m", "mpitof", "daemon", "--config", str(config)],
             cwd=directory,
             env=cli_env(**(env or {})),
@@ -154,6 +154,21 @@ def launch(
             stderr=log,
             preexec_fn=preexec_fn,
         )
+    _LAUNCHED.append((directory, proc))
+    return proc
+
+
+#: Every daemon process started, with its directory, so that a failed test leaves none running.
+_LAUNCHED: list[tuple[Path, subprocess.Popen]] = []
+
+
+def reap_daemons(directory: Path) -> None:
+    """Kill (and reap) every daemon started in ``directory`` that is still running."""
+    for entry in [e for e in _LAUNCHED if e[0] == directory]:
+        _LAUNCHED.remove(entry)
+        if entry[1].poll() is None:
+            entry[1].kill()
+            entry[1].wait(timeout=WAIT_S)
 
 
 def start_daemon(
@@ -201,6 +216,7 @@ def short_dir() -> Iterator[Path]:
     try:
         yield path
     finally:
+        reap_daemons(path)
         shutil.rmtree(path, ignore_errors=True)
 
 
