@@ -16,7 +16,7 @@ from mpitof.daemon.lock import DeviceLock, lock_path
 from mpitof.daemon.logs import JsonLineFormatter
 from mpitof.daemon.models import SweepRequest
 from mpitof.daemon.notify import Notifier
-from mpitof.daemon.security import Peer, PathRefused, PeerPolicy, read_token, resolve_output_path, token_matches
+from mpitof.daemon.security import Peer, PeerPolicy, read_token, resolve_output_path, token_matches
 from mpitof.daemon.state import Journal
 from mpitof.errors import ConfigError, DaemonError
 
@@ -66,15 +66,16 @@ def test_absolute_path_inside_the_data_root(root):
     ],
 )
 def test_paths_refused(root, requested, why):
-    with pytest.raises(PathRefused, match=why):
+    with pytest.raises(DaemonError, match=why) as err:
         resolve_output_path(root, requested)
+    assert (err.value.status_code, err.value.code) == (403, "path_refused")
 
 
 def test_directory_paths(root):
     assert resolve_output_path(root, "sub/", directory=True) == root / "sub"
-    with pytest.raises(PathRefused, match="outside"):
+    with pytest.raises(DaemonError, match="outside"):
         resolve_output_path(root, "out/", directory=True)
-    with pytest.raises(PathRefused, match="names the data root"):
+    with pytest.raises(DaemonError, match="names the data root"):
         resolve_output_path(root, ".")
 
 

@@ -16,7 +16,7 @@ from mpitof.config import Config, parse_frequencies
 from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
 from mpitof.daemon.jobs import Plan, Run
 from mpitof.daemon.models import SweepRequest
-from mpitof.daemon.security import PathRefused, resolve_output_path
+from mpitof.daemon.security import resolve_output_path
 from mpitof.errors import CalibrationError, ConfigError, DaemonError, StorageError
 
 
@@ -123,10 +123,7 @@ def resolve_plan(
     )
     if request.output is not None:
         directory = request.output.endswith("/")
-        try:
-            path = resolve_output_path(data_root, request.output, directory=directory)
-        except PathRefused as exc:
-            raise refuse(403, "path_refused", str(exc)) from None
+        path = resolve_output_path(data_root, request.output, directory=directory)
         if not directory:
             if os.path.lexists(path):
                 raise refuse(409, "exists", f"{request.output} already exists in the data root; sweeps are never overwritten")
@@ -149,10 +146,7 @@ def _resolve_resume(
     request: SweepRequest, *, data_root: Path, solve: bool, k: int, method: str, claimed: dict[Path, int]
 ) -> tuple[Plan, Run]:
     assert request.resume is not None
-    try:
-        path = resolve_output_path(data_root, request.resume)
-    except PathRefused as exc:
-        raise refuse(403, "path_refused", str(exc)) from None
+    path = resolve_output_path(data_root, request.resume)
     if path in claimed:  # checked before opening it: its writer may hold it
         raise refuse(409, "conflict", f"{request.resume} belongs to plan {claimed[path]}, which will finish it")
     found = file_status(path)

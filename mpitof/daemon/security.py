@@ -23,7 +23,7 @@ import stat
 import struct
 from pathlib import Path, PurePosixPath
 
-from mpitof.errors import ConfigError
+from mpitof.errors import ConfigError, DaemonError
 
 #: File name endings accepted for sweep files.
 SWEEP_SUFFIXES = (".h5", ".hdf5", ".nxs")
@@ -31,8 +31,9 @@ SWEEP_SUFFIXES = (".h5", ".hdf5", ".nxs")
 MAX_PATH_CHARS = 1024
 
 
-class PathRefused(ValueError):
-    """An output path from a request that the daemon will not write (the message says why)."""
+def path_refused(message: str) -> DaemonError:
+    """The refusal of an output path (HTTP 403, code ``path_refused``)."""
+    return DaemonError(message, status_code=403, code="path_refused")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,30 +183,30 @@ def resolve_output_path(data_root: Path, requested: str, *, directory: bool = Fa
 
     Raises
     ------
-    PathRefused
-        For an empty path, a NUL byte, a ``..`` component, a path (or a symlink
+    DaemonError
+        ``path_refused`` (403), for an empty path, a NUL byte, a ``..`` component, a path (or a symlink
         on the way) leading outside the data root, or a wrong file name ending.
     """
     text = str(requested)
     if not text.strip():
-        raise PathRefused("the output path is empty")
+        raise path_refused("the output path is empty")
     if "\0" in text:
-        raise PathRefused("the output path contains a NUL byte")
+        raise path_refused("the output path contains a NUL byte")
     if len(text) > MAX_PATH_CHARS:
-        raise PathRefused(f"the output path is longer than {MAX_PATH_CHARS} characters")
+        raise path_refused(f"the output path is longer than {MAX_PATH_CHARS} characters")
     pure = PurePosixPath(text)
     if ".." in pure.parts:
-        raise PathRefused(f"the output path {text!r} contains '..'; give a path inside the data root")
+        raise path_refused(f"the output path {text!r} contains '..'; give a path inside the data root")
     root = Path(data_root)
     candidate = Path(pure) if pure.is_absolute() else root / pure
     resolved = candidate.resolve(strict=False)
     if resolved != root and not resolved.is_relative_to(root):
-        raise PathRefused(f"the output path {text!r} resolves outside the data root {root}")
+        raise path_refused(f"the output path {text!r} resolves outside the data root {root}")
     if not directory:
         if resolved == root:
-            raise PathRefused(f"the output path {text!r} names the data root, not a file")
+            raise path_refused(f"the output path {text!r} names the data root, not a file")
         if resolved.suffix.lower() not in SWEEP_SUFFIXES:
-            raise PathRefused(
+            raise path_refused(
                 f"the output file {text!r} must end in {', '.join(SWEEP_SUFFIXES)} "
                 "(or end in '/' for an auto-numbered file in that directory)"
             )

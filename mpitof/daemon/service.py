@@ -50,7 +50,7 @@ from mpitof.daemon.models import (
 )
 from mpitof.daemon.plans import explicit_output, file_status, refuse, resolve_plan
 from mpitof.daemon.recovery import recover
-from mpitof.daemon.security import PathRefused, resolve_output_path
+from mpitof.daemon.security import resolve_output_path
 from mpitof.daemon.state import Journal, remove_stale_temporaries
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
 from mpitof.daemon.writer import detach_file, reopen_sweep, start_sweep
@@ -58,6 +58,7 @@ from mpitof.errors import (
     CalibrationError,
     CaptureInterrupted,
     ConfigError,
+    DaemonError,
     DeviceError,
     MpitofError,
     SettingError,
@@ -615,7 +616,7 @@ class CaptureService:
 
         prepare_directory(path.parent)
         if os.path.lexists(path):
-            raise PathRefused(f"{output} already exists in the data root; sweeps are never overwritten")
+            raise refuse(409, "exists", f"{output} already exists in the data root; sweeps are never overwritten")
         return path
 
     def _file_config(self, job: Job) -> dict[str, Any]:
@@ -643,7 +644,7 @@ class CaptureService:
             except StorageError as exc:
                 self._after_attempt(job, None, "storage", exc, 0)
                 return
-            except PathRefused as exc:
+            except DaemonError as exc:  # the path is refused now (a symlink appeared, the file exists)
                 self._after_attempt(job, None, "refused", exc, 0)
                 return
             with self._lock:
