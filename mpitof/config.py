@@ -110,7 +110,7 @@ class SolverConfig(_Model):
     method: Literal["auto", "omp"] = "auto"
     """``auto``: off-grid refinement at the CRB; ``omp``: the paper's grid OMP."""
     noise_sigma: float | None = Field(None, gt=0)
-    """Phasor noise sigma in counts; unset means estimated from the data."""
+    """Phasor noise sqrt(E|n|^2) per sample, counts; unset: estimated per pixel from the raw counts."""
     calibration: Path | None = None
     """Calibration file (``mpitof calibrate``) applied before decomposing; unset means none."""
 

@@ -35,6 +35,7 @@ class SolveSummary:
     solve_time_s: float
     components: list[ComponentSummary]
     count_histogram: dict[int, int]
+    calibration: str = ""
 
     def lines(self) -> list[str]:
         """Human-readable summary, one line per component."""
@@ -43,6 +44,13 @@ class SolveSummary:
             f"{self.solve_time_s:.2f} s; pixels by path count: "
             + ", ".join(f"{k}: {v}" for k, v in sorted(self.count_histogram.items()))
         ]
+        if self.calibration:
+            out.append(f"  calibrated with {self.calibration}")
+        else:
+            out.append(
+                "  uncalibrated: depths include the camera's own cable and electronics delay, "
+                "and its response can add spurious paths (calibrate: mpitof calibrate --distance D)"
+            )
         for c in self.components:
             if c.pixels == 0:
                 out.append(f"  component {c.component + 1}: none found")
@@ -81,7 +89,10 @@ def decompose_sweep(
     """Decompose a loaded sweep; return ``(Decomposition, seconds)``.
 
     Saturated samples are excluded per pixel and frequency.  ``calibration`` is an
-    (F,) complex response h(f) matching the sweep's frequencies, or None.
+    (F,) complex response h(f) matching the sweep's frequencies, or None.  Without
+    ``noise_sigma`` the noise of each pixel is estimated from its raw counts
+    (:func:`mpitof.solver.estimate_noise_sigma`), which lets each pixel stop at the
+    number of paths its signal supports.
 
     Raises
     ------
@@ -99,6 +110,8 @@ def decompose_sweep(
     z = solver.phasors(sweep.raw)
     mask = solver.saturation_mask(sweep.raw)
     start = time.perf_counter()
+    if noise_sigma is None:
+        noise_sigma = solver.estimate_noise_sigma(sweep.raw, mask=mask)
     result = solver.decompose(
         z,
         sweep.frequency_hz,
@@ -188,4 +201,5 @@ def decompose_file(
         solve_time_s=float(seconds),
         components=summarise(depth, amplitude, count),
         count_histogram={int(v): int(c) for v, c in zip(values, counts)},
+        calibration=str(calibration_attrs.get("calibration", "")),
     )
