@@ -53,7 +53,7 @@ def run_seed(seed: int, indices: list[int], work: Path) -> dict:
     t = stage("solve calibrated", t)
     plot_file(work / "paper.h5", work)
     stage("figures", t)
-    truth = SystemResponse().h(cal.frequency_hz)
+    truth = SystemResponse.for_board(cal.serial_number).h(cal.frequency_hz)  # the board's hidden response
     phase_mrad = 1e3 * float(np.sqrt(np.mean(np.angle(cal.response / truth) ** 2)))
     amp_pct = 100 * float(np.max(np.abs(np.abs(cal.response) / np.abs(truth) - 1)))
     dec = load_sweep(work / "paper.h5").decomposition

@@ -162,6 +162,83 @@ def _device_metadata(camera: Any) -> dict[str, Any]:
     return json.loads(info.model_dump_json()) if hasattr(info, "model_dump_json") else {}
 
 
+def _source(device: dict[str, Any]) -> str:
+    return "emulator" if device.get("source") == "emulator" else "hardware"
+
+
+def open_sweep_writer(
+    camera: Any,
+    frequencies: Sequence[int],
+    integration_time_us: float,
+    path: str | Path,
+    config: dict[str, Any] | None = None,
+) -> SweepWriter:
+    """Check a plan against the board, then create its sweep file.
+
+    Raises
+    ------
+    SettingError
+        If the plan is outside the board's limits (then no file is created).
+    StorageError
+        If the file exists or cannot be created.
+    """
+    indices = [int(n) for n in frequencies]
+    check_plan(camera, indices, integration_time_us)
+    device = _device_metadata(camera)
+    info = camera.info
+    return SweepWriter.create(
+        path,
+        frequency_indices=indices,
+        integration_time_us=integration_time_us,
+        height=int(info.height),
+        width=int(info.width),
+        buckets=int(getattr(info, "buckets", 4)),
+        source=_source(device),
+        device=device,
+        config=config or {},
+    )
+
+
+def reopen_sweep_writer(camera: Any, path: str | Path) -> tuple[SweepWriter, list[int], float]:
+    """Reopen an aborted or incomplete sweep file for its missing frequencies.
+
+    Returns
+    -------
+    (writer, missing, integration_time_us)
+        ``missing`` is in plan order and may be empty (every frame is on disk, only
+        the final status was never written): then finish the writer ``complete``.
+
+    Raises
+    ------
+    StorageError
+        If the file is complete, not a sweep, or was captured from another kind of
+        device (emulator or hardware) than ``camera``.
+    SettingError
+        If its missing frequencies are outside the board's limits (the file is
+        then marked ``aborted``, its frames kept).
+    """
+    path = Path(path)
+    with open_sweep_file(path) as h5:
+        entry = h5["entry"]
+        integration = float(entry.attrs["planned_integration_time_us"])
+        source = str(entry.attrs.get("source", ""))
+    now_source = _source(_device_metadata(camera))
+    if now_source != source:
+        raise StorageError(
+            f"{path} was captured from {source}, but the device now is {now_source}; "
+            "resume it with the same kind of device"
+        )
+    writer = SweepWriter.resume(path)
+    missing = writer.missing_indices
+    if missing:
+        try:
+            check_plan(camera, missing, integration)
+        except MpitofError:
+            writer.finish(STATUS_ABORTED)
+            raise
+    return writer, missing, integration
+
+
 def run_sweep(
     camera: Any,
     frequencies: Sequence[int],
@@ -217,20 +294,9 @@ def run_sweep(
     indices = [int(n) for n in frequencies]
     check_plan(camera, indices, integration_time_us)
     device = _device_metadata(camera)
-    source = "emulator" if device.get("source") == "emulator" else "hardware"
-    info = camera.info
+    source = _source(device)
     if writer is None and path is not None:
-        writer = SweepWriter.create(
-            path,
-            frequency_indices=indices,
-            integration_time_us=integration_time_us,
-            height=int(info.height),
-            width=int(info.width),
-            buckets=int(getattr(info, "buckets", 4)),
-            source=source,
-            device=device,
-            config=config or {},
-        )
+        writer = open_sweep_writer(camera, indices, integration_time_us, path, config)
     frames: list[Any] = []
     status = STATUS_ABORTED
     try:
@@ -291,25 +357,10 @@ def resume_sweep(
     Sweep
         The whole sweep, loaded from the completed file.
     """
-    path = Path(path)
-    with open_sweep_file(path) as h5:
-        entry = h5["entry"]
-        integration = float(entry.attrs["planned_integration_time_us"])
-        source = str(entry.attrs.get("source", ""))
-    device = _device_metadata(camera)
-    now_source = "emulator" if device.get("source") == "emulator" else "hardware"
-    if now_source != source:
-        raise StorageError(
-            f"{path} was captured from {source}, but the device now is {now_source}; "
-            "resume it with the same kind of device"
-        )
-    writer = SweepWriter.resume(path)
-    missing = writer.missing_indices
-    try:
-        check_plan(camera, missing, integration)
-    except MpitofError:
-        writer.finish(STATUS_ABORTED)
-        raise
+    writer, missing, integration = reopen_sweep_writer(camera, path)
+    if not missing:  # every frame was on disk; only the final status was missing
+        writer.finish(STATUS_COMPLETE)
+        return load_sweep(path)
     run_sweep(camera, missing, integration, writer=writer, progress=progress, stop=stop)
     return load_sweep(path)
 

@@ -35,6 +35,7 @@ from typing import Any
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from mpitof.capture.store import damaged_handles
 from mpitof.config import Config
 from mpitof.daemon import SOCKET_NAME
 from mpitof.daemon.app import LISTENER_KEY, PEER_KEY, create_app
@@ -44,7 +45,6 @@ from mpitof.daemon.notify import Notifier
 from mpitof.daemon.security import Peer, PeerPolicy, peer_credentials, read_token, resolve_group
 from mpitof.daemon.service import CaptureService
 from mpitof.daemon.state import Journal
-from mpitof.daemon.writer import damaged_handles
 from mpitof.errors import ConfigError, DaemonError
 
 #: Shortest time between two ``STATUS=`` updates to systemd, seconds (sent when it changes).
@@ -117,10 +117,10 @@ class DaemonServer(uvicorn.Server):
                 self.notifier.notify(WATCHDOG=1)
             if now - last_status >= _STATUS_PERIOD_S:
                 line = self.service.status_line()
-                if line != last_line:
+                if line != last_line:  # a change goes out at the next tick, then rests
                     self.notifier.notify(STATUS=line)
                     last_line = line
-                last_status = now
+                    last_status = now
 
 
 # --------------------------------------------------------------------------- sockets

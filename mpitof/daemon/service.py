@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from mpitof import __version__
+from mpitof.capture.sweep import open_sweep_writer, reopen_sweep_writer
 from mpitof.config import Config
 from mpitof.daemon import metrics
 from mpitof.daemon.jobs import Job, Run
@@ -53,7 +54,7 @@ from mpitof.daemon.recovery import recover
 from mpitof.daemon.security import resolve_output_path
 from mpitof.daemon.state import Journal, remove_stale_temporaries
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
-from mpitof.daemon.writer import detach_file, reopen_sweep, start_sweep
+from mpitof.daemon.writer import detach_file
 from mpitof.errors import (
     CalibrationError,
     CaptureInterrupted,
@@ -690,12 +691,12 @@ class CaptureService:
         outcome, error = "complete", None
         try:
             if run.needs_resume:
-                writer, indices, t_us = reopen_sweep(camera, run.path)
+                writer, indices, t_us = reopen_sweep_writer(camera, run.path)
                 if not indices:
                     writer.finish(STATUS_COMPLETE)
             else:
                 indices, t_us = job.plan.frequency_index, job.plan.integration_time_us
-                writer = start_sweep(camera, indices, t_us, run.path, self._file_config(job))
+                writer = open_sweep_writer(camera, indices, t_us, run.path, self._file_config(job))
             if indices:
                 run_sweep(camera, indices, t_us, writer=writer, progress=progress, stop=stop)
         except CaptureInterrupted as exc:

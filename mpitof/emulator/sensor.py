@@ -118,8 +118,9 @@ class SensorModel:
     seed : int, optional
         Seed of the noise; with the request it fixes every frame bit for bit.
     response : SystemResponse, optional
-        System response to apply.  Defaults to the scene's ``response`` section, or
-        else to ``SystemResponse()`` (18.56 m cable offset, roll-off, PLL errors).
+        System response to apply (a property of the camera, not of the scene).
+        Defaults to ``SystemResponse()`` (18.56 m cable offset, roll-off, PLL
+        errors); the emulated board passes ``SystemResponse.for_board(serial)``.
         Pass ``SystemResponse.none()`` for an ideal camera.
     settings : SensorSettings, optional
         Photometric settings.  Defaults to the scene's ``sensor`` section, or else to
