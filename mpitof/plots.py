@@ -133,7 +133,16 @@ def plot_mixed(
     amp = np.abs(z)
     fig = Figure(figsize=(7.0, 2.8))
     axes = fig.subplots(1, 2)
-    _map(fig, axes[0], depth, 0.0, SPEED_OF_LIGHT_M_S / (2.0 * frequency_hz), "viridis", "m")
+    # The colour scale spans the depths present (robust percentiles), not the whole
+    # unambiguous range, in which the mixed depths would all look alike.
+    finite = depth[np.isfinite(depth)]
+    if finite.size:
+        lo, hi = (float(v) for v in np.percentile(finite, [0.5, 99.5]))
+    else:
+        lo, hi = 0.0, SPEED_OF_LIGHT_M_S / (2.0 * frequency_hz)
+    if hi - lo < 1e-3:
+        lo, hi = lo - 0.5, hi + 0.5
+    _map(fig, axes[0], depth, lo, hi, "viridis", "m")
     axes[0].set_title(f"depth at {frequency_hz / 1e6:.4g} MHz")
     _map(fig, axes[1], amp, 0.0, float(np.percentile(amp, 99.5)) or 1.0, "gray", "counts")
     axes[1].set_title("amplitude")
