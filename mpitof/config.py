@@ -60,13 +60,7 @@ class SweepConfig(_Model):
     @field_validator("frequencies", mode="before")
     @classmethod
     def _accept_ints(cls, value: Any) -> Any:
-        if isinstance(value, bool):
-            raise ValueError("expected a count, a range 'a:b' or a list")
-        if isinstance(value, int):
-            return str(value)
-        if isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            return ",".join(str(v) for v in value)
-        return value
+        return frequency_spec_text(value)
 
     @field_validator("frequencies")
     @classmethod
@@ -184,6 +178,28 @@ class Config(_Model):
 
 
 # --------------------------------------------------------------------------- parsing
+
+
+def frequency_spec_text(value: Any, *, max_items: int | None = None) -> Any:
+    """Turn an integer or a list of integers (from TOML or JSON) into the text form
+    of a frequency specification; anything else is returned as it is.
+
+    Raises
+    ------
+    ValueError
+        For a boolean, or a list that holds anything but integers (or more than
+        ``max_items`` of them).
+    """
+    if isinstance(value, bool):
+        raise ValueError("expected a count, a range 'a:b' or a list")
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, list):
+        too_many = max_items is not None and len(value) > max_items
+        if too_many or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise ValueError("a list of frequencies must hold integer indices")
+        return ",".join(str(v) for v in value)
+    return value
 
 
 def parse_frequencies(spec: str, max_index: int | None = None) -> list[int]:

@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 
 from mpitof.calibration.model import Calibration
+from mpitof.capture.store import replace_synced
 from mpitof.errors import CalibrationError, StorageError
 
 #: Value of ``/calibration@file_kind``.
@@ -73,7 +74,7 @@ def save_calibration(calibration: Calibration, path: str | os.PathLike, *, overw
     try:
         with h5py.File(tmp, "w") as h5:
             _write(h5, calibration)
-        os.replace(tmp, path)
+        replace_synced(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         reason = exc.strerror or str(exc)

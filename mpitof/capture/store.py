@@ -460,6 +460,22 @@ def _copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:
         dst[key] = value
 
 
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def replace_synced(tmp: Path, path: Path) -> None:
+    """Sync ``tmp``, rename it over ``path`` atomically, and sync the directory, so
+    that after a crash ``path`` is either the old file or the whole new one."""
+    _fsync(tmp)
+    os.replace(tmp, path)
+    _fsync(path.parent)
+
+
 def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], None]) -> None:
     """Apply ``change`` to a sweep file without ever putting the original at risk.
 
@@ -485,17 +501,7 @@ def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], No
                 # (the NXdata views) pointing at one shared copy.
                 src.copy(src[name], dst, name=name)
             change(dst)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        replace_synced(tmp, path)
     except (OSError, RuntimeError) as exc:
         tmp.unlink(missing_ok=True)
         raise _storage_error("update", path, exc) from None

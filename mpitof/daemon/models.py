@@ -10,7 +10,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from mpitof.constants import MAX_INTEGRATION_TIME_US, MAX_FREQUENCY_INDEX
+from mpitof.config import frequency_spec_text
+from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US
 
 
 class _Model(BaseModel):
@@ -54,17 +55,7 @@ class SweepRequest(_Model):
     @field_validator("frequencies", mode="before")
     @classmethod
     def _accept_ints(cls, value: Any) -> Any:
-        if isinstance(value, bool):
-            raise ValueError("expected a count, a range 'a:b' or a list")
-        if isinstance(value, int):
-            return str(value)
-        if isinstance(value, list):
-            if len(value) > MAX_FREQUENCY_INDEX * 4 or not all(
-                isinstance(v, int) and not isinstance(v, bool) for v in value
-            ):
-                raise ValueError("a list of frequencies must hold integer indices")
-            return ",".join(str(v) for v in value)
-        return value
+        return frequency_spec_text(value, max_items=MAX_FREQUENCY_INDEX * 4)
 
     @model_validator(mode="after")
     def _consistent(self) -> SweepRequest:

@@ -23,6 +23,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from mpitof.capture.store import replace_synced
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.security import SWEEP_SUFFIXES
 from mpitof.errors import StorageError
@@ -197,17 +198,10 @@ class Journal:
         try:
             with tmp.open("w", encoding="utf-8") as fh:
                 fh.write("".join(line + "\n" for line in lines))
-                fh.flush()
-                os.fsync(fh.fileno())
             if self._fh is not None:
                 self._fh.close()
                 self._fh = None
-            os.replace(tmp, self.path)
-            dir_fd = os.open(self.directory, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
+            replace_synced(tmp, self.path)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             raise StorageError(f"cannot compact journal {self.path}: {exc.strerror}") from None

@@ -16,6 +16,8 @@ import os
 import shutil
 from pathlib import Path
 
+from mpitof.capture.store import replace_synced
+
 
 def detach_file(path: Path) -> None:
     """Give ``path`` a new inode with the same bytes (a copy renamed over it).
@@ -28,12 +30,7 @@ def detach_file(path: Path) -> None:
     tmp = path.with_name(f"{path.name}.tmp-detach-{os.getpid()}")
     try:
         shutil.copyfile(path, tmp)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
+        replace_synced(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
