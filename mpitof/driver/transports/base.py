@@ -8,6 +8,8 @@ in this package import ``serial`` or ``usb``.
 from __future__ import annotations
 
 import abc
+import time
+from collections.abc import Callable
 
 
 class Transport(abc.ABC):
@@ -20,6 +22,8 @@ class Transport(abc.ABC):
 
     #: The URL this transport was opened from, for messages and file metadata.
     url: str = ""
+    #: Called once when the transport closes (e.g. to stop an emulator server it owns).
+    _on_close: list[Callable[[], None]]
 
     @abc.abstractmethod
     def write(self, data: bytes) -> None:
@@ -61,3 +65,29 @@ class Transport(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _run_on_close(self) -> None:
+        """Call (once) what the transport was told to run when it closes."""
+        callbacks, self._on_close = getattr(self, "_on_close", []), []
+        for callback in callbacks:
+            callback()
+
+
+#: Seconds between attempts while a vanished device is waited for.
+RECONNECT_POLL_S = 0.05
+
+
+def retry_while_missing(connect: Callable[[], None], timeout_s: float) -> None:
+    """Call ``connect`` until it stops raising :class:`~mpitof.errors.DeviceNotFound`,
+    for at most ``timeout_s`` seconds (at least once); then let the error through."""
+    from mpitof.errors import DeviceNotFound
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            connect()
+            return
+        except DeviceNotFound:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(RECONNECT_POLL_S)

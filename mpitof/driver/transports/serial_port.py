@@ -18,7 +18,7 @@ from typing import Any
 
 import serial
 
-from mpitof.driver.transports.base import Transport
+from mpitof.driver.transports.base import Transport, retry_while_missing
 from mpitof.errors import (
     ConfigError,
     DeviceNotFound,
@@ -39,7 +39,6 @@ DEFAULT_WRITE_TIMEOUT_S = 5.0
 #: How long :meth:`SerialTransport.reconnect` keeps trying to re-open, seconds; by
 #: default one attempt (the camera has its own retry and back-off policy).
 DEFAULT_RECONNECT_TIMEOUT_S = 0.0
-_RECONNECT_POLL_S = 0.05
 
 _UDEV_HINT = (
     "install the udev rule from configs/99-mpitof.rules and add yourself to the "
@@ -248,15 +247,11 @@ class SerialTransport(Transport):
         """
         self._check_open()
         self._close_port()
-        deadline = time.monotonic() + self._reconnect_timeout_s
-        while True:
-            try:
-                self._serial = self._open()
-                return
-            except DeviceNotFound:
-                if time.monotonic() >= deadline:
-                    raise
-                time.sleep(_RECONNECT_POLL_S)
+
+        def reopen() -> None:
+            self._serial = self._open()
+
+        retry_while_missing(reopen, self._reconnect_timeout_s)
 
     def close(self) -> None:
         """Close the port, then stop whatever this transport owns.  Idempotent."""
@@ -278,11 +273,6 @@ class SerialTransport(Transport):
             pass  # the port is gone anyway
         if sock is not None and sock.fileno() != -1:
             sock.close()
-
-    def _run_on_close(self) -> None:
-        callbacks, self._on_close = self._on_close, []
-        for callback in callbacks:
-            callback()
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"

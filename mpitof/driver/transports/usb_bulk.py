@@ -24,7 +24,7 @@ from typing import Any
 import usb.core
 import usb.util
 
-from mpitof.driver.transports.base import Transport
+from mpitof.driver.transports.base import Transport, retry_while_missing
 from mpitof.errors import (
     DeviceError,
     DeviceNotFound,
@@ -44,7 +44,6 @@ DEFAULT_WRITE_TIMEOUT_S = 5.0
 #: How long :meth:`UsbTransport.reconnect` waits for re-enumeration, seconds; by
 #: default one attempt (the camera has its own retry and back-off policy).
 DEFAULT_RECONNECT_TIMEOUT_S = 0.0
-_RECONNECT_POLL_S = 0.05
 #: Timeout of the transfers that drain the device in :meth:`UsbTransport.discard_input`, ms.
 _DRAIN_TIMEOUT_MS = 2
 _DRAIN_MAX_TRANSFERS = 256
@@ -362,15 +361,7 @@ class UsbTransport(Transport):
                 raise TransportError(f"{self.url}: the transport is closed")
             self._release()
             self._rx.clear()
-            deadline = time.monotonic() + self._reconnect_timeout_s
-            while True:
-                try:
-                    self._connect()
-                    return
-                except DeviceNotFound:
-                    if time.monotonic() >= deadline:
-                        raise
-                    time.sleep(_RECONNECT_POLL_S)
+            retry_while_missing(self._connect, self._reconnect_timeout_s)
 
     def close(self) -> None:
         """Release the interface and the device handle.  Idempotent."""
@@ -382,11 +373,6 @@ class UsbTransport(Transport):
                 self._release()
             finally:
                 self._run_on_close()
-
-    def _run_on_close(self) -> None:
-        callbacks, self._on_close = self._on_close, []
-        for callback in callbacks:
-            callback()
 
     def __repr__(self) -> str:
         state = "closed" if self._closed else ("open" if self._device else "disconnected")
