@@ -29,27 +29,9 @@ def iso(t: float | None) -> str | None:
     return _dt.datetime.fromtimestamp(t, _dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
 
 
-@dataclasses.dataclass
-class Plan:
-    """A validated plan with every default filled in."""
-
-    frequencies: str
-    """The frequency specification as given (stored in the file's config)."""
-    frequency_index: list[int]
-    integration_time_us: float
-    repeat: int | None
-    """None: continuous."""
-    interval_s: float
-    solve: bool
-    max_components: int
-    method: str
-    output: str | None
-    """Relative file or directory (ending in '/') requested, or None."""
-    resume: str | None = None
-    """Relative path of the file a resume plan finishes."""
-
-    def model(self) -> ResolvedPlan:
-        return ResolvedPlan(**dataclasses.asdict(self))
+#: A validated plan with every default filled in (the API's own model, so the
+#: journal, the queue and the answers share one definition).
+Plan = ResolvedPlan
 
 
 @dataclasses.dataclass
@@ -167,7 +149,7 @@ class Job:
         """The JSON-able form the journal keeps."""
         return {
             "id": self.id,
-            "plan": dataclasses.asdict(self.plan),
+            "plan": self.plan.model_dump(),
             "label": self.label,
             "submitted_time": self.submitted_time,
             "state": self.state,
@@ -184,7 +166,7 @@ class Job:
     def from_record(cls, data: dict[str, Any]) -> Job:
         return cls(
             id=int(data["id"]),
-            plan=Plan(**data["plan"]),
+            plan=Plan.model_validate(data["plan"]),
             label=data.get("label"),
             submitted_time=float(data["submitted_time"]),
             state=str(data.get("state", "queued")),
@@ -203,7 +185,7 @@ class Job:
             id=self.id,
             state=self.state,  # type: ignore[arg-type]
             label=self.label,
-            plan=self.plan.model(),
+            plan=self.plan,
             submitted_time=iso(self.submitted_time) or "",
             finished_time=iso(self.finished_time),
             next_start_time=iso(self.not_before) if self.state == "waiting" else None,
