@@ -90,7 +90,11 @@ def test_sigterm_mid_sweep_then_restart_resumes(short_dir, reference):
         job = client.submit({"output": "term.h5", "solve": True})
         queued = client.submit({"output": "after.h5", "solve": False})
         wait_for(lambda: frames_done(client, job["id"]) >= 5, "5 frames")
-        time.sleep(0.3)  # let the watchdog ping
+        wait_for(
+            lambda: any(m.startswith("STATUS=capturing sweep") for m in notify.messages)
+            and "WATCHDOG=1" in notify.messages,
+            "STATUS and WATCHDOG notifications",
+        )
     code, seconds = daemon.stop(signal.SIGTERM)
     print(f"SIGTERM to exit: {seconds:.2f} s")
     assert code == 0, daemon.log()

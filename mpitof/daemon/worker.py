@@ -32,7 +32,23 @@ class WorkerInterrupted(Exception):
 
 
 def _worker_main(conn: Any) -> None:  # pragma: no cover - runs in the child process
-    """Entry point of the worker process: answer one JSON job at a time."""
+    """Entry point of the worker process: answer one JSON job at a time.
+
+    Whatever stops it, it leaves one JSON log line, never a traceback: the daemon's
+    stderr is a stream of JSON events.  (A SIGTERM mid-solve can surface as another
+    exception than SystemExit, e.g. from a thread pool or an HDF5 clean-up.)
+    """
+    try:
+        _serve(conn)
+    except SystemExit:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - report, then leave with a status
+        record = {"level": "warning", "event": "solver_worker_stopped", "error": f"{type(exc).__name__}: {exc}"}
+        print(json.dumps(record), file=sys.stderr, flush=True)
+        sys.exit(1)
+
+
+def _serve(conn: Any) -> None:  # pragma: no cover - runs in the child process
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the daemon, which stops us
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: temporary files are removed
     from mpitof.capture.decompose import decompose_file
