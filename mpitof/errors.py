@@ -18,6 +18,8 @@ with a distinct exit code.  The tree::
     ├── SettingError
     ├── ConfigError
     ├── StorageError
+    │   ├── SweepLockedError
+    │   └── OtherBoardError
     ├── SolverError
     ├── CalibrationError
     ├── CaptureInterrupted
@@ -115,6 +117,18 @@ class ConfigError(MpitofError):
 class StorageError(MpitofError):
     """Raised when a sweep file cannot be written or read (full disk, bad path,
     not an mpitof file).  Frames already written stay readable."""
+
+
+class SweepLockedError(StorageError):
+    """Raised when a sweep file is being written by another process (or another
+    writer in this one): a second writer is refused.  The message names the holder
+    (pid, host and command)."""
+
+
+class OtherBoardError(StorageError):
+    """Raised when a sweep would be resumed on another board (another serial number)
+    than the one that captured it, which would mix two boards in one file; resuming
+    anyway must be asked for explicitly."""
 
 
 class SolverError(MpitofError, ValueError):

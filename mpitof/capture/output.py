@@ -64,7 +64,9 @@ def resolve_output(
     if out.is_dir() or str(output).endswith(os.sep):
         return next_sweep_path(out, template), False
     prepare_directory(out.parent if str(out.parent) else Path("."))
-    if out.exists():
+    from mpitof.capture.store import never_held_a_frame
+
+    if os.path.lexists(out) and not never_held_a_frame(out):  # an empty file is replaced
         raise StorageError(
             f"{out} already exists; sweeps are never overwritten (choose another -o, "
             f"or use --resume {out} to finish an incomplete one)"

@@ -15,6 +15,21 @@ How nothing gets lost
   (:func:`rewrite_sweep_file`).  A crash during that step leaves the original intact.
 * A file left behind by a killed writer still carries HDF5's "open for write" flags;
   :func:`rewrite_sweep_file` (used by resume) produces a clean file from it.
+
+How two writers are kept apart
+------------------------------
+* Every writer (a new capture, a resume, a rewrite) holds the file's
+  :class:`~mpitof.capture.lock.SweepLock` from before its first change until after
+  its last rename; a second writer is refused with the holder's pid and command.
+* Before its final rename a writer checks that the path still names the inode it
+  wrote.  If another program replaced the file meanwhile, the writer leaves the path
+  alone and saves its own frames beside it (``<stem>.orphan-<pid><suffix>``).
+* ``complete`` is written only when every slot is flagged captured and has a finite
+  read-back frequency; otherwise the file is marked ``aborted`` and the bad slots
+  are cleared, so that ``--resume`` captures them again.
+* Each slot records which device wrote it (``/entry/sweep/device_index`` into the
+  ``/entry@devices`` list), and a resume on another board is refused unless asked
+  for.
 """
 
 from __future__ import annotations
@@ -24,6 +39,7 @@ import errno
 import json
 import os
 import re
+import shutil
 import socket
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -33,7 +49,8 @@ import h5py
 import numpy as np
 
 from mpitof import __version__
-from mpitof.errors import StorageError
+from mpitof.capture.lock import SweepLock
+from mpitof.errors import OtherBoardError, StorageError
 
 #: Values of the ``/entry@status`` attribute.
 STATUS_IN_PROGRESS = "in_progress"
@@ -55,9 +72,12 @@ FRAME_FIELDS: dict[str, tuple[str, Any]] = {
 }
 
 
+#: Fill value of ``/entry/sweep/device_index`` for a slot not captured yet.
+NO_DEVICE = -1
+
 #: HDF5 files whose writer hit a write error; kept alive, never closed (see
 #: :meth:`SweepWriter._abandon`).
-_DAMAGED: list["SweepWriter"] = []
+_DAMAGED: list[Any] = []
 
 
 def damaged_handles() -> int:
@@ -96,6 +116,131 @@ def _json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, default=str)
 
 
+def _text(value: Any) -> Any:
+    return value.decode() if isinstance(value, bytes) else value
+
+
+def _identity(path: Path) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
+
+
+def never_held_a_frame(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an empty regular file (0 bytes), which a create that
+    failed on a full disk, or was killed at once, leaves; a new capture may replace
+    it, as it holds nothing."""
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    import stat as _stat
+
+    return _stat.S_ISREG(st.st_mode) and st.st_size == 0
+
+
+def orphan_path(path: str | os.PathLike) -> Path:
+    """A free name beside ``path`` for a writer's frames when ``path`` itself was
+    replaced by another program: ``<stem>.orphan-<pid><suffix>``."""
+    path = Path(path)
+    for i in range(1000):
+        tail = f"-{i}" if i else ""
+        candidate = path.with_name(f"{path.stem}.orphan-{os.getpid()}{tail}{path.suffix}")
+        if not os.path.lexists(candidate):
+            return candidate
+    raise StorageError(f"no free name beside {path} for this capture's frames")
+
+
+def _devices(entry: h5py.Group) -> list[dict[str, Any]]:
+    """``/entry@devices``, or for a file from before it, ``[/entry@device]``."""
+    for key, wrap in (("devices", False), ("device", True)):
+        raw = entry.attrs.get(key)
+        if raw is None:
+            continue
+        try:
+            value = json.loads(_text(raw))
+        except (TypeError, ValueError):
+            continue
+        value = [value] if wrap else value
+        if isinstance(value, list):
+            return [d for d in value if isinstance(d, dict)]
+    return []
+
+
+def _check_same_board(path: Path, devices: list[dict[str, Any]], device: dict[str, Any]) -> None:
+    from mpitof.capture.lock import _printable
+
+    new = str(device.get("serial_number") or "")
+    known = [str(d["serial_number"]) for d in devices if d.get("serial_number")]
+    if new and known and new not in known:
+        raise OtherBoardError(
+            f"{path} was captured on board {_printable(known[0], 64)}, but this device is board "
+            f"{_printable(new, 64)}: resuming would mix two boards in one file; resume it on board "
+            f"{_printable(known[0], 64)}, or pass --force-other-board (each slot records its board)"
+        )
+
+
+def _clear_unfinished_slots(h5: h5py.File) -> list[int]:
+    """Clear ``captured`` where a slot has no finite read-back frequency; return the
+    indices n of every slot that is not captured (in plan order)."""
+    sweep = h5["entry/sweep"]
+    captured = np.asarray(sweep["captured"][...], dtype=bool)
+    headless = captured & ~np.isfinite(np.asarray(sweep["frequency_hz"][...], dtype=float))
+    if headless.any():
+        sweep["captured"][...] = (captured & ~headless).astype("u1")
+    missing = ~captured | headless
+    return [int(n) for n in np.asarray(sweep["frequency_index"][...])[missing]]
+
+
+def _create_file(path: Path, build: Callable[[h5py.File], None]) -> h5py.File:
+    """Create ``path`` exclusively, lay it out with ``build`` and switch it to SWMR.
+
+    The caller holds the file's lock.  On failure the file is removed if it is still
+    the one this call created (never anything else).
+    """
+    if os.path.lexists(path):
+        if not never_held_a_frame(path):
+            raise StorageError(f"{path} already exists; sweeps are never overwritten")
+        path.unlink()  # an empty file that a failed create left: it never held a frame
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    except FileExistsError:
+        raise StorageError(f"{path} already exists; sweeps are never overwritten") from None
+    except OSError as exc:
+        raise _storage_error("create", path, exc) from None
+    try:
+        st = os.fstat(fd)
+        ours = (st.st_dev, st.st_ino)
+    finally:
+        os.close(fd)
+
+    def remove_ours() -> None:
+        try:
+            if _identity(path) == ours:
+                path.unlink()
+        except OSError:
+            pass
+
+    try:
+        h5 = h5py.File(path, "w", libver="latest")
+    except (OSError, ValueError) as exc:
+        remove_ours()
+        raise _storage_error("create", path, exc) from None
+    try:
+        build(h5)
+        h5.flush()
+        h5.swmr_mode = True
+    except BaseException as exc:
+        try:
+            h5.close()
+        except (OSError, RuntimeError):  # a close that failed half-way: never touch it again
+            _DAMAGED.append(h5)
+        remove_ours()
+        if isinstance(exc, (OSError, RuntimeError)):
+            raise _storage_error("create", path, exc) from None
+        raise
+    return h5
+
+
 class SweepWriter:
     """Writes one sweep file, frame by frame, in SWMR mode.
 
@@ -105,16 +250,22 @@ class SweepWriter:
     Parameters are keyword-only; see :meth:`create`.
     """
 
-    def __init__(self, path: Path, h5: h5py.File, indices: np.ndarray):
+    def __init__(self, path: Path, h5: h5py.File, indices: np.ndarray, lock: SweepLock, device_index: int = 0):
         self.path = path
         self._h5 = h5
+        self._lock = lock
         self.indices = indices
         self._position = {int(n): i for i, n in enumerate(indices)}
         sweep = h5["entry/sweep"]
         self._raw = sweep["raw"]
         self._captured = sweep["captured"]
         self._fields = {name: sweep[name] for name in FRAME_FIELDS}
+        self._device_index = sweep["device_index"]
+        #: Position of this writer's device in ``/entry@devices``.
+        self.device_index = int(device_index)
         self.captured = np.asarray(self._captured[...], dtype=bool)
+        st = os.fstat(h5.id.get_vfd_handle())
+        self._identity = (st.st_dev, st.st_ino)
         #: The write error that ended this writer, if one did.
         self.failure: StorageError | None = None
 
@@ -156,8 +307,15 @@ class SweepWriter:
             gzip level 1..9 of the raw stack (with shuffle); 0 stores it
             uncompressed (for benchmarks; files are then 2-3x larger).
 
+        A file that exists already is refused, except an empty (0-byte) one, which
+        never held a frame (a create that failed on a full disk, or was killed, left
+        it): it is replaced.  A create that fails removes the file it made, and only
+        that file.
+
         Raises
         ------
+        SweepLockedError
+            If another writer holds the file's lock.
         StorageError
             If the file exists or cannot be created.
         """
@@ -167,16 +325,11 @@ class SweepWriter:
         indices = np.asarray(list(frequency_indices), dtype=np.int32)
         if indices.ndim != 1 or indices.size == 0:
             raise ValueError("frequency_indices must be a non-empty sequence")
-        if path.exists():
-            raise StorageError(f"{path} already exists; sweeps are never overwritten")
+        if path.parent.exists() and not os.access(path.parent, os.W_OK):
+            raise StorageError(f"cannot create {path}: directory {path.parent} is not writable")
+        lock = SweepLock.acquire(path, action="create")
         try:
-            h5 = h5py.File(path, "w-", libver="latest")
-        except (OSError, ValueError) as exc:
-            if path.parent.exists() and not os.access(path.parent, os.W_OK):
-                raise StorageError(f"cannot create {path}: directory {path.parent} is not writable") from None
-            raise _storage_error("create", path, exc) from None
-        try:
-            _build_layout(
+            h5 = _create_file(path, lambda h5: _build_layout(
                 h5,
                 indices=indices,
                 integration_time_us=float(integration_time_us),
@@ -185,52 +338,96 @@ class SweepWriter:
                 device=device,
                 config=config,
                 compression_level=compression_level,
-            )
-            h5.flush()
-            h5.swmr_mode = True
-        except Exception as exc:
-            h5.close()
-            path.unlink(missing_ok=True)
-            if isinstance(exc, OSError):
-                raise _storage_error("create", path, exc) from None
+            ))
+            return cls(path, h5, indices, lock, 0)
+        except BaseException:
+            lock.release()
             raise
-        return cls(path, h5, indices)
 
     @classmethod
-    def resume(cls, path: str | os.PathLike) -> "SweepWriter":
+    def resume(
+        cls,
+        path: str | os.PathLike,
+        *,
+        device: dict[str, Any] | None = None,
+        allow_other_board: bool = False,
+    ) -> "SweepWriter":
         """Reopen an incomplete or aborted sweep to capture its missing frames.
 
-        The file is first rewritten into a clean copy (this also clears the flags a
-        killed writer leaves), then reopened in SWMR mode.  ``/entry@status`` goes
-        back to ``in_progress`` and ``/entry@resumed`` lists the resume times.
+        The file's lock is taken first, then the file is rewritten into a clean copy
+        (this also clears the flags a killed writer leaves) and reopened in SWMR
+        mode.  ``/entry@status`` goes back to ``in_progress``, ``/entry@resumed``
+        lists the resume times, and ``device`` is added to ``/entry@devices``.  A
+        slot flagged captured without a finite read-back frequency is cleared, so
+        that it is captured again.
+
+        Parameters
+        ----------
+        device : dict, optional
+            The device that captures the missing frames (as ``/entry@device``).
+        allow_other_board : bool
+            Resume even when ``device`` has another serial number than every
+            device that wrote into the file.
 
         Raises
         ------
+        SweepLockedError
+            If another writer holds the file.
+        OtherBoardError
+            If ``device`` is another board and ``allow_other_board`` is false.
         StorageError
             If the file is not an mpitof sweep, is already complete, or cannot be
             written.
         """
         path = Path(path)
-        status = read_status(path)
-        if status == STATUS_COMPLETE:
-            raise StorageError(f"{path} is already complete; nothing to resume")
-
-        def reopen(h5: h5py.File) -> None:
-            entry = h5["entry"]
-            entry.attrs["status"] = STATUS_IN_PROGRESS
-            previous = [str(t) for t in entry.attrs.get("resumed", [])]
-            entry.attrs["resumed"] = np.array(previous + [now_iso()], dtype=h5py.string_dtype())
-            entry.attrs["writer_pid"] = os.getpid()
-            entry.attrs["writer_host"] = socket.gethostname()
-
-        rewrite_sweep_file(path, reopen)
+        lock = SweepLock.acquire(path, action="resume")
         try:
-            h5 = h5py.File(path, "r+", libver="latest")
-            h5.swmr_mode = True
-        except OSError as exc:
-            raise _storage_error("reopen", path, exc) from None
-        indices = np.asarray(h5["entry/sweep/frequency_index"][...], dtype=np.int32)
-        return cls(path, h5, indices)
+            with open_sweep_file(path) as h5:
+                entry = h5["entry"]
+                status = str(_text(entry.attrs.get("status", "")))
+                devices = _devices(entry)
+            if status == STATUS_COMPLETE:
+                raise StorageError(f"{path} is already complete; nothing to resume")
+            if device is not None and not allow_other_board:
+                _check_same_board(path, devices, device)
+            if device is None:
+                position = 0
+            else:
+                known = [_json(d) for d in devices]
+                position = known.index(_json(device)) if _json(device) in known else len(devices)
+
+            def reopen(h5: h5py.File) -> None:
+                entry = h5["entry"]
+                entry.attrs["status"] = STATUS_IN_PROGRESS
+                previous = [str(t) for t in entry.attrs.get("resumed", [])]
+                entry.attrs["resumed"] = np.array(previous + [now_iso()], dtype=h5py.string_dtype())
+                entry.attrs["writer_pid"] = os.getpid()
+                entry.attrs["writer_host"] = socket.gethostname()
+                if device is not None and position == len(devices):
+                    entry.attrs["devices"] = _json(devices + [device])
+                elif "devices" not in entry.attrs:
+                    entry.attrs["devices"] = _json(devices)
+                sweep = entry["sweep"]
+                captured = np.asarray(sweep["captured"][...], dtype=bool)
+                if "device_index" not in sweep:  # a file from before per-slot devices
+                    n = captured.size
+                    sweep.create_dataset(
+                        "device_index", data=np.where(captured, 0, NO_DEVICE).astype("i2"),
+                        chunks=(n,), fillvalue=NO_DEVICE,
+                    )
+                _clear_unfinished_slots(h5)  # a flagged slot without its header is captured again
+
+            rewrite_sweep_file(path, reopen, locked=True)
+            try:
+                h5 = h5py.File(path, "r+", libver="latest")
+                h5.swmr_mode = True
+            except OSError as exc:
+                raise _storage_error("reopen", path, exc) from None
+            indices = np.asarray(h5["entry/sweep/frequency_index"][...], dtype=np.int32)
+            return cls(path, h5, indices, lock, position)
+        except BaseException:
+            lock.release()
+            raise
 
     # ------------------------------------------------------------------ frames
 
@@ -279,6 +476,8 @@ class SweepWriter:
                 ds = self._fields[name]
                 ds[pos] = value
                 ds.flush()
+            self._device_index[pos] = self.device_index
+            self._device_index.flush()
             self._captured[pos] = 1
             self._captured.flush()
         except (OSError, RuntimeError) as exc:  # h5py reports failed flushes as RuntimeError
@@ -304,13 +503,49 @@ class SweepWriter:
         writer leaves it: every frame flagged ``captured`` is safe and readable, and
         ``mpitof capture --resume`` finishes it.  A process holding damaged
         handles must end with ``os._exit`` (see :func:`damaged_handles`).
+
+        The file's lock is let go: this writer will never write again, and a
+        later resume (the daemon's, after it gave the file a new inode) needs it.
         """
         _DAMAGED.append(self)
+        self._lock.release()
 
     def close(self) -> None:
-        """Close the file without changing its status (for error paths)."""
-        if self.failure is None and self._h5.id.valid:
+        """Close the file without changing its status (for error paths), and let go
+        of its lock."""
+        try:
+            if self.failure is None and self._h5.id.valid:
+                self._h5.close()
+        finally:
+            self._lock.release()
+
+    def _path_is_ours(self) -> bool:
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return False
+        return (st.st_dev, st.st_ino) == self._identity
+
+    def _save_orphan(self, mark: Callable[[h5py.File], None]) -> None:
+        """The path no longer names our file: copy our frames beside it, never over it."""
+        done = int(self.captured.sum())
+        orphan = orphan_path(self.path)
+        try:
+            self._h5.flush()
+            shutil.copyfile(f"/proc/self/fd/{self._h5.id.get_vfd_handle()}", orphan)
             self._h5.close()
+            rewrite_sweep_file(orphan, mark)
+        except (OSError, RuntimeError, StorageError) as exc:
+            raise StorageError(
+                f"{self.path} was replaced by another program while this capture wrote it; "
+                f"it was left alone, and saving this capture's {done} frame(s) to {orphan} failed: {exc}"
+            ) from None
+        finally:
+            self._lock.release()
+        raise StorageError(
+            f"{self.path} was replaced by another program while this capture wrote it; "
+            f"it was left alone, and this capture's {done} frame(s) are in {orphan}"
+        )
 
     def finish(self, status: str) -> None:
         """Close the SWMR writer and set ``/entry@status`` and ``@end_time``.
@@ -328,18 +563,34 @@ class SweepWriter:
             )
         if self.failure is not None:
             raise self.failure
+        unfinished: list[int] = []
+
+        def mark(h5: h5py.File) -> None:
+            final = status
+            if status == STATUS_COMPLETE:
+                unfinished[:] = _clear_unfinished_slots(h5)
+                if unfinished:
+                    final = STATUS_ABORTED
+            h5["entry"].attrs["status"] = final
+            h5["entry"].attrs["end_time"] = now_iso()
+
+        if not self._path_is_ours():
+            self._save_orphan(mark)
         try:
             self._h5.close()
         except (OSError, RuntimeError) as exc:  # flushing the last metadata failed
             self.failure = _storage_error("close", self.path, exc)
             self._abandon()
             raise self.failure from None
-
-        def mark(h5: h5py.File) -> None:
-            h5["entry"].attrs["status"] = status
-            h5["entry"].attrs["end_time"] = now_iso()
-
-        rewrite_sweep_file(self.path, mark)
+        try:
+            rewrite_sweep_file(self.path, mark, locked=True, expect=self._identity)
+        finally:
+            self._lock.release()
+        if unfinished:
+            raise StorageError(
+                f"{self.path}: cannot mark complete, frames n={', '.join(map(str, unfinished))} are "
+                f"missing or have no read-back frequency; marked aborted: run mpitof capture --resume {self.path}"
+            )
 
     def __enter__(self) -> "SweepWriter":
         return self
@@ -374,6 +625,7 @@ def _build_layout(
     entry.attrs["file_format"] = FILE_FORMAT_VERSION
     entry.attrs["config"] = _json(config)
     entry.attrs["device"] = _json(device)
+    entry.attrs["devices"] = _json([device])
     entry.attrs["start_time"] = now_iso()
     entry.attrs["end_time"] = ""
     entry.attrs["planned_integration_time_us"] = integration_time_us
@@ -400,6 +652,8 @@ def _build_layout(
     fi = sweep.create_dataset("frequency_index", data=indices, chunks=(n_freq,))
     fi.attrs["long_name"] = "frequency index n (f = n * f0)"
     sweep.create_dataset("captured", shape=(n_freq,), dtype="u1", fillvalue=0, chunks=(n_freq,))
+    di = sweep.create_dataset("device_index", shape=(n_freq,), dtype="i2", fillvalue=NO_DEVICE, chunks=(n_freq,))
+    di.attrs["long_name"] = "position in /entry@devices of the device that captured the slot (-1: not captured)"
     for name, (dtype, fill) in FRAME_FIELDS.items():
         ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
         ds.attrs["units"] = {
@@ -476,7 +730,13 @@ def replace_synced(tmp: Path, path: Path) -> None:
     _fsync(path.parent)
 
 
-def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], None]) -> None:
+def rewrite_sweep_file(
+    path: str | os.PathLike,
+    change: Callable[[h5py.File], None],
+    *,
+    locked: bool = False,
+    expect: tuple[int, int] | None = None,
+) -> None:
     """Apply ``change`` to a sweep file without ever putting the original at risk.
 
     The file is copied object by object (HDF5 object copy: compressed chunks are
@@ -485,15 +745,34 @@ def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], No
     by an atomic rename.  Works on files left by a killed SWMR writer, and the
     result is a clean, normally closed file.
 
+    The file's :class:`~mpitof.capture.lock.SweepLock` is held throughout (taken
+    here unless ``locked`` says the caller holds it), and the rename happens only if
+    the path still names the inode that was copied; otherwise the changed copy is
+    kept as ``<stem>.orphan-<pid><suffix>`` and the path left alone.
+
+    Parameters
+    ----------
+    locked : bool
+        The caller holds the file's lock already.
+    expect : (st_dev, st_ino), optional
+        The inode the caller wrote; refuse if the path names another one.
+
     Raises
     ------
+    SweepLockedError
+        If another writer holds the file (and ``locked`` is false).
     StorageError
-        If reading the original or writing the copy fails; the original is left
-        untouched and the temporary file removed.
+        If reading the original or writing the copy fails (the original is left
+        untouched and the temporary file removed), or if the path was replaced
+        meanwhile by another program.
     """
     path = Path(path)
+    lock = None if locked else SweepLock.acquire(path, action="update")
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     try:
+        source = _identity(path)
+        if expect is not None and source != expect:
+            raise StorageError(f"{path} was replaced by another program; it was left alone")
         with open_sweep_file(path) as src, h5py.File(tmp, "w", libver="latest") as dst:
             _copy_attrs(src.attrs, dst.attrs)
             for name in src:
@@ -501,6 +780,17 @@ def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], No
                 # (the NXdata views) pointing at one shared copy.
                 src.copy(src[name], dst, name=name)
             change(dst)
+        try:
+            now = _identity(path)
+        except FileNotFoundError:
+            now = None
+        if now != source:
+            orphan = orphan_path(path)
+            os.replace(tmp, orphan)
+            raise StorageError(
+                f"{path} was replaced by another program during this update; it was left alone, "
+                f"and the updated copy is {orphan}"
+            )
         replace_synced(tmp, path)
     except (OSError, RuntimeError) as exc:
         tmp.unlink(missing_ok=True)
@@ -508,6 +798,9 @@ def rewrite_sweep_file(path: str | os.PathLike, change: Callable[[h5py.File], No
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 

@@ -199,8 +199,14 @@ def open_sweep_writer(
     )
 
 
-def reopen_sweep_writer(camera: Any, path: str | Path) -> tuple[SweepWriter, list[int], float]:
+def reopen_sweep_writer(
+    camera: Any, path: str | Path, *, allow_other_board: bool = False
+) -> tuple[SweepWriter, list[int], float]:
     """Reopen an aborted or incomplete sweep file for its missing frequencies.
+
+    The writer holds the file's lock until it is finished or closed.  The camera's
+    device is added to the file's ``@devices`` and recorded for each slot it
+    captures.
 
     Returns
     -------
@@ -210,6 +216,11 @@ def reopen_sweep_writer(camera: Any, path: str | Path) -> tuple[SweepWriter, lis
 
     Raises
     ------
+    SweepLockedError
+        If another process (or writer) is writing the file.
+    OtherBoardError
+        If the file was captured on another board (serial number) and
+        ``allow_other_board`` is false.
     StorageError
         If the file is complete, not a sweep, or was captured from another kind of
         device (emulator or hardware) than ``camera``.
@@ -222,13 +233,14 @@ def reopen_sweep_writer(camera: Any, path: str | Path) -> tuple[SweepWriter, lis
         entry = h5["entry"]
         integration = float(entry.attrs["planned_integration_time_us"])
         source = str(entry.attrs.get("source", ""))
-    now_source = _source(_device_metadata(camera))
+    device = _device_metadata(camera)
+    now_source = _source(device)
     if now_source != source:
         raise StorageError(
             f"{path} was captured from {source}, but the device now is {now_source}; "
             "resume it with the same kind of device"
         )
-    writer = SweepWriter.resume(path)
+    writer = SweepWriter.resume(path, device=device, allow_other_board=allow_other_board)
     missing = writer.missing_indices
     if missing:
         try:
@@ -346,18 +358,20 @@ def resume_sweep(
     *,
     progress: ProgressCallback | None = None,
     stop: threading.Event | None = None,
+    allow_other_board: bool = False,
 ) -> Sweep:
     """Capture only the frequencies an aborted or incomplete sweep file lacks.
 
     The integration time is the one the file was planned with.  The device must be
-    of the same kind (emulator or hardware) as the one that started the file.
+    of the same kind (emulator or hardware) as the one that started the file, and
+    the same board (serial number) unless ``allow_other_board``.
 
     Returns
     -------
     Sweep
         The whole sweep, loaded from the completed file.
     """
-    writer, missing, integration = reopen_sweep_writer(camera, path)
+    writer, missing, integration = reopen_sweep_writer(camera, path, allow_other_board=allow_other_board)
     if not missing:  # every frame was on disk; only the final status was missing
         writer.finish(STATUS_COMPLETE)
         return load_sweep(path)
@@ -391,7 +405,7 @@ def load_sweep(path: str | Path) -> Sweep:
         for key, value in entry.attrs.items():
             if isinstance(value, bytes):
                 value = value.decode()
-            if key in ("config", "device"):
+            if key in ("config", "device", "devices"):
                 try:
                     value = json.loads(value)
                 except (TypeError, ValueError):

@@ -63,6 +63,33 @@ def exit_code_for(exc: BaseException) -> int:
     return exitcodes.FAILURE
 
 
+def _say(line: str) -> None:
+    """Print one line on stderr; a stderr that cannot be written (full disk, closed
+    pipe) must not stop the exit path, so its error is swallowed."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def _leave(code: int) -> int:
+    """Return ``code``, or end the process at once with it after a failed write.
+
+    After a failed write HDF5 holds metadata it cannot flush; freeing it at
+    interpreter exit can crash.  Everything that could reach the disk is there.
+    """
+    from mpitof.capture.store import damaged_handles
+
+    if damaged_handles():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -70,27 +97,30 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return exitcodes.USAGE
     try:
-        return int(args.func(args) or 0)
+        return _leave(int(args.func(args) or 0))
     except errors.MpitofError as exc:
         if args.debug:
             raise
-        print(f"mpitof {args.command}: error: {exc}", file=sys.stderr)
-        from mpitof.capture.store import damaged_handles
-
-        if damaged_handles():
-            # After a failed write HDF5 holds metadata it cannot flush; freeing it
-            # at interpreter exit can crash.  Everything that could reach the disk
-            # is there: leave at once.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(exit_code_for(exc))
-        return exit_code_for(exc)
+        _say(f"mpitof {args.command}: error: {exc}")
+        return _leave(exit_code_for(exc))
     except KeyboardInterrupt:
-        print(f"mpitof {args.command}: interrupted", file=sys.stderr)
-        return exitcodes.INTERRUPTED
+        _say(f"mpitof {args.command}: interrupted")
+        return _leave(exitcodes.INTERRUPTED)
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return exitcodes.OK
+        return _leave(exitcodes.OK)
+    except BaseException:
+        from mpitof.capture.store import damaged_handles
+
+        if not damaged_handles():
+            raise
+        try:  # a bug after a failed write: show it, then leave without freeing HDF5
+            import traceback
+
+            traceback.print_exc()
+        except (OSError, ValueError):
+            pass
+        return _leave(exitcodes.FAILURE)
 
 
 if __name__ == "__main__":  # pragma: no cover
