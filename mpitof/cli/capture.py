@@ -34,6 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_flags(p, sweep=True)
     p.add_argument("-o", "--output", metavar="PATH", help="output file, or a directory for an auto-numbered file")
     p.add_argument("--resume", metavar="FILE", help="finish an aborted or incomplete sweep file")
+    p.add_argument(
+        "--force-other-board",
+        action="store_true",
+        help="with --resume: resume even on another board (serial number) than the one that "
+        "started the file; each frame records which board captured it",
+    )
     p.add_argument("--no-solve", action="store_true", help="do not decompose the sweep after capture")
     p.add_argument("--max-components", type=int, metavar="K", help="most paths per pixel (default 3)")
     p.add_argument("--method", choices=("auto", "omp"), help="decomposition method (default auto)")
@@ -118,7 +124,9 @@ def run(args: argparse.Namespace) -> int:
             start = time.perf_counter()
             try:
                 with stop_on_signals() as stop:
-                    sweep = resume_sweep(cam, path, progress=progress, stop=stop)
+                    sweep = resume_sweep(
+                        cam, path, progress=progress, stop=stop, allow_other_board=args.force_other_board
+                    )
             finally:
                 progress.close()
             captured_now = len(missing)

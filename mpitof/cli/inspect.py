@@ -38,6 +38,7 @@ def summary(path: str) -> dict:
         "end_time": meta.get("end_time") or None,
         "resumed": meta.get("resumed") or [],
         "device": device,
+        "devices": meta.get("devices") if isinstance(meta.get("devices"), list) else [device],
         "frames_captured": len(sweep),
         "frames_planned": planned,
         "missing_indices": meta["missing_indices"],
@@ -96,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
     if dev:
         keys = [k for k in ("url", "serial_number", "firmware_version", "protocol_version") if k in dev]
         print("device:      " + ", ".join(f"{k}={dev[k]}" for k in keys))
+    for i, other in enumerate(info.get("devices", [])[1:], start=2):  # resumed with another device
+        keys = [k for k in ("url", "serial_number", "firmware_version") if k in other]
+        print(f"  device {i}:  " + ", ".join(f"{k}={other[k]}" for k in keys) + " (resumed)")
     print(f"started:     {info['start_time']}" + (f", ended {info['end_time']}" if info["end_time"] else ""))
     if info["resumed"]:
         print(f"resumed:     {', '.join(info['resumed'])}")

@@ -10,6 +10,7 @@ tree are printed as one line on stderr and mapped to the exit codes of
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -63,6 +64,10 @@ def exit_code_for(exc: BaseException) -> int:
     return exitcodes.FAILURE
 
 
+#: errno values of a full disk or a file size limit.
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
 def _say(line: str) -> None:
     """Print one line on stderr; a stderr that cannot be written (full disk, closed
     pipe) must not stop the exit path, so its error is swallowed."""
@@ -109,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return _leave(exitcodes.OK)
+    except OSError as exc:
+        if exc.errno not in _DISK_FULL or args.debug:
+            raise
+        # The output (stdout redirected to a file, the progress lines) hit a full disk.
+        _say(f"mpitof {args.command}: error: cannot write the output: {os.strerror(exc.errno)}")
+        return _leave(exitcodes.STORAGE)
     except BaseException:
         from mpitof.capture.store import damaged_handles
 

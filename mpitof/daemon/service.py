@@ -62,8 +62,10 @@ from mpitof.errors import (
     DaemonError,
     DeviceError,
     MpitofError,
+    OtherBoardError,
     SettingError,
     StorageError,
+    SweepLockedError,
 )
 
 #: Seconds the capture thread sleeps at most before it looks at the queue again.
@@ -666,6 +668,9 @@ class CaptureService:
             except OSError as exc:
                 self._after_attempt(job, run, "storage", StorageError(f"cannot copy {run.path}: {exc.strerror}"), on_disk)
                 return
+            except StorageError as exc:  # its lock: another process took the file over meanwhile
+                self._after_attempt(job, run, "refused" if isinstance(exc, SweepLockedError) else "storage", exc, on_disk)
+                return
             run.detach = False
         log_event(
             "sweep_resumed" if run.needs_resume else "sweep_started",
@@ -703,6 +708,8 @@ class CaptureService:
             outcome, error = "interrupted", exc
         except DeviceError as exc:
             outcome, error = "device", exc
+        except (SweepLockedError, OtherBoardError) as exc:  # another writer, another board: not the disk
+            outcome, error = "refused", exc
         except StorageError as exc:
             outcome, error = "storage", exc
         except (SettingError, ConfigError, CalibrationError) as exc:

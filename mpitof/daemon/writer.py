@@ -16,21 +16,27 @@ import os
 import shutil
 from pathlib import Path
 
+from mpitof.capture.lock import SweepLock
 from mpitof.capture.store import replace_synced
 
 
 def detach_file(path: Path) -> None:
     """Give ``path`` a new inode with the same bytes (a copy renamed over it).
 
+    The file's lock is held meanwhile, so no other writer's file is ever replaced.
+
     Raises
     ------
     OSError
         If the copy cannot be written (the disk is still full); the file is unchanged.
+    SweepLockedError
+        If another process writes the file now; it is unchanged.
     """
     tmp = path.with_name(f"{path.name}.tmp-detach-{os.getpid()}")
-    try:
-        shutil.copyfile(path, tmp)
-        replace_synced(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with SweepLock.acquire(path, action="copy"):
+        try:
+            shutil.copyfile(path, tmp)
+            replace_synced(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
