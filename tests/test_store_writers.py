@@ -29,6 +29,7 @@ from mpitof.capture.lock import SweepLock, lock_holder, lock_path_for
 from mpitof.capture.store import SweepWriter, rewrite_sweep_file, write_decomposition
 from mpitof.capture.sweep import load_sweep, reopen_sweep_writer, run_sweep
 from mpitof.errors import CaptureInterrupted, OtherBoardError, StorageError, SweepLockedError
+from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
 from test_store import create, frame
 
 HERE = Path(__file__).resolve().parent
@@ -313,3 +314,107 @@ def test_an_empty_file_left_by_a_failed_create_is_replaced_and_nothing_else(tmp_
     proc = run_cli("capture", "-f", "2", "--no-daemon", "--no-solve", "-q", "-o", "e3.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert load_sweep(tmp_path / "e3.h5").complete
+
+
+# ------------------------------------------------------------------ the daemon
+
+
+REALTIME = "emulator://paper?seed=3&realtime=1"
+
+
+def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):  # noqa: F811 - fixture
+    with running_daemon(short_dir, device=REALTIME, frequencies="1:40", integration_time_us=20_000) as daemon:
+        with daemon.client() as client:
+            job = client.submit({"output": "live.h5"})
+            wait_for(lambda: client.sweep(job["id"])["runs"] and client.sweep(job["id"])["runs"][-1]["frames_done"] >= 2, "2 frames")
+            proc = run_cli("capture", "--resume", str(daemon.data / "live.h5"), "--no-daemon", "--device", REALTIME, cwd=short_dir)
+            assert proc.returncode == 4
+            line = one_line_error(proc)
+            assert f"being written by pid {daemon.proc.pid} on " in line and "mpitof daemon" in line
+            assert wait_sweep(client, job["id"])["state"] == "done"
+    sweep = load_sweep(daemon.data / "live.h5")
+    assert sweep.complete and len(sweep) == 40 and np.isfinite(sweep.frequency_hz).all()
+
+
+RESUMER = textwrap.dedent(
+    """
+    import sys, time
+    from mpitof.capture.store import SweepWriter
+    w = SweepWriter.resume({path!r})
+    print("ready", flush=True)
+    time.sleep(120)
+    """
+)
+
+
+@pytest.mark.slow
+def test_the_daemon_refuses_to_resume_a_file_another_process_writes(short_dir):  # noqa: F811 - fixture
+    config = write_config(short_dir, device=REALTIME, frequencies="1:40", integration_time_us=20_000)
+    daemon = start_daemon(short_dir, config)
+    with daemon.client() as client:
+        job = client.submit({"output": "k.h5"})
+        wait_for(lambda: client.sweep(job["id"])["runs"] and client.sweep(job["id"])["runs"][-1]["frames_done"] >= 3, "3 frames")
+    daemon.kill()
+    path = daemon.data / "k.h5"
+    before = len(load_sweep(path))
+    holder = subprocess.Popen(
+        [sys.executable, "-c", RESUMER.format(path=str(path))], stdout=subprocess.PIPE, text=True, env=cli_env()
+    )
+    try:
+        assert holder.stdout.readline().strip() == "ready"
+        daemon = start_daemon(short_dir, config, log_name="second.log")
+        try:
+            with daemon.client() as client:
+                ended = wait_sweep(client, job["id"])
+            assert ended["state"] == "failed", ended
+            assert f"being written by pid {holder.pid}" in json.dumps(ended), ended
+            assert not client_paused(daemon)  # another writer is not a disk error: the queue goes on
+        finally:
+            assert daemon.stop()[0] == 0, daemon.log()
+    finally:
+        holder.kill()
+        holder.wait(timeout=30)
+        holder.stdout.close()
+    assert len(load_sweep(path)) == before
+
+
+def client_paused(daemon) -> bool:
+    with daemon.client() as client:
+        return bool(client.status()["queue"]["paused"])
+
+
+KILLED_IN_REWRITE = textwrap.dedent(
+    """
+    import time
+    from mpitof.capture.store import rewrite_sweep_file
+
+    def change(h5):
+        print("copied", flush=True)
+        time.sleep(60)
+
+    rewrite_sweep_file({path!r}, change)
+    """
+)
+
+
+def test_a_rewrite_killed_before_its_rename_leaves_a_copy_the_next_resume_removes(tmp_path):
+    path = tmp_path / "s.h5"
+    interrupted_capture(path, "emulator://paper?seed=5")
+    before = path.read_bytes()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_IN_REWRITE.format(path=str(path))], stdout=subprocess.PIPE, text=True, env=cli_env()
+    )
+    with proc:
+        assert proc.stdout.readline().strip() == "copied"
+        proc.kill()
+        proc.wait(timeout=30)
+    copy = tmp_path / f"s.h5.tmp-{proc.pid}"
+    assert copy.stat().st_size > 0.9 * len(before)  # a full-size copy
+    assert path.read_bytes() == before  # the original is intact
+    done = run_cli(
+        "capture", "--resume", "s.h5", "--no-daemon", "--no-solve", "-q", "--device", "emulator://paper?seed=5",
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, done.stderr
+    assert not copy.exists() and load_sweep(path).complete
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]

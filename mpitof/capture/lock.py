@@ -129,6 +129,8 @@ class SweepLock:
         for _ in range(_ATTEMPTS):
             try:
                 fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except FileNotFoundError:
+                raise StorageError(f"cannot {action} {path}: directory {path.parent} does not exist") from None
             except PermissionError:
                 try:  # someone else's lock file that we may read: flock works on it too
                     fd = os.open(lock_path, os.O_RDONLY | os.O_CLOEXEC)
@@ -190,6 +192,12 @@ class SweepLock:
         except OSError:
             pass  # gone already, or a read-only directory: the kernel lock goes anyway
         os.close(fd)
+
+    def __del__(self) -> None:  # a writer dropped without finish() or close()
+        try:
+            self.release()
+        except Exception:  # noqa: BLE001 - at interpreter exit os may be half gone
+            pass
 
     def __enter__(self) -> "SweepLock":
         return self
