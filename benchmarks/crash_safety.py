@@ -11,11 +11,13 @@ processes against the emulator on its real-time clock:
    --resume`` on the same file, runs: it must be refused (exit 4, naming the
    holder);
 3. at a random moment over the capture and its final rewrite (but after the
-   second writer's answer), the capture is killed with SIGKILL;
+   second writer's answer), the capture is killed with SIGKILL; three points in
+   ten aim at a rewrite instead (killed 0-30 ms after its temporary copy appears);
 4. the file must open, and every frame on disk must equal the frame of an
    uninterrupted capture of the same seeded emulator, bit for bit;
 5. unless the file was complete, a resume is started and killed too, at a random
-   moment of its first rewrite or its frames, and the file checked again;
+   moment of its frames (or, aimed at a rewrite, 0-30 ms into its first one), and
+   the file checked again;
 6. a last resume must finish the file: complete, bit-identical, with no temporary
    copy and no lock file left beside it.
 
@@ -81,6 +83,7 @@ class Point:
     """What happened at one kill point."""
 
     seed: int
+    in_rewrite: bool = False
     killed_at_s: float = 0.0
     frames_before_kill: int = -1
     readable: bool = False
@@ -110,6 +113,13 @@ def _check(path: Path, reference: np.ndarray) -> tuple[bool, bool, int]:
     return True, same, len(sweep)
 
 
+def _wait_for_rewrite(workdir: Path, proc: subprocess.Popen, delay: float) -> None:
+    """Return ``delay`` seconds after a temporary copy appears (a rewrite started)."""
+    while proc.poll() is None and not any(workdir.glob("run.h5.tmp-*")):
+        time.sleep(0.0005)
+    time.sleep(delay)
+
+
 def _wait_for_file(path: Path, proc: subprocess.Popen, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not path.exists() and proc.poll() is None:
@@ -125,6 +135,8 @@ def run_point(seed: int, workdir: Path, reference: np.ndarray, capture_s: float)
     second_at = float(rng.uniform(0.0, 0.3)) * capture_s
     kill_at = float(rng.uniform(0.0, 1.1)) * capture_s
     resume_kill_after = float(rng.uniform(0.0, 1.0))
+    point.in_rewrite = bool(rng.uniform() < 0.3)  # else anywhere
+    rewrite_delay = float(rng.uniform(0.0, 0.03))
     capture = _start(workdir, "capture", "--no-daemon", "--device", URL, "-f", FREQS, "-t", T, "--no-solve", "-q", "-o", "run.h5")
     _wait_for_file(path, capture)
     start = time.monotonic()
@@ -140,7 +152,10 @@ def run_point(seed: int, workdir: Path, reference: np.ndarray, capture_s: float)
         point.second_writer = f"exit {other.returncode}: {other.stderr.strip()}"
 
     # kill -9 at a random moment of the capture or its final rewrite.
-    time.sleep(max(0.0, start + kill_at - time.monotonic()))
+    if point.in_rewrite:
+        _wait_for_rewrite(workdir, capture, rewrite_delay)
+    else:
+        time.sleep(max(0.0, start + kill_at - time.monotonic()))
     point.killed_at_s = time.monotonic() - start
     if capture.poll() is None:
         capture.send_signal(signal.SIGKILL)
@@ -155,7 +170,10 @@ def run_point(seed: int, workdir: Path, reference: np.ndarray, capture_s: float)
         point.resume_killed = True
         missing = N_FRAMES - point.frames_before_kill
         resumer = _start(workdir, "capture", "--resume", "run.h5", "--no-daemon", "--device", URL, "--no-solve", "-q")
-        time.sleep(resume_kill_after * (1.0 + capture_s * missing / N_FRAMES))
+        if point.in_rewrite:  # the resume's first rewrite (or its last)
+            _wait_for_rewrite(workdir, resumer, rewrite_delay)
+        else:
+            time.sleep(resume_kill_after * (1.0 + capture_s * missing / N_FRAMES))
         if resumer.poll() is None:
             resumer.send_signal(signal.SIGKILL)
         else:
@@ -215,7 +233,7 @@ def main() -> None:
             p = run_point(args.seed + i, workdir, reference, capture_s)
             points.append(p)
             print(
-                f"seed {p.seed:3d}: kill at {p.killed_at_s:5.2f} s, {p.frames_before_kill:2d} frames on disk, "
+                f"seed {p.seed:3d}: kill {'in a rewrite' if p.in_rewrite else 'anywhere'} at {p.killed_at_s:5.2f} s, {p.frames_before_kill:2d} frames on disk, "
                 f"readable={p.readable}, identical={p.identical}, second writer: {p.second_writer}, "
                 f"tmp copies left by the kill: {p.temporary_left}"
                 + (
@@ -228,7 +246,7 @@ def main() -> None:
             )
     n = len(points)
     print()
-    print(f"kill points:                         {n}")
+    print(f"kill points:                         {n} ({sum(p.in_rewrite for p in points)} aimed at a rewrite)")
     print(f"files readable after the kill:       {sum(p.readable for p in points)}/{n}")
     print(f"frames bit-identical after the kill: {sum(p.identical for p in points)}/{n}")
     print(f"second writer refused:               {sum(p.second_writer == 'refused' for p in points)}"

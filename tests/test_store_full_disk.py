@@ -133,3 +133,16 @@ def test_the_daemon_retries_a_create_that_failed_on_a_full_disk(short_dir):  # n
         assert load_sweep(data / "y.h5").complete
     finally:
         subprocess.run(["umount", "-l", str(data)], check=False)
+
+
+def test_output_on_a_full_disk_is_exit_4_with_one_line(tmp_path):
+    """stdout redirected to a full disk (/dev/full: every write fails with ENOSPC)."""
+    for args in (("capture", "--no-daemon", "--device", URL, "-f", "2", "--no-solve", "-q", "-o", "z.h5"), ("inspect", "z.h5")):
+        with open("/dev/full", "w") as full:
+            proc = subprocess.run(
+                [sys.executable, "-m", "mpitof", *args], cwd=tmp_path, env=cli_env(), stdin=subprocess.DEVNULL,
+                stdout=full, stderr=subprocess.PIPE, text=True, timeout=120,
+            )
+        assert proc.returncode == 4, proc.stderr
+        assert "cannot write the output: No space left on device" in one_line_error(proc)
+    assert load_sweep(tmp_path / "z.h5").complete  # the capture itself was done

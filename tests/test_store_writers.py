@@ -418,3 +418,10 @@ def test_a_rewrite_killed_before_its_rename_leaves_a_copy_the_next_resume_remove
     assert done.returncode == 0, done.stderr
     assert not copy.exists() and load_sweep(path).complete
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
+
+
+def test_force_other_board_goes_with_resume_only(tmp_path):
+    proc = run_cli("capture", "--no-daemon", "-f", "2", "--force-other-board", "-o", "x.h5", cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "--force-other-board goes with --resume" in one_line_error(proc)
+    assert not (tmp_path / "x.h5").exists()

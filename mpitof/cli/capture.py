@@ -97,11 +97,19 @@ class _Progress:
 def run(args: argparse.Namespace) -> int:
     import mpitof
     from mpitof.capture.decompose import decompose_file
+    from mpitof.errors import SettingError
     from mpitof.capture.output import resolve_output
     from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
 
     config = config_from_args(args)
+    if args.force_other_board and not args.resume:
+        raise SettingError("--force-other-board goes with --resume FILE")
     daemon = None if args.no_daemon else _daemon_client(config)
+    if daemon is not None and args.force_other_board:
+        raise SettingError(
+            "the capture daemon never resumes a file on another board; "
+            "pass --no-daemon to resume it directly with --force-other-board"
+        )
     if daemon is not None:
         from mpitof.daemon.follow import capture_through_daemon
 
