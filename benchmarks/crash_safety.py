@@ -11,8 +11,8 @@ processes against the emulator on its real-time clock:
    --resume`` on the same file, runs: it must be refused (exit 4, naming the
    holder);
 3. at a random moment over the capture and its final rewrite (but after the
-   second writer's answer), the capture is killed with SIGKILL; three points in
-   ten aim at a rewrite instead (killed 0-30 ms after its temporary copy appears);
+   second writer's answer), the capture is killed with SIGKILL; about three
+   points in ten aim at a rewrite instead (killed 0-30 ms after its temporary copy appears);
 4. the file must open, and every frame on disk must equal the frame of an
    uninterrupted capture of the same seeded emulator, bit for bit;
 5. unless the file was complete, a resume is started and killed too, at a random
@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+#: Where the mpitof that the subprocesses run lives (``--code``).
+CODE = REPO
 URL = "emulator://paper?seed=5&realtime=1"
 FREQS = "1:77"
 N_FRAMES = 77
@@ -48,7 +50,7 @@ T = "40ms"
 
 def _env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MPITOF_")}
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(CODE), os.environ.get("PYTHONPATH", "")) if p)
     env["XDG_CONFIG_HOME"] = "/nonexistent-mpitof"
     return env
 
@@ -219,7 +221,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--points", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first point; point i uses seed + i")
+    parser.add_argument(
+        "--code", type=Path, default=REPO,
+        help="run the mpitof package found in this directory (an older checkout, to compare); default: this one",
+    )
     args = parser.parse_args()
+    global CODE
+    CODE = args.code.resolve()
+    print(f"mpitof under test: {CODE}")
     reference = reference_frames()
     with tempfile.TemporaryDirectory(prefix="crash-") as tmp:
         base = Path(tmp)
