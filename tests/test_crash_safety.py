@@ -31,8 +31,9 @@ def reference(bench):
 
 
 @pytest.fixture(scope="module")
-def capture_s(bench, tmp_path_factory):
-    return bench.measure_capture_s(tmp_path_factory.mktemp("measure"))
+def capture_s(bench):
+    """The nominal length of the capture (the benchmark measures it instead)."""
+    return bench.N_FRAMES * 0.040
 
 
 @pytest.mark.slow

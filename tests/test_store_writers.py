@@ -322,6 +322,7 @@ def test_an_empty_file_left_by_a_failed_create_is_replaced_and_nothing_else(tmp_
 REALTIME = "emulator://paper?seed=3&realtime=1"
 
 
+@pytest.mark.slow
 def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):  # noqa: F811 - fixture
     with running_daemon(short_dir, device=REALTIME, frequencies="1:40", integration_time_us=20_000) as daemon:
         with daemon.client() as client:
