@@ -34,6 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_flags(p, sweep=True)
     p.add_argument("-o", "--output", metavar="PATH", help="output file, or a directory for an auto-numbered file")
     p.add_argument("--resume", metavar="FILE", help="finish an aborted or incomplete sweep file")
+    p.add_argument(
+        "--force-other-board",
+        action="store_true",
+        help="with --resume: resume even on another board (serial number) than the one that "
+        "started the file; each frame records which board captured it",
+    )
     p.add_argument("--no-solve", action="store_true", help="do not decompose the sweep after capture")
     p.add_argument("--max-components", type=int, metavar="K", help="most paths per pixel (default 3)")
     p.add_argument("--method", choices=("auto", "omp"), help="decomposition method (default auto)")
@@ -91,11 +97,19 @@ class _Progress:
 def run(args: argparse.Namespace) -> int:
     import mpitof
     from mpitof.capture.decompose import decompose_file
+    from mpitof.errors import SettingError
     from mpitof.capture.output import resolve_output
     from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
 
     config = config_from_args(args)
+    if args.force_other_board and not args.resume:
+        raise SettingError("--force-other-board goes with --resume FILE")
     daemon = None if args.no_daemon else _daemon_client(config)
+    if daemon is not None and args.force_other_board:
+        raise SettingError(
+            "the capture daemon never resumes a file on another board; "
+            "pass --no-daemon to resume it directly with --force-other-board"
+        )
     if daemon is not None:
         from mpitof.daemon.follow import capture_through_daemon
 
@@ -118,7 +132,9 @@ def run(args: argparse.Namespace) -> int:
             start = time.perf_counter()
             try:
                 with stop_on_signals() as stop:
-                    sweep = resume_sweep(cam, path, progress=progress, stop=stop)
+                    sweep = resume_sweep(
+                        cam, path, progress=progress, stop=stop, allow_other_board=args.force_other_board
+                    )
             finally:
                 progress.close()
             captured_now = len(missing)
