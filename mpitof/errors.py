@@ -18,6 +18,8 @@ with a distinct exit code.  The tree::
     ├── SettingError
     ├── ConfigError
     ├── StorageError
+    │   ├── InvalidSweepFile
+    │   └── DamagedSweepFile
     ├── SolverError
     ├── CalibrationError
     ├── CaptureInterrupted
@@ -115,6 +117,18 @@ class ConfigError(MpitofError):
 class StorageError(MpitofError):
     """Raised when a sweep file cannot be written or read (full disk, bad path,
     not an mpitof file).  Frames already written stay readable."""
+
+
+class InvalidSweepFile(StorageError):
+    """Raised when a file is HDF5 but not a sweep file this version can read: a
+    dataset missing or of the wrong shape or type, sizes beyond the sensor, an
+    unknown ``@file_format``, a link out of the file.  The message says
+    ``not a valid sweep file: <path>: <what>``."""
+
+
+class DamagedSweepFile(StorageError):
+    """Raised when a sweep file is truncated or its HDF5 structures are damaged, so
+    that HDF5 cannot read it.  The message says ``truncated or damaged file:``."""
 
 
 class SolverError(MpitofError, ValueError):

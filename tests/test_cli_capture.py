@@ -82,7 +82,7 @@ def test_default_capture_solves_and_says_emulator(tmp_path):
     sweep = load_sweep(files[0])
     assert sweep.complete and len(sweep) == 77
     assert sweep.decomposition is not None
-    assert sweep.decomposition["depth"].shape[1:] == (120, 160)
+    assert sweep.decomposition["depth"].shape[:2] == (120, 160)
     # auto-increment: a second capture takes the next number
     proc = mpitof("capture", "-f", "7", "--no-solve", "-q", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

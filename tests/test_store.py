@@ -158,7 +158,8 @@ def test_decomposition_written_and_replaced(tmp_path):
         assert dec["count"].dtype == np.uint8
     sweep = load_sweep(path)
     assert sweep.decomposition is not None
-    assert np.isnan(sweep.decomposition["depth"][1]).all()
+    assert sweep.decomposition["depth"].shape == (H, W, 3)  # the axis order of decompose()
+    assert np.isnan(sweep.decomposition["depth"][..., 1]).all()
     # the raw data survived both rewrites
     np.testing.assert_array_equal(sweep.raw[4], frame(5).buckets)
     assert not list(tmp_path.glob("*.tmp-*"))
@@ -172,7 +173,7 @@ def test_not_a_sweep_file(tmp_path):
         load_sweep(bad)
     junk = tmp_path / "y.h5"
     junk.write_bytes(b"\0" * 100)
-    with pytest.raises(StorageError, match="not a readable HDF5"):
+    with pytest.raises(StorageError, match="not an HDF5 file"):
         load_sweep(junk)
     with pytest.raises(StorageError, match="no such file"):
         load_sweep(tmp_path / "none.h5")

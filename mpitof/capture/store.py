@@ -33,6 +33,7 @@ import h5py
 import numpy as np
 
 from mpitof import __version__
+from mpitof.capture.layout import open_sweep_file  # noqa: F401  (the reader, re-exported)
 from mpitof.errors import StorageError
 
 #: Values of the ``/entry@status`` attribute.
@@ -422,31 +423,6 @@ def _build_layout(
 
 
 # ---------------------------------------------------------------------- reading
-
-
-def open_sweep_file(path: str | os.PathLike) -> h5py.File:
-    """Open a sweep file read-only, whether it is closed, being written, or was left
-    by a writer that was killed.
-
-    Raises
-    ------
-    StorageError
-        If the file is missing or is not an HDF5 mpitof sweep.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise StorageError(f"{path}: no such file")
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError:
-        try:
-            h5 = h5py.File(path, "r", swmr=True)
-        except OSError as exc:
-            raise StorageError(f"{path}: not a readable HDF5 file ({exc})") from None
-    if "entry/sweep/raw" not in h5:
-        h5.close()
-        raise StorageError(f"{path}: not an mpitof sweep file (no /entry/sweep/raw)")
-    return h5
 
 
 def read_status(path: str | os.PathLike) -> str:

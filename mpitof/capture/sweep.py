@@ -22,9 +22,9 @@ from mpitof.capture.store import (
     STATUS_COMPLETE,
     STATUS_IN_PROGRESS,
     SweepWriter,
-    open_sweep_file,
 )
-from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
+from mpitof.capture.layout import DECOMPOSITION_ARRAYS, hdf5_reason, open_sweep_file
+from mpitof.errors import CaptureInterrupted, DamagedSweepFile, MpitofError, SettingError, StorageError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,8 +71,10 @@ class Sweep:
     path : Path or None
         The sweep file, when there is one.
     decomposition : dict of ndarray or None
-        ``depth``, ``amplitude``, ``count``... from ``/entry/decomposition`` when the
-        file has been solved.
+        From ``/entry/decomposition`` when the file has been solved, in the axis
+        order of :func:`mpitof.solver.decompose`: ``depth``, ``amplitude`` and
+        ``depth_std`` (H, W, K), ``count`` and ``residual`` (H, W), and ``attrs``
+        (the group's attributes).
     """
 
     raw: np.ndarray
@@ -369,57 +371,78 @@ def load_sweep(path: str | Path) -> Sweep:
     """Load a sweep file: its captured frames, headers, metadata and decomposition.
 
     Works on complete files, files being written and files left by a killed writer.
+    The file's layout is checked first (:func:`mpitof.capture.layout.check_layout`).
+
+    Returns
+    -------
+    Sweep
+        Its ``decomposition`` arrays are in the axis order of
+        :func:`mpitof.solver.decompose`: ``depth``, ``amplitude`` and ``depth_std``
+        (H, W, K), ``count`` and ``residual`` (H, W).  (The file stores the
+        per-path maps as (K, H, W), an image stack in silx view or h5web.)
 
     Raises
     ------
     StorageError
-        If the file is missing or not an mpitof sweep.
+        If the file is missing.
+    InvalidSweepFile
+        If it is not a sweep file this version can read.
+    DamagedSweepFile
+        If it is truncated or damaged, including a frame that cannot be read.
     """
     path = Path(path)
     with open_sweep_file(path) as h5:
-        entry = h5["entry"]
-        sweep = entry["sweep"]
-        captured = np.asarray(sweep["captured"][...], dtype=bool)
-        positions = np.flatnonzero(captured)
-        raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
-        indices = np.asarray(sweep["frequency_index"][...])
+        try:
+            return _read_sweep(h5, path)
+        except (OSError, RuntimeError) as exc:  # a chunk or heap past a cut, a bad checksum
+            raise DamagedSweepFile(f"truncated or damaged file: {path}: {hdf5_reason(exc)}") from None
 
-        def col(name: str, dtype: str) -> np.ndarray:
-            return np.asarray(sweep[name][...], dtype=dtype)[positions]
 
-        metadata: dict[str, Any] = {}
-        for key, value in entry.attrs.items():
-            if isinstance(value, bytes):
-                value = value.decode()
-            if key in ("config", "device"):
-                try:
-                    value = json.loads(value)
-                except (TypeError, ValueError):
-                    pass
-            elif isinstance(value, np.ndarray):
-                value = value.tolist()
-            elif isinstance(value, np.generic):
-                value = value.item()
-            metadata[key] = value
-        metadata["missing_indices"] = [int(n) for n in indices[~captured]]
-        metadata["path"] = str(path)
-        decomposition = None
-        if "decomposition" in entry:
-            group = entry["decomposition"]
-            decomposition = {name: group[name][...] for name in group if isinstance(group[name], type(sweep["raw"]))}
-            decomposition["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in group.attrs.items()}
-        return Sweep(
-            raw=np.asarray(raw),
-            frequency_index=indices[positions].astype("i4"),
-            frequency_hz=col("frequency_hz", "f8"),
-            integration_time_us=col("integration_time_us", "f8"),
-            frame_counter=col("frame_counter", "i8"),
-            timestamp_s=col("timestamp", "f8"),
-            temperature_c=col("temperature_c", "f8"),
-            metadata=metadata,
-            path=path,
-            decomposition=decomposition,
-        )
+def _read_sweep(h5: Any, path: Path) -> Sweep:
+    entry = h5["entry"]
+    sweep = entry["sweep"]
+    captured = np.asarray(sweep["captured"][...], dtype=bool)
+    positions = np.flatnonzero(captured)
+    raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
+    indices = np.asarray(sweep["frequency_index"][...])
+
+    def col(name: str, dtype: str) -> np.ndarray:
+        return np.asarray(sweep[name][...], dtype=dtype)[positions]
+
+    metadata: dict[str, Any] = {}
+    for key, value in entry.attrs.items():
+        if isinstance(value, bytes):
+            value = value.decode()
+        if key in ("config", "device"):
+            value = json.loads(value)  # a JSON object: checked by the layout
+        elif isinstance(value, np.ndarray):
+            value = [v.decode() if isinstance(v, bytes) else v for v in value.tolist()]
+        elif isinstance(value, np.generic):
+            value = value.item()
+        metadata[key] = value
+    metadata["missing_indices"] = [int(n) for n in indices[~captured]]
+    metadata["path"] = str(path)
+    decomposition = None
+    if "decomposition" in entry:
+        group = entry["decomposition"]
+        decomposition = {}
+        for name in DECOMPOSITION_ARRAYS:
+            if name in group:
+                value = group[name][...]
+                decomposition[name] = np.moveaxis(value, 0, -1) if value.ndim == 3 else value
+        decomposition["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in group.attrs.items()}
+    return Sweep(
+        raw=np.asarray(raw),
+        frequency_index=indices[positions].astype("i4"),
+        frequency_hz=col("frequency_hz", "f8"),
+        integration_time_us=col("integration_time_us", "f8"),
+        frame_counter=col("frame_counter", "i8"),
+        timestamp_s=col("timestamp", "f8"),
+        temperature_c=col("temperature_c", "f8"),
+        metadata=metadata,
+        path=path,
+        decomposition=decomposition,
+    )
 
 
 def camera_sweep(

@@ -176,7 +176,7 @@ def _expected_count(scene, height: int, width: int) -> np.ndarray:  # noqa: ANN0
 
 
 def _report(truth, calibrated: dict, uncalibrated: dict, scene) -> bool:  # noqa: ANN001
-    depth = np.asarray(calibrated["depth"])  # (K, H, W)
+    depth = np.asarray(calibrated["depth"])  # (H, W, K)
     count = np.asarray(calibrated["count"])
     layers = find_layers(depth, len(truth))
     print()

@@ -53,15 +53,13 @@ def summary(path: str) -> dict:
     }
     if sweep.decomposition is not None:
         dec = sweep.decomposition
-        depth = np.moveaxis(dec["depth"], 0, -1)
-        amplitude = np.moveaxis(dec["amplitude"], 0, -1)
         out["decomposition"] = {
             "attrs": {
                 k: (v.item() if isinstance(v, np.generic) else v.tolist() if isinstance(v, np.ndarray) else v)
                 for k, v in dec["attrs"].items()
                 if k != "NX_class"
             },
-            "components": [c.__dict__ for c in summarise(depth, amplitude, dec["count"])],
+            "components": [c.__dict__ for c in summarise(dec["depth"], dec["amplitude"], dec["count"])],
             "count_histogram": {int(k): int(v) for k, v in zip(*np.unique(dec["count"], return_counts=True))},
         }
     return out

@@ -129,12 +129,11 @@ def plot_file(
         if name == "fig2":
             written.append(plots.plot_mixed(z, f_hz, target))
         elif name == "fig3":
-            depth = np.moveaxis(np.asarray(decomposition["depth"]), 0, -1)
-            amplitude = np.moveaxis(np.asarray(decomposition["amplitude"]), 0, -1)
-            written.extend(plots.plot_components(depth, amplitude, np.asarray(decomposition["count"]), target))
+            written.extend(
+                plots.plot_components(decomposition["depth"], decomposition["amplitude"], decomposition["count"], target)
+            )
         else:
-            depth = np.moveaxis(np.asarray(decomposition["depth"]), 0, -1)
-            written.append(plots.plot_histogram(plots.mixed_depth(z, f_hz), depth, target))
+            written.append(plots.plot_histogram(plots.mixed_depth(z, f_hz), decomposition["depth"], target))
     return written
 
 
