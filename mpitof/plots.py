@@ -237,6 +237,11 @@ def _map(fig: Figure, ax, data: np.ndarray, vmin: float, vmax: float, cmap: str,
 
 
 def _save(fig: Figure, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=DPI)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=DPI)
+    except OSError as exc:  # full disk, read-only or vanished directory
+        from mpitof.errors import StorageError
+
+        raise StorageError(f"cannot write {path}: {exc.strerror or exc}") from None

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from mpitof.capture.output import check_can_create
 from mpitof.capture.store import write_decomposition
 from mpitof.capture.sweep import Sweep, load_sweep
 from mpitof.errors import SolverError
@@ -124,6 +125,13 @@ def decompose_sweep(
     return result, time.perf_counter() - start
 
 
+def _rewrite_bytes(path: Path, sweep: Sweep, max_components: int) -> int:
+    """Room a solved copy of ``path`` needs beside it: the file, plus the
+    decomposition uncompressed (three (K, H, W) float32 maps, two (H, W) ones)."""
+    height, width = sweep.raw.shape[2:] if sweep.raw.ndim == 4 else (0, 0)
+    return int(path.stat().st_size + (3 * max(int(max_components), 1) + 2) * 4 * height * width)
+
+
 def decompose_file(
     path: str | Path,
     *,
@@ -149,11 +157,15 @@ def decompose_file(
 
     Raises
     ------
+    StorageError
+        If the file cannot be read, or cannot be rewritten (read-only file system,
+        directory not writable, too little free space): checked before solving.
     CalibrationError
         If the calibration cannot be read or belongs to another board or
         frequency set.
     """
     sweep = load_sweep(path)
+    check_can_create(Path(path), needed_bytes=_rewrite_bytes(Path(path), sweep, max_components))
     response = None
     calibration_attrs: dict[str, Any] = {"calibration": ""}
     if calibration is not None:

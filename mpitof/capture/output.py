@@ -28,8 +28,47 @@ def prepare_directory(directory: Path) -> Path:
     if not directory.is_dir():
         raise StorageError(f"output directory {directory} is not a directory")
     if not os.access(directory, os.W_OK | os.X_OK):
-        raise StorageError(f"output directory {directory} is not writable")
+        read_only = bool(os.statvfs(directory).f_flag & os.ST_RDONLY)
+        why = "is on a read-only file system" if read_only else "is not writable"
+        raise StorageError(f"output directory {directory} {why}")
     return directory
+
+
+def check_can_create(path: Path, *, needed_bytes: int = 0) -> None:
+    """Check, before any long work, that a file can be created (or replaced by a
+    rename) at ``path``, without creating anything.
+
+    The nearest existing directory on the way to ``path`` must be writable and not on
+    a read-only file system, and its file system must have ``needed_bytes`` free.
+
+    Raises
+    ------
+    StorageError
+        Naming the directory and why (read-only file system, permission denied,
+        not enough space).
+    """
+    directory = Path(path).parent if str(Path(path).parent) else Path(".")
+    while not directory.exists() and directory != directory.parent:
+        directory = directory.parent
+    if not directory.is_dir():
+        raise StorageError(f"cannot write {path}: {directory} is not a directory")
+    try:
+        stat = os.statvfs(directory)
+    except OSError as exc:
+        raise StorageError(f"cannot write {path}: {directory}: {exc.strerror}") from None
+    if stat.f_flag & os.ST_RDONLY:
+        raise StorageError(
+            f"cannot write {path}: {directory} is on a read-only file system; copy the file to a "
+            "writable place first"
+        )
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise StorageError(f"cannot write {path}: directory {directory} is not writable (permission denied)")
+    free = (stat.f_bfree if os.geteuid() == 0 else stat.f_bavail) * stat.f_frsize
+    if free < needed_bytes:
+        raise StorageError(
+            f"cannot write {path}: {directory} has {free / 1e6:.1f} MB free, about "
+            f"{needed_bytes / 1e6:.1f} MB are needed; free some space first"
+        )
 
 
 def next_sweep_path(directory: Path, template: str, *, start: int = 1) -> Path:

@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.calibration import calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.sweep import load_sweep
-    from mpitof.errors import CalibrationError, ConfigError
+    from mpitof.capture.output import check_can_create
+    from mpitof.errors import CalibrationError, ConfigError, StorageError
 
     distances = [float(d) for d in args.distance]
     for d in distances:
@@ -75,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
     output = Path(args.output or DEFAULT_OUTPUT)
     if output.exists() and not args.force:
         raise ConfigError(f"{output}: exists; choose another name with -o or pass --force to replace it")
+    if not output.parent.is_dir():
+        raise StorageError(f"cannot write {output}: directory {output.parent} does not exist; create it first")
+    check_can_create(output)  # before capturing: a read-only place is refused now, not after the sweeps
     config = config_from_args(args)
     if args.sweep:
         if len(args.sweep) != len(distances):

@@ -260,7 +260,8 @@ def scan_incomplete(root: Path, *, skip: Path | None = None) -> list[tuple[Path,
                 host = host.decode() if isinstance(host, bytes) else str(host)
                 captured = h5["entry/sweep/captured"][...]
                 missing = int((captured == 0).sum())
-        except (StorageError, OSError, KeyError, ValueError):
+        except (StorageError, OSError, KeyError, ValueError) as exc:
+            log_event("sweep_file_unreadable", level=30, path=str(path), error=str(exc))
             continue
         if _writer_alive(pid, host):
             continue
