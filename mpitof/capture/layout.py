@@ -390,6 +390,17 @@ def check_layout(h5: h5py.File, path: Path) -> None:
     _check_links(h5, path)
 
 
+def _shown(value: Any) -> str:
+    """An attribute's value as a message shows it: ``2``, ``'1'``."""
+    if isinstance(value, np.ndarray) and value.shape == ():
+        value = value.item()
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, bytes):
+        value = value.decode(errors="replace")
+    return repr(value) if isinstance(value, str) else str(value)
+
+
 def _kinds_text(kinds: str) -> str:
     names = {"i": "integer", "u": "unsigned integer", "f": "floating point", "b": "boolean"}
     return " or ".join(dict.fromkeys(names[k] for k in kinds))
@@ -403,7 +414,7 @@ def _check_entry_attrs(entry: h5py.Group, path: Path) -> None:
     if version.shape != () or version.dtype.kind not in "iu" or int(version) not in KNOWN_FILE_FORMATS:
         known = ", ".join(str(v) for v in KNOWN_FILE_FORMATS)
         raise _invalid(
-            path, f"/entry@file_format is {attrs['file_format']!r}; this mpitof reads format {known} "
+            path, f"/entry@file_format is {_shown(attrs['file_format'])}; this mpitof reads format {known} "
             "(a newer mpitof wrote it?)"
         )
     status = _text_attr(attrs, "status", "/entry", path, required=True)
