@@ -273,3 +273,11 @@ def test_any_single_mutation_of_a_valid_file_is_loaded_or_refused_in_one_line(ba
     optional = target in ("entry/decomposition/depth_std", "entry/decomposition/residual")
     assert (mutation == "delete" and optional) or (mutation == "retype-float" and target in FLOAT_TARGETS)
     assert len(sweep) == F
+
+
+def test_the_emulator_makes_no_frames_a_sweep_file_refuses():
+    from mpitof.errors import MpitofError
+
+    for url in ("emulator://paper?width=161", "emulator://paper?height=121"):
+        with pytest.raises(MpitofError, match="less than or equal to"):
+            mpitof.open_camera(url)

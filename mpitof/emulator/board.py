@@ -198,8 +198,12 @@ class Board:
             raise SettingError(f"frame buffer depth {frame_buffer_depth} outside 1..16")
         if not (isinstance(seed, int) and seed >= 0):
             raise SettingError(f"seed must be an integer >= 0, got {seed!r}")
-        if not (1 <= sensor.width <= 4096 and 1 <= sensor.height <= 4096):
-            raise SettingError(f"sensor size {sensor.width}x{sensor.height} outside 1..4096")
+        # At most the PMD19k-2's size: a sweep file holds no larger frames.
+        if not (1 <= sensor.width <= constants.SENSOR_WIDTH and 1 <= sensor.height <= constants.SENSOR_HEIGHT):
+            raise SettingError(
+                f"sensor size {sensor.width}x{sensor.height} outside 1..{constants.SENSOR_WIDTH}"
+                f"x1..{constants.SENSOR_HEIGHT} (the PMD19k-2's)"
+            )
         self.sensor = sensor
         self.clock: Clock = clock if clock is not None else SimulatedClock()
         self.seed = seed

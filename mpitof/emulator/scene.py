@@ -199,10 +199,10 @@ class Scene(BaseModel):
     """Short name of the scene (the file stem by convention)."""
     description: str = ""
     """One or two sentences on what the scene is for."""
-    width: int = Field(default=SENSOR_WIDTH, ge=1, le=4096)
-    """Sensor width, pixels."""
-    height: int = Field(default=SENSOR_HEIGHT, ge=1, le=4096)
-    """Sensor height, pixels."""
+    width: int = Field(default=SENSOR_WIDTH, ge=1, le=SENSOR_WIDTH)
+    """Sensor width, pixels (at most the PMD19k-2's; smaller for quick tests)."""
+    height: int = Field(default=SENSOR_HEIGHT, ge=1, le=SENSOR_HEIGHT)
+    """Sensor height, pixels (at most the PMD19k-2's)."""
     ambient: float = Field(default=0.05, ge=0.0, le=100.0)
     """Ambient (unmodulated) light, in units of the DC level a return of Gamma = 1 gives."""
     falloff: Literal["none", "inverse_square"] = "none"
