@@ -162,7 +162,7 @@ def _open_swmr(path: Path, *, locking: bool) -> h5py.File:
 
 def hdf5_reason(exc: BaseException) -> str:
     """HDF5's one-line reason without h5py's 'Unable to ... (' wrapper."""
-    text = " ".join(str(exc).split())
+    text = " ".join(str(exc).split()).strip("'\"")
     if "(" in text and text.endswith(")"):
         text = text[text.index("(") + 1 : -1]
     return text or type(exc).__name__
@@ -278,8 +278,8 @@ def _member(group: h5py.Group, name: str, path: Path, *, required: bool = True) 
         raise _invalid(path, f"{where} is a soft link to {link.path}; the layout has none")
     try:
         return group[name]
-    except (KeyError, RuntimeError, ValueError) as exc:
-        raise _invalid(path, f"{where} cannot be opened ({hdf5_reason(exc)})") from None
+    except (KeyError, RuntimeError, ValueError) as exc:  # the link is there, its object is not readable
+        raise DamagedSweepFile(f"truncated or damaged file: {path}: cannot open {where} ({hdf5_reason(exc)})") from None
 
 
 def _dataset(group: h5py.Group, name: str, path: Path, *, required: bool = True) -> h5py.Dataset | None:
