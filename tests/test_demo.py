@@ -98,7 +98,7 @@ def test_calibrated_layers_within_1_percent_or_1_cm(demo):
     # Right half: the near sheet and the wall; left half: all three layers.
     assert np.mean(count[:, width // 2 :] == 2) >= 0.99
     assert np.mean(count[:, : width // 2] == 3) >= 0.99
-    assert np.all(np.isnan(depth[2][:, width // 2 :][count[:, width // 2 :] == 2]))
+    assert np.all(np.isnan(depth[..., 2][:, width // 2 :][count[:, width // 2 :] == 2]))
 
 
 def test_uncalibrated_depths_are_off_by_the_cable_offset_with_spurious_paths(demo):

@@ -153,6 +153,41 @@ def test_a_killed_capture_still_opens_with_its_frames(captures):
         assert h5.swmr_mode
 
 
+HOLD_LOCK = """
+import fcntl, os, sys
+fd = os.open(sys.argv[1], os.O_RDWR)
+fcntl.flock(fd, fcntl.LOCK_EX)  # what HDF5 takes for a writer
+print("locked", flush=True)
+sys.stdin.read()
+"""
+
+
+@contextlib.contextmanager
+def locked_by_another_process(path: Path) -> Iterator[None]:
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        yield
+    finally:
+        holder.communicate(timeout=HANG_S)  # closes its stdin (it exits) and our pipes
+
+
+@pytest.mark.timeout(HANG_S)
+def test_a_locked_file_is_read_through_swmr_only_if_a_swmr_writer_has_it(captures, tmp_path):
+    killed = tmp_path / "killed.h5"
+    complete = tmp_path / "complete.h5"
+    shutil.copyfile(captures["killed"], killed)
+    shutil.copyfile(captures["complete"], complete)
+    with locked_by_another_process(killed):
+        assert len(mpitof.load_sweep(killed)) == 4
+    with locked_by_another_process(complete):
+        with pytest.raises(StorageError, match="another process is writing it"):
+            mpitof.load_sweep(complete)
+    assert len(mpitof.load_sweep(complete)) == 9
+
+
 def test_a_file_that_is_not_hdf5_is_not_given_to_swmr(tmp_path):
     path = tmp_path / "x.h5"
     path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\xff" * 600)  # a signature, then garbage

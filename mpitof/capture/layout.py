@@ -136,7 +136,11 @@ def _open_being_written(path: Path, first: OSError) -> h5py.File:
         ) from None
     swmr_written = block["version"] >= 3 and block["flags"] & _SUPERBLOCK_SWMR_WRITE
     locked = "lock" in reason and "file" in reason
-    if not (swmr_written or locked):
+    if not swmr_written:
+        if locked:
+            raise StorageError(
+                f"{path}: another process is writing it (it holds the file's lock); try again when it has finished"
+            ) from None
         if block["flags"] & _SUPERBLOCK_WRITE:
             raise DamagedSweepFile(
                 f"truncated or damaged file: {path}: a writer that was not in SWMR mode left it open "
