@@ -29,7 +29,7 @@ from mpitof.capture.layout import open_sweep_file
 from mpitof.cli.main import main
 from mpitof.errors import StorageError
 from mpitof.solver import decompose, phasors
-from test_daemon import running_daemon, short_dir, wait_sweep  # noqa: F401
+from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
 
 #: Seconds a command may take on a damaged file before the test calls it a hang.
 HANG_S = 60
@@ -209,6 +209,32 @@ def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, s
     assert warned == {str(bad), str(half)}
     assert status["incomplete"] == []
     assert bad.stat().st_size == 512  # left as it is
+
+
+@pytest.mark.timeout(2 * HANG_S)
+def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):  # noqa: F811
+    config = write_config(short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:30",
+                          integration_time_us=20_000)
+    daemon = start_daemon(short_dir, config)
+    with daemon.client() as client:
+        job = client.submit({"output": "cut.h5"})
+
+        def frames() -> int:
+            runs = client.sweep(job["id"])["runs"]
+            return runs[-1]["frames_done"] if runs else 0
+
+        wait_for(lambda: frames() >= 3, "3 frames")
+    daemon.kill()
+    path = short_dir / "data" / "cut.h5"
+    path.write_bytes(path.read_bytes()[:512])
+    with running_daemon(short_dir, config=config) as second, second.client() as client:
+        swept = client.sweep(job["id"])
+        later = client.submit({"frequencies": "2"})
+        assert wait_sweep(client, later["id"], solved=False)["state"] == "done"
+        events = second.events("sweep_file_unreadable")
+    assert swept["state"] == "failed" and "truncated or damaged" in swept["runs"][-1]["error"]
+    assert [e["path"] for e in events] == [str(path)]
+    assert path.stat().st_size == 512  # left as it is
 
 
 # ---------------------------------------------------------------------- read-only places

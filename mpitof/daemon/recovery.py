@@ -121,7 +121,16 @@ def _recover_job(job: Job, policy: str, out: Recovered) -> str:
         return "ended"
     if run is not None and (run.attempts > 0 or run.needs_resume):
         found = file_status(run.path)
-        if found is None:  # the file was never created: start the sweep afresh
+        if found is None and run.path.is_file() and run.path.stat().st_size:
+            # There but unreadable: left as it is (the data root's scan logs it).
+            run.state, run.finished_time = "failed", time.time()
+            run.error = f"{run.path} is truncated or damaged (mpitof inspect {run.path} says why)"
+            job.runs_done += 1
+            out._count("failed")
+            if not job.more_runs:
+                _finish(job, "failed", run.error)
+                return "ended"
+        elif found is None:  # the file was never created: start the sweep afresh
             run.needs_resume = False
             run.frames_done = 0
         elif found[0] == "complete":  # the crash came after the last frame
