@@ -145,6 +145,42 @@ def test_load_sweep_of_a_truncated_file_raises_damaged_sweep_file(captures, tmp_
     assert len(lines) == len(paths) and all(line.startswith("DamagedSweepFile truncated or damaged") for line in lines)
 
 
+RANDOM_CUTS = """
+import hashlib, sys
+import mpitof
+from mpitof.errors import DamagedSweepFile
+for path in sys.argv[1:]:
+    try:
+        sweep = mpitof.load_sweep(path)
+    except DamagedSweepFile:
+        print("refused", flush=True)
+    else:
+        print("loaded", len(sweep), hashlib.sha256(sweep.raw.tobytes()).hexdigest(), flush=True)
+"""
+
+
+@pytest.mark.timeout(2 * HANG_S)
+@pytest.mark.parametrize("kind", ["complete", "killed"])
+def test_a_file_cut_anywhere_is_refused_or_read_exactly(captures, kind, tmp_path):
+    """30 random cut points: never a hang, never other frames than the intact file's."""
+    import hashlib
+
+    source = captures[kind]
+    intact = mpitof.load_sweep(source)
+    expected = f"loaded {len(intact)} {hashlib.sha256(intact.raw.tobytes()).hexdigest()}"
+    sizes = np.random.default_rng(14).integers(1, source.stat().st_size, 30)
+    paths = [cut(source, int(size), tmp_path) for size in sizes]
+    proc = subprocess.run(
+        [sys.executable, "-c", RANDOM_CUTS, *map(str, paths)], env=cli_env(), capture_output=True, text=True,
+        timeout=HANG_S,
+    )
+    assert proc.returncode == 0, proc.stderr
+    outcomes = proc.stdout.splitlines()
+    assert len(outcomes) == len(paths)
+    assert set(outcomes) <= {"refused", expected}, [(int(s), o) for s, o in zip(sizes, outcomes) if o != "refused"]
+    print(f"{kind}: {outcomes.count('refused')} of {len(paths)} cuts refused, the rest read exactly")
+
+
 def test_a_killed_capture_still_opens_with_its_frames(captures):
     """The SWMR fallback is still taken where it belongs: a writer killed mid-sweep."""
     sweep = mpitof.load_sweep(captures["killed"])
