@@ -224,6 +224,18 @@ def test_a_locked_file_is_read_through_swmr_only_if_a_swmr_writer_has_it(capture
     assert len(mpitof.load_sweep(complete)) == 9
 
 
+def test_a_cut_file_of_another_superblock_version_says_how_long_it_should_be(tmp_path):
+    import h5py
+
+    whole = tmp_path / "old.h5"
+    with h5py.File(whole, "w", libver="earliest") as h5:  # superblock version 0
+        h5["x"] = np.arange(100_000)
+    path = cut(whole, 4096, tmp_path)
+    with pytest.raises(StorageError) as info:
+        mpitof.load_sweep(path)
+    assert f"it has 4096 bytes of the {whole.stat().st_size} its superblock declares" in str(info.value)
+
+
 def test_a_file_that_is_not_hdf5_is_not_given_to_swmr(tmp_path):
     path = tmp_path / "x.h5"
     path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\xff" * 600)  # a signature, then garbage

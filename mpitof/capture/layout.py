@@ -30,6 +30,7 @@ import glob
 import json
 import math
 import os
+import re
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -128,11 +129,12 @@ def _open_being_written(path: Path, first: OSError) -> h5py.File:
     block = _superblock(path)
     if block is None:
         raise InvalidSweepFile(f"not a valid sweep file: {path}: not an HDF5 file") from None
-    size = path.stat().st_size
     if "truncated file" in reason:
+        declared = re.search(r"stored_eof = (\d+)", reason)
         raise DamagedSweepFile(
-            f"truncated or damaged file: {path}: it has {size} bytes of the {block['eof']} its "
-            "superblock declares (an interrupted copy?); copy it again from its source"
+            f"truncated or damaged file: {path}: it has {path.stat().st_size} bytes of the "
+            f"{declared.group(1) if declared else block['eof']} its superblock declares (an interrupted "
+            "copy?); copy it again from its source"
         ) from None
     swmr_written = block["version"] >= 3 and block["flags"] & _SUPERBLOCK_SWMR_WRITE
     locked = "lock" in reason and "file" in reason
@@ -159,7 +161,11 @@ def _open_swmr(path: Path, *, locking: bool) -> h5py.File:
     fapl.set_libver_bounds(h5py.h5f.LIBVER_EARLIEST, h5py.h5f.LIBVER_LATEST)
     if not locking:  # another process holds HDF5's lock; a SWMR reader does not need it
         fapl.set_file_locking(False, True)
-    _limit_read_attempts(fapl, SWMR_READ_ATTEMPTS)
+    if not _limit_read_attempts(fapl, SWMR_READ_ATTEMPTS):
+        raise StorageError(
+            f"{path}: its SWMR writer is running or was killed, and reading it safely needs HDF5's "
+            "H5Pset_metadata_read_attempts, which mpitof cannot reach in this HDF5"
+        )
     fid = h5py.h5f.open(os.fsencode(path), h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ, fapl=fapl)
     return h5py.File(fid)
 
@@ -204,20 +210,17 @@ def _superblock(path: Path) -> dict[str, int] | None:
 _ATTEMPTS_SETTER: Any = None
 
 
-def _limit_read_attempts(fapl: h5py.h5p.PropFAID, attempts: int) -> None:
-    """``H5Pset_metadata_read_attempts`` on ``fapl`` (h5py does not wrap it), called in
-    the HDF5 library h5py itself uses.
+def _limit_read_attempts(fapl: h5py.h5p.PropFAID, attempts: int) -> bool:
+    """Call ``H5Pset_metadata_read_attempts`` on ``fapl`` (h5py does not wrap it) in
+    the HDF5 library h5py itself uses; return whether that worked.
 
-    Raises
-    ------
-    DamagedSweepFile
-        If that library cannot be found: a SWMR read without the bound could hang.
+    Without the bound a SWMR read of a damaged file could wait for hours, so the
+    caller refuses the read when this returns False.
     """
     global _ATTEMPTS_SETTER
     if _ATTEMPTS_SETTER is None:
         _ATTEMPTS_SETTER = _find_attempts_setter() or False
-    if not _ATTEMPTS_SETTER or _ATTEMPTS_SETTER(fapl.id, attempts) < 0:
-        raise OSError("cannot bound HDF5's metadata read attempts for a SWMR read")
+    return bool(_ATTEMPTS_SETTER) and _ATTEMPTS_SETTER(fapl.id, attempts) >= 0
 
 
 def _loaded_hdf5_libraries() -> Iterator[str]:
