@@ -514,10 +514,9 @@ def _check_links(h5: h5py.File, path: Path) -> None:
                     path, f"{group.name.rstrip('/')}/{name} is an external link to {link.filename}; "
                     "a sweep file is self-contained"
                 )
-            if isinstance(link, h5py.HardLink):
-                obj = group.get(name)
-                if isinstance(obj, h5py.Group):
-                    key = hash(obj.id)
-                    if key not in seen:
-                        seen.add(key)
-                        todo.append(obj)
+            if isinstance(link, h5py.HardLink) and group.get(name, getclass=True) is h5py.Group:
+                obj = group[name]
+                key = hash(obj.id)  # the object's address: a group linked twice is walked once
+                if key not in seen:
+                    seen.add(key)
+                    todo.append(obj)
