@@ -22,7 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import h5py  # noqa: E402
+
 import mpitof  # noqa: E402
+from mpitof.capture.layout import open_sweep_file  # noqa: E402
 from mpitof.errors import StorageError  # noqa: E402
 
 KILLED = """
@@ -74,11 +77,27 @@ def main() -> None:
             path.write_bytes(bytes(damaged))
             files[f"killed, bytes {lo}..{hi} zeroed"] = path
         results = {name: timed(path, args.repeat) for name, path in files.items()}
+        opening = {
+            "h5py.File(path, 'r')": lambda: h5py.File(work / "complete.h5", "r").close(),
+            "open_sweep_file (with check_layout)": lambda: open_sweep_file(work / "complete.h5").close(),
+        }
+        opened = {name: min(_seconds(f) for _ in range(20 * args.repeat)) for name, f in opening.items()}
     baseline = results[next(iter(results))][0]
     print(f"load_sweep, best of {args.repeat}; ratio to loading the intact 77-frame file")
     print(f"{'file':<36} {'seconds':>9} {'ratio':>7}  outcome")
     for name, (seconds, outcome) in results.items():
         print(f"{name:<36} {seconds:9.4f} {seconds / baseline:7.3f}  {outcome}")
+    print()
+    print("opening the intact 77-frame file, best of", 20 * args.repeat)
+    plain = next(iter(opened.values()))
+    for name, seconds in opened.items():
+        print(f"{name:<36} {seconds:9.5f} {seconds / plain:7.1f}x")
+
+
+def _seconds(action) -> float:  # noqa: ANN001 - a callable
+    start = time.perf_counter()
+    action()
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":
