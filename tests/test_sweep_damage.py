@@ -243,6 +243,7 @@ def test_a_file_that_is_not_hdf5_is_not_given_to_swmr(tmp_path):
         mpitof.load_sweep(path)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
 def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, short_dir):  # noqa: F811
     data = short_dir / "data"
@@ -259,6 +260,7 @@ def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, s
     assert bad.stat().st_size == 512  # left as it is
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
 def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):  # noqa: F811
     config = write_config(short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:30",
