@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -397,3 +398,14 @@ def test_inspect_and_plot_read_the_loaded_axis_order(captures, tmp_path, capsys)
     assert components[0]["pixels"] == int(np.isfinite(dec["depth"][..., 0]).sum())
     assert main(["plot", str(path), "-o", str(tmp_path), "--figures", "fig3,fig4"]) == 0
     assert len(capsys.readouterr().out.split()) >= 2
+
+
+def test_a_directory_a_missing_path_or_a_fifo_is_one_line(tmp_path, captures):
+    with pytest.raises(StorageError, match="not a regular file"):
+        mpitof.load_sweep(tmp_path)
+    with pytest.raises(StorageError, match="no such file"):
+        mpitof.load_sweep(tmp_path / "none.h5")
+    fifo = tmp_path / "fifo.h5"
+    os.mkfifo(fifo)
+    with pytest.raises(StorageError, match="not a regular file"):
+        mpitof.load_sweep(fifo)

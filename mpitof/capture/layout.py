@@ -105,8 +105,10 @@ def open_sweep_file(path: str | os.PathLike) -> h5py.File:
         (:func:`check_layout`).
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise StorageError(f"{path}: no such file")
+    if not path.is_file():
+        raise StorageError(f"{path}: not a regular file (a sweep file is one .h5 file)")
     try:
         h5 = h5py.File(path, "r")
     except OSError as exc:
@@ -126,7 +128,10 @@ def _open_being_written(path: Path, first: OSError) -> h5py.File:
     """After a plain read-only open failed: open a file that a SWMR writer holds or
     left behind, or say why the file cannot be read."""
     reason = hdf5_reason(first)
-    block = _superblock(path)
+    try:
+        block = _superblock(path)
+    except OSError as exc:
+        raise StorageError(f"{path}: cannot read it: {exc.strerror or exc}") from None
     if block is None:
         raise InvalidSweepFile(f"not a valid sweep file: {path}: not an HDF5 file") from None
     if "truncated file" in reason:
@@ -180,21 +185,24 @@ def hdf5_reason(exc: BaseException) -> str:
 
 def _superblock(path: Path) -> dict[str, int] | None:
     """Version, consistency flags and declared end of file of the HDF5 superblock, or
-    None if ``path`` has no HDF5 signature (at 0, 512, 1024, ... as HDF5 looks)."""
-    try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            offset = 0
-            while offset + 64 <= max(size, 64):
-                f.seek(offset)
-                head = f.read(64)
-                if head[:8] == _SIGNATURE:
-                    break
-                offset = 512 if offset == 0 else offset * 2
-            else:
-                return None
-    except OSError:
-        return None
+    None if ``path`` has no HDF5 signature (at 0, 512, 1024, ... as HDF5 looks).
+
+    Raises
+    ------
+    OSError
+        If the file cannot be read.
+    """
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        offset = 0
+        while offset + 64 <= max(size, 64):
+            f.seek(offset)
+            head = f.read(64)
+            if head[:8] == _SIGNATURE:
+                break
+            offset = 512 if offset == 0 else offset * 2
+        else:
+            return None
     if len(head) < 12:
         return None
     version = head[8]
