@@ -19,7 +19,9 @@ with a distinct exit code.  The tree::
     ├── ConfigError
     ├── StorageError
     │   ├── SweepLockedError
-    │   └── OtherBoardError
+    │   ├── OtherBoardError
+    │   ├── InvalidSweepFile
+    │   └── DamagedSweepFile
     ├── SolverError
     ├── CalibrationError
     ├── CaptureInterrupted
@@ -129,6 +131,18 @@ class OtherBoardError(StorageError):
     """Raised when a sweep would be resumed on another board (another serial number)
     than the one that captured it, which would mix two boards in one file; resuming
     anyway must be asked for explicitly."""
+
+
+class InvalidSweepFile(StorageError):
+    """Raised when a file is HDF5 but not a sweep file this version can read: a
+    dataset missing or of the wrong shape or type, sizes beyond the sensor, an
+    unknown ``@file_format``, a link out of the file.  The message says
+    ``not a valid sweep file: <path>: <what>``."""
+
+
+class DamagedSweepFile(StorageError):
+    """Raised when a sweep file is truncated or its HDF5 structures are damaged, so
+    that HDF5 cannot read it.  The message says ``truncated or damaged file:``."""
 
 
 class SolverError(MpitofError, ValueError):

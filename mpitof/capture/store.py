@@ -49,6 +49,7 @@ import h5py
 import numpy as np
 
 from mpitof import __version__
+from mpitof.capture.layout import open_sweep_file  # noqa: F401  (the reader, re-exported)
 from mpitof.capture.lock import SweepLock
 from mpitof.errors import OtherBoardError, StorageError
 
@@ -382,7 +383,7 @@ class SweepWriter:
         path = Path(path)
         lock = SweepLock.acquire(path, action="resume")
         try:
-            with open_sweep_file(path) as h5:
+            with open_sweep_file(path, repairable=True) as h5:
                 entry = h5["entry"]
                 status = str(_text(entry.attrs.get("status", "")))
                 devices = _devices(entry)
@@ -678,31 +679,6 @@ def _build_layout(
 # ---------------------------------------------------------------------- reading
 
 
-def open_sweep_file(path: str | os.PathLike) -> h5py.File:
-    """Open a sweep file read-only, whether it is closed, being written, or was left
-    by a writer that was killed.
-
-    Raises
-    ------
-    StorageError
-        If the file is missing or is not an HDF5 mpitof sweep.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise StorageError(f"{path}: no such file")
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError:
-        try:
-            h5 = h5py.File(path, "r", swmr=True)
-        except OSError as exc:
-            raise StorageError(f"{path}: not a readable HDF5 file ({exc})") from None
-    if "entry/sweep/raw" not in h5:
-        h5.close()
-        raise StorageError(f"{path}: not an mpitof sweep file (no /entry/sweep/raw)")
-    return h5
-
-
 def read_status(path: str | os.PathLike) -> str:
     """Return ``/entry@status`` of a sweep file."""
     with open_sweep_file(path) as h5:
@@ -773,7 +749,7 @@ def rewrite_sweep_file(
         source = _identity(path)
         if expect is not None and source != expect:
             raise StorageError(f"{path} was replaced by another program; it was left alone")
-        with open_sweep_file(path) as src, h5py.File(tmp, "w", libver="latest") as dst:
+        with open_sweep_file(path, repairable=True) as src, h5py.File(tmp, "w", libver="latest") as dst:
             _copy_attrs(src.attrs, dst.attrs)
             for name in src:
                 # One copy call per top-level group keeps hard links inside it
