@@ -114,8 +114,8 @@ class DaemonConfig(_Model):
 
     socket_directory: Path = Path("/run/mpitof")
     """Directory of the control socket ``mpitof.sock`` (created mode 0750 if missing)."""
-    lock_directory: Path | None = None
-    """Directory of the per-device lock files; unset means the socket directory."""
+    lock_directory: Path = Path("/run/lock/mpitof")
+    """System-wide directory of the per-device lock files (one per device identity, whatever the URL's spelling or the socket directory)."""
     data_root: Path | None = None
     """Sweep files are written under here and request paths must resolve inside it; unset means output.directory."""
     state_directory: Path | None = None
@@ -150,6 +150,14 @@ class DaemonConfig(_Model):
     """File holding the bearer token for TCP clients (not readable by others: chmod 600 or 640)."""
     access_log: bool = False
     """Log every HTTP request as one line."""
+    header_timeout_s: float = Field(10.0, gt=0, le=600)
+    """Longest time from a connection (or the end of its last answer) to the end of the next request's headers; slower connections are closed."""
+    body_timeout_s: float = Field(10.0, gt=0, le=600)
+    """Longest time for a request body to arrive once its headers have; a slower one gets 408."""
+    max_connections_unix: int = Field(512, ge=1, le=100_000)
+    """Most connections open at once on the Unix socket; more are answered 503 and closed."""
+    max_connections_tcp: int = Field(128, ge=1, le=100_000)
+    """Most connections open at once on the TCP listener (its own budget: TCP never starves the Unix socket)."""
 
 
 class Config(_Model):

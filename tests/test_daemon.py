@@ -63,6 +63,7 @@ def write_config(
     """A config for a daemon whose socket, data and state live in ``directory``."""
     settings = {
         "socket_directory": str(directory / "run"),
+        "lock_directory": str(directory / "lock"),
         "data_root": str(directory / "data"),
         "reopen_backoff_s": 0.1,
         **daemon,

@@ -78,7 +78,7 @@ def test_a_second_daemon_is_refused(short_dir):
         proc = run_daemon_cli(short_dir, first.config)
         assert proc.returncode == 3
         line = startup_error(proc)
-        assert f"another mpitof daemon (pid {first.proc.pid}) already owns device emulator://paper?seed=1" in line
+        assert f"another mpitof daemon (pid {first.proc.pid}, emulator://paper?seed=1) already owns device" in line
         # Another device, same socket: the live socket refuses it.
         other = write_config(short_dir, device="emulator://paper?seed=2", name="other.toml")
         proc = run_daemon_cli(short_dir, other)
@@ -87,6 +87,24 @@ def test_a_second_daemon_is_refused(short_dir):
         with first.client() as client:  # the first one is unharmed
             assert client.ping()["pid"] == first.proc.pid
             assert wait_sweep(client, client.submit({"frequencies": "2"})["id"])["state"] == "done"
+
+
+def test_the_device_lock_ignores_the_socket_directory_and_the_urls_spelling(short_dir):
+    """Two daemons with their own socket directories, and the device spelt two ways:
+    the second is refused by the lock in the shared lock directory."""
+    first_dir, second_dir = short_dir / "one", short_dir / "two"
+    first_dir.mkdir()
+    second_dir.mkdir()
+    locks = str(short_dir / "locks")
+    with running_daemon(first_dir, device="emulator://paper?seed=1&realtime=0", lock_directory=locks) as first:
+        other = write_config(second_dir, device="emulator://Paper/?realtime=0&seed=1", lock_directory=locks)
+        proc = run_daemon_cli(second_dir, other)
+        assert proc.returncode == 3, proc.stderr
+        line = startup_error(proc)
+        assert f"(pid {first.proc.pid}, emulator://paper?seed=1&realtime=0) already owns device" in line
+        assert not (second_dir / "run" / "mpitof.sock").exists()
+        with first.client() as client:
+            assert client.ping()["pid"] == first.proc.pid
 
 
 def test_tcp_needs_the_bearer_token(short_dir):

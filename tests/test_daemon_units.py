@@ -12,7 +12,7 @@ import pytest
 from pydantic import ValidationError
 
 from mpitof.daemon import metrics
-from mpitof.daemon.lock import DeviceLock, lock_path
+from mpitof.daemon.lock import DeviceLock, device_identity
 from mpitof.daemon.logs import JsonLineFormatter
 from mpitof.daemon.models import SweepRequest
 from mpitof.daemon.notify import Notifier
@@ -137,20 +137,48 @@ def test_notifier_sends_and_never_blocks(tmp_path):
 
 
 def test_device_lock(tmp_path):
-    path = lock_path(tmp_path, "usb://1209:0001?serial=A")
-    assert path.name.startswith("device-usb-1209-0001-") and path.suffix == ".lock"
-    assert lock_path(tmp_path, "usb://1209:0001?serial=B") != path
-    first = DeviceLock(path, "usb://1209:0001?serial=A")
+    first = DeviceLock(tmp_path, "usb://1209:0001?serial=A")
+    assert first.path.name.startswith("device-usb-1209-0001-serial-A-") and first.path.suffix == ".lock"
     first.acquire()
     try:
-        with pytest.raises(DaemonError, match=rf"another mpitof daemon \(pid {os.getpid()}\) already owns"):
-            DeviceLock(path, "usb://1209:0001?serial=A").acquire()
+        with pytest.raises(DaemonError, match=rf"another mpitof daemon \(pid {os.getpid()}, usb://1209:0001\?serial=A\) already owns"):
+            DeviceLock(tmp_path, "usb://1209:0001?serial=A").acquire()
+        with DeviceLock(tmp_path, "usb://1209:0001?serial=B"):  # another board of the same ID
+            pass
+        with pytest.raises(DaemonError, match="identity usb:1209:0001;"):
+            DeviceLock(tmp_path, "usb://1209:1").acquire()  # any board of the ID: not while A is owned
     finally:
         first.release()
-    with DeviceLock(path, "usb://1209:0001?serial=A"):
+    with DeviceLock(tmp_path, "usb://1209:0001?serial=A"):
         pass
     with pytest.raises(DaemonError, match="cannot create lock file"):
-        DeviceLock(tmp_path / "no" / "dir.lock", "x").acquire()
+        DeviceLock(tmp_path / "no" / "dir", "usb://").acquire()
+
+
+@pytest.mark.parametrize(
+    ("one", "other"),
+    [
+        ("usb://1209:0001", "usb://"),
+        ("usb://1209:0001", "USB://1209:1"),
+        ("usb://1209:0001?serial=X", "usb://1209:0001"),
+        ("socket://localhost:7001", "socket://127.0.0.1:7001"),
+        ("emulator://paper?seed=1&realtime=1", "emulator://PAPER?realtime=1&seed=1"),
+        ("serial:///dev/null?baudrate=9600", "/dev/null"),
+    ],
+)
+def test_one_device_under_two_spellings_is_one_lock(tmp_path, one, other):
+    with DeviceLock(tmp_path, one):
+        with pytest.raises(DaemonError, match="already owns device"):
+            DeviceLock(tmp_path, other).acquire()
+    with DeviceLock(tmp_path, other):  # released: the other spelling gets it
+        pass
+
+
+def test_a_serial_symlink_is_its_real_device(tmp_path):
+    link = tmp_path / "by-id-board"
+    link.symlink_to("/dev/null")
+    assert device_identity(f"serial://{link}") == device_identity("/dev/null")
+    assert device_identity("emulator://paper?seed=1") != device_identity("emulator://paper?seed=2")
 
 
 def test_journal_survives_a_torn_line_and_compacts(tmp_path):

@@ -83,7 +83,7 @@ def format_sweeps(sweeps: list[dict[str, Any]]) -> list[str]:
                 job["state"],
                 f"{run['frames_done']}/{run['frames_total']}" if run else f"0/{len(job['plan']['frequency_index'])}",
                 f"{job['runs_done']}/{repeat if repeat is not None else 'inf'}",
-                run["solve"]["state"] if run else ("pending" if job["plan"]["solve"] else "off"),
+                run["solve"]["state"] if run else ("planned" if job["plan"]["solve"] else "off"),
                 run["relative_path"] if run else (job["plan"]["output"] or "(auto)"),
                 job["label"] or "",
             )

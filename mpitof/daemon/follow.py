@@ -134,7 +134,7 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
     stats = Stats(**{key: int(after.get(key, 0)) - int(before.get(key, 0)) for key in Stats.model_fields})
     path = Path(run["path"])
     shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
-    print_summary(shown, load_sweep(path), run["frames_captured_s"], float(run["capture_time_s"] or 0.0), stats)
+    print_summary(shown, load_sweep(path), run["frames_captured"], float(run["capture_time_s"] or 0.0), stats)
     solve = run["solve"]
     if solve["state"] == "failed":
         raise SolverError(f"decomposition failed on the daemon: {solve['error']}")

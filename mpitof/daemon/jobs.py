@@ -84,7 +84,19 @@ class Run:
         data["solve"] = Solve(**data.get("solve", {}))
         return cls(**data)
 
-    def info(self, data_root: Path) -> RunInfo:
+    def solve_state(self, planned: bool) -> str:
+        """The decomposition's state as the API shows it.
+
+        A run of a plan that decomposes its sweeps is ``planned`` until it is
+        complete (its own state then moves on to ``pending``), and ``skipped`` if
+        it ended incomplete; ``off`` is left for plans that do not decompose.
+        """
+        if self.solve.state != "off" or not planned:
+            return self.solve.state
+        return "planned" if self.state in ("pending", "capturing") else "skipped"
+
+    def info(self, data_root: Path, *, solve_planned: bool = False) -> RunInfo:
+        solve = SolveInfo(**{**dataclasses.asdict(self.solve), "state": self.solve_state(solve_planned)})  # type: ignore[arg-type]
         return RunInfo(
             number=self.number,
             path=str(self.path),
@@ -97,10 +109,10 @@ class Run:
             started_time=iso(self.started_time),
             finished_time=iso(self.finished_time),
             capture_time_s=round(self.capture_time_s, 6) if self.attempts else None,
-            frames_captured_s=self.frames_captured,
+            frames_captured=self.frames_captured,
             attempts=self.attempts,
             error=self.error,
-            solve=SolveInfo(**dataclasses.asdict(self.solve)),  # type: ignore[arg-type]
+            solve=solve,
         )
 
 
@@ -190,7 +202,7 @@ class Job:
             finished_time=iso(self.finished_time),
             next_start_time=iso(self.not_before) if self.state == "waiting" else None,
             runs_done=self.runs_done,
-            runs=[r.info(data_root) for r in self.runs],
+            runs=[r.info(data_root, solve_planned=self.plan.solve) for r in self.runs],
             error=self.error,
             failure=self.failure,  # type: ignore[arg-type]
         )

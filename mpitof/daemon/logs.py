@@ -2,7 +2,9 @@
 
 Every line has ``time`` (ISO 8601), ``level`` and ``event``; the other keys depend
 on the event (``job``, ``run``, ``path``, ``error``...).  Records of other loggers
-(uvicorn's) become ``{"event": "log", "logger": ..., "message": ...}``.
+(uvicorn's, asyncio's, any library's: the root logger has the same handler) become
+``{"event": "log", "logger": ..., "message": ...}``, so nothing on stderr is
+plain text.
 """
 
 from __future__ import annotations
@@ -52,6 +54,10 @@ def setup_logging(*, access_log: bool = False, stream: Any = None) -> None:
         logger.setLevel(logging.INFO)
     for name in (LOGGER_NAME, "uvicorn", "py.warnings"):
         logging.getLogger(name).addHandler(handler)
+    root = logging.getLogger()
+    root.handlers[:] = [handler]  # asyncio and every other library: JSON too, never lastResort's text
+    if root.level > logging.WARNING or root.level == logging.NOTSET:
+        root.setLevel(logging.WARNING)
     logging.getLogger("py.warnings").propagate = False
     logging.captureWarnings(True)  # a warning is a log line too, never raw text on stderr
     logging.getLogger("uvicorn.error").propagate = True

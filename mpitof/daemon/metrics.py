@@ -41,6 +41,8 @@ class Counters:
     """Sweep plans accepted."""
     refused_queue_full: int = 0
     """Sweep plans refused because the queue was full."""
+    refused_storage: int = 0
+    """Sweep plans refused because the journal could not be written."""
     sweeps: dict[str, int] = dataclasses.field(default_factory=dict)
     """Sweeps finished, by result (complete, aborted, failed, incomplete)."""
     solves: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -125,7 +127,7 @@ def render(
         "mpitof_sweeps_refused_total",
         "counter",
         "Sweep plans refused, by reason.",
-        [('{reason="queue_full"}', counters.refused_queue_full)],
+        [('{reason="queue_full"}', counters.refused_queue_full), ('{reason="storage"}', counters.refused_storage)],
     )
     for name, help_text in DRIVER_HELP.items():
         out += _lines(f"mpitof_driver_{name}_total", "counter", help_text, [("", int(driver.get(name, 0)))])

@@ -24,8 +24,12 @@ class _Model(BaseModel):
 class SweepRequest(_Model):
     """A sweep plan to queue: one sweep, N repetitions, or continuous repetition.
 
-    Unset fields take the daemon's configuration (``[sweep]``, ``[solver]``).
+    Unset fields take the daemon's configuration (``[sweep]``, ``[solver]``).  Types
+    are strict: ``true`` is not a number, ``"yes"`` or ``1`` is not a boolean, ``2.0``
+    is not a count.
     """
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, strict=True)
 
     frequencies: str | None = Field(None, max_length=2_000, examples=["77", "3:40", "1,2,5,9"])
     """Frequency indices n (f = n*f0): a count N (1..N), a range ``3:40`` or a list ``1,2,5,9``."""
@@ -87,10 +91,11 @@ class ErrorDetail(_Model):
     """Why a request was refused."""
 
     code: str
-    """Machine-readable reason: ``malformed_json``, ``invalid_request``, ``invalid_plan``,
-    ``path_refused``, ``exists``, ``queue_full``, ``body_too_large``,
+    """Machine-readable reason: ``malformed_json``, ``bad_request``, ``invalid_request``,
+    ``invalid_plan``, ``path_refused``, ``exists``, ``queue_full``, ``body_too_large``,
     ``unsupported_media_type``, ``forbidden``, ``unauthorized``, ``not_found``,
-    ``conflict``, ``stopping``."""
+    ``method_not_allowed``, ``conflict``, ``request_timeout``, ``busy``, ``stopping``,
+    ``storage``, ``internal`` (``docs/daemon.md`` says when each is sent)."""
     message: str
     """One line for a person."""
     details: list[dict[str, Any]] | None = None
@@ -131,9 +136,11 @@ class ResolvedPlan(_Model):
 class SolveInfo(_Model):
     """The decomposition of one sweep."""
 
-    state: Literal["off", "pending", "running", "done", "failed", "interrupted"]
-    """``off``: not requested; ``pending``: waiting for the worker; ``interrupted``: the
-    daemon stopped meanwhile (retried at the next start)."""
+    state: Literal["off", "planned", "skipped", "pending", "running", "done", "failed", "interrupted"]
+    """``off``: not requested; ``planned``: the sweep is decomposed once it is complete;
+    ``skipped``: it was requested, but the sweep ended incomplete; ``pending``: waiting
+    for the worker; ``interrupted``: the daemon stopped meanwhile (retried at the next
+    start)."""
     time_s: float | None = None
     """Wall time in the worker, seconds."""
     summary: list[str] = Field(default_factory=list)
@@ -167,8 +174,9 @@ class RunInfo(_Model):
     """When the capture ended (ISO 8601)."""
     capture_time_s: float | None = None
     """Capture wall time of this sweep, seconds (summed over resumes)."""
-    frames_captured_s: int = 0
-    """Frames captured by this daemon in capture_time_s (for a frame rate)."""
+    frames_captured: int = 0
+    """Frames this daemon captured for this sweep during capture_time_s (a count; with
+    capture_time_s, a frame rate)."""
     attempts: int = 0
     """Capture attempts (more than 1 after device errors, a full disk or a restart)."""
     error: str | None = None

@@ -40,11 +40,11 @@ def file_status(path: Path) -> tuple[str, int, int] | None:
         return None
 
 
-def explicit_output(data_root: Path, plan: Plan) -> Path | None:
+def explicit_output(data_root: Path, plan: Plan, reserved: tuple[Path, ...] = ()) -> Path | None:
     """The file a plan names (None for auto-numbered files)."""
     if plan.output is None or plan.output.endswith("/"):
         return None
-    return resolve_output_path(data_root, plan.output)
+    return resolve_output_path(data_root, plan.output, reserved=reserved)
 
 
 def resolve_plan(
@@ -55,6 +55,7 @@ def resolve_plan(
     device: dict[str, Any],
     calibration: Any = None,
     claimed: dict[Path, int] | None = None,
+    reserved: tuple[Path, ...] = (),
 ) -> tuple[Plan, Run | None]:
     """Fill in the defaults and check a request.
 
@@ -74,6 +75,8 @@ def resolve_plan(
         Checked against the plan's frequencies and the board's serial number.
     claimed : dict, optional
         Files already claimed by queued plans (path -> plan id).
+    reserved : tuple of Path
+        Directories no output may lie in (the state directory).
 
     Returns
     -------
@@ -90,7 +93,9 @@ def resolve_plan(
     k = request.max_components or solver.max_components
     method = request.method or solver.method
     if request.resume is not None:
-        return _resolve_resume(request, data_root=data_root, solve=solve, k=k, method=method, claimed=claimed or {})
+        return _resolve_resume(
+            request, data_root=data_root, solve=solve, k=k, method=method, claimed=claimed or {}, reserved=reserved
+        )
     top = int(device.get("max_frequency_index") or MAX_FREQUENCY_INDEX)
     spec = request.frequencies if request.frequencies is not None else config.sweep.frequencies
     try:
@@ -123,7 +128,7 @@ def resolve_plan(
     )
     if request.output is not None:
         directory = request.output.endswith("/")
-        path = resolve_output_path(data_root, request.output, directory=directory)
+        path = resolve_output_path(data_root, request.output, directory=directory, reserved=reserved)
         if not directory:
             if os.path.lexists(path):
                 raise refuse(409, "exists", f"{request.output} already exists in the data root; sweeps are never overwritten")
@@ -143,10 +148,17 @@ def _check_components(solve: bool, k: int, n_freq: int) -> None:
 
 
 def _resolve_resume(
-    request: SweepRequest, *, data_root: Path, solve: bool, k: int, method: str, claimed: dict[Path, int]
+    request: SweepRequest,
+    *,
+    data_root: Path,
+    solve: bool,
+    k: int,
+    method: str,
+    claimed: dict[Path, int],
+    reserved: tuple[Path, ...],
 ) -> tuple[Plan, Run]:
     assert request.resume is not None
-    path = resolve_output_path(data_root, request.resume)
+    path = resolve_output_path(data_root, request.resume, reserved=reserved)
     if path in claimed:  # checked before opening it: its writer may hold it
         raise refuse(409, "conflict", f"{request.resume} belongs to plan {claimed[path]}, which will finish it")
     found = file_status(path)

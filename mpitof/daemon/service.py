@@ -52,7 +52,7 @@ from mpitof.daemon.models import (
 from mpitof.daemon.plans import explicit_output, file_status, refuse, resolve_plan
 from mpitof.daemon.recovery import recover
 from mpitof.daemon.security import resolve_output_path
-from mpitof.daemon.state import Journal, remove_stale_temporaries
+from mpitof.daemon.state import QUEUE_RECORD, Journal, remove_stale_temporaries
 from mpitof.daemon.worker import SolverWorker, WorkerInterrupted
 from mpitof.daemon.writer import detach_file
 from mpitof.errors import (
@@ -105,6 +105,8 @@ class CaptureService:
         self.socket_path = Path(socket_path)
         self.device_url = config.device_url
         self._journal = journal
+        self.reserved = (Path(journal.directory).resolve(),)
+        """Directories requests may not write into (the state directory)."""
         self._open_camera = camera_factory or self._default_camera_factory
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
@@ -116,6 +118,7 @@ class CaptureService:
         self._next_id = 1
         self._paused = False
         self._pause_reason: str | None = None
+        self._unjournaled: set[int] = set()
         self._current: Job | None = None
         self._current_stop: threading.Event | None = None
         self._solving: Run | None = None
@@ -237,9 +240,10 @@ class CaptureService:
             device=device,
             calibration=self._calibration,
             claimed=claimed,
+            reserved=self.reserved,
         )
         with self._lock:
-            if len(self._queue) >= self.settings.queue_size:
+            if self._waiting_count() >= self.settings.queue_size:
                 self.counters.refused_queue_full += 1
                 raise refuse(
                     429,
@@ -247,20 +251,38 @@ class CaptureService:
                     f"the queue is full ({self.settings.queue_size} plans waiting); retry after a sweep finishes",
                 )
             claimed = self._claimed_paths()
-            wanted = resume_run.path if resume_run else explicit_output(self.data_root, plan)
+            wanted = resume_run.path if resume_run else explicit_output(self.data_root, plan, self.reserved)
             if wanted is not None and wanted in claimed:
                 raise refuse(409, "exists", f"{wanted} is already claimed by queued plan {claimed[wanted]}")
             job = Job(id=self._next_id, plan=plan, label=request.label, submitted_time=time.time())
             self._next_id += 1
             if resume_run is not None:
                 job.add_run(resume_run)
+            # Known (its output is claimed) but not queued before it is on disk.
             self._jobs[job.id] = job
-            self._queue.append(job.id)
-            self.counters.submitted += 1
+            self._unjournaled.add(job.id)
             ticket = self._journal_job(job)
-            self._wake.notify_all()
+        try:
+            self._journal.wait(ticket)  # accepted means on disk: a crash now does not lose it
+        except StorageError as exc:
+            with self._lock:
+                self._unjournaled.discard(job.id)
+                self._jobs.pop(job.id, None)
+                self.counters.refused_storage += 1
+            log_event("sweep_refused_storage", level=40, job=job.id, error=str(exc))
+            raise refuse(
+                507,
+                "storage",
+                f"the plan was not accepted: the daemon cannot write its journal ({exc}); "
+                "free space in its state directory, then submit again",
+            ) from None
+        with self._lock:
+            self._unjournaled.discard(job.id)
+            if not job.final:  # a cancel may have come meanwhile
+                self._queue.append(job.id)
+                self.counters.submitted += 1
+                self._wake.notify_all()
             info = job.info(self.data_root)
-        self._journal.wait(ticket)  # accepted means on disk: a crash now does not lose it
         log_event(
             "sweep_queued",
             job=job.id,
@@ -274,7 +296,10 @@ class CaptureService:
     def list_sweeps(self, *, limit: int = 100, state: str | None = None) -> SweepList:
         """The most recent ``limit`` plans (optionally only those in ``state``), oldest first."""
         with self._lock:
-            jobs = [j for j in self._jobs.values() if state is None or j.state == state]
+            jobs = [
+                j for j in self._jobs.values()
+                if (state is None or j.state == state) and j.id not in self._unjournaled
+            ]
             chosen = jobs[-limit:] if limit else []
             return SweepList(sweeps=[j.info(self.data_root) for j in chosen], total=len(jobs))
 
@@ -315,29 +340,66 @@ class CaptureService:
                     run.error = "cancelled"
                     run.finished_time = time.time()
                 self._finish_job(job, "cancelled", "cancelled by request")
-            self._journal_job(job)
+            ticket = self._journal_job(job)
             info = job.info(self.data_root)
         log_event("sweep_cancel", job=job_id)
+        self._durable(ticket, f"sweep {job_id} is cancelled")
         return info
 
     def pause(self) -> QueueStatus:
-        """Start no new sweep until :meth:`resume` (the running one finishes)."""
+        """Start no new sweep until :meth:`resume` (the running one finishes); the
+        pause is journaled, so it holds across a restart.
+
+        Raises
+        ------
+        DaemonError
+            507 (``storage``) if the journal cannot be written: the queue is paused
+            now, but a restart would not know it.
+        """
         with self._lock:
+            ticket = 0
             if not self._paused:
                 self._paused = True
                 self._pause_reason = "paused by request"
+                ticket = self._journal_queue()
                 log_event("queue_paused", reason=self._pause_reason)
-            return self._queue_status()
+            status = self._queue_status()
+        self._durable(ticket, "the queue is paused")
+        return status
 
     def resume(self) -> QueueStatus:
-        """Start sweeps again (also after a storage error paused the queue)."""
+        """Start sweeps again (also after a storage error paused the queue).
+
+        Raises
+        ------
+        DaemonError
+            507 (``storage``) if the journal cannot be written (the queue runs now).
+        """
         with self._lock:
+            ticket = 0
             if self._paused:
                 log_event("queue_resumed", after=self._pause_reason)
-            self._paused = False
-            self._pause_reason = None
+                self._paused = False
+                self._pause_reason = None
+                ticket = self._journal_queue()
             self._wake.notify_all()
-            return self._queue_status()
+            status = self._queue_status()
+        self._durable(ticket, "the queue runs")
+        return status
+
+    def _durable(self, ticket: int, done: str) -> None:
+        """Wait for ``ticket``; a change that did not reach the journal is a 507."""
+        if not ticket:
+            return
+        try:
+            self._journal.wait(ticket)
+        except StorageError as exc:
+            raise refuse(
+                507,
+                "storage",
+                f"{done}, but the daemon cannot write its journal ({exc}), so a restart would not know it; "
+                "free space in its state directory",
+            ) from None
 
     def ping(self) -> Ping:
         """Who answers on this socket."""
@@ -429,14 +491,17 @@ class CaptureService:
             if run is not None:
                 claimed[run.path] = job.id
             elif not job.runs:
-                path = explicit_output(self.data_root, job.plan)
+                try:
+                    path = explicit_output(self.data_root, job.plan, self.reserved)
+                except DaemonError:  # refused now; its run fails when it starts
+                    continue
                 if path is not None:
                     claimed[path] = job.id
         return claimed
 
     def _job(self, job_id: int) -> Job:
         job = self._jobs.get(int(job_id))
-        if job is None:
+        if job is None or job.id in self._unjournaled:
             raise refuse(404, "not_found", f"no sweep {job_id} (unknown, or forgotten after [daemon] history_size)")
         return job
 
@@ -469,9 +534,24 @@ class CaptureService:
             self._compact_journal()
         return ticket
 
+    def _journal_queue(self) -> int:
+        """Queue the queue's pause state for the journal; return the ticket."""
+        try:
+            return self._journal.append(self._queue_record())
+        except StorageError as exc:  # only before the journal's thread runs
+            log_event("journal_write_failed", level=40, error=str(exc))
+            return 0
+
+    def _queue_record(self) -> dict[str, Any]:
+        return {"kind": QUEUE_RECORD, "paused": self._paused, "reason": self._pause_reason}
+
+    def _waiting_count(self) -> int:
+        return len(self._queue) + len(self._unjournaled)
+
     def _compact_journal(self) -> None:
         try:
-            self._journal.compact(job.record() for job in self._jobs.values())
+            records = [job.record() for job in self._jobs.values() if job.id not in self._unjournaled]
+            self._journal.compact([*records, self._queue_record()])
         except StorageError as exc:
             log_event("journal_write_failed", level=40, error=str(exc))
 
@@ -512,6 +592,10 @@ class CaptureService:
             self._solve_queue.extend(found.solves)
             self._next_id = found.next_id
             self.incomplete = found.incomplete
+            restored = self._journal.queue_record
+            if restored is not None and restored["paused"]:
+                self._paused = True
+                self._pause_reason = restored.get("reason") or "paused by request"
             for result, count in found.sweeps.items():
                 self.counters.sweeps[result] = self.counters.sweeps.get(result, 0) + count
             self._prune()
@@ -520,6 +604,8 @@ class CaptureService:
             log_event("incomplete_sweep", path=item.path, status=item.status, missing=item.missing, action=item.action)
         if self._queue:
             log_event("queue_restored", plans=len(self._queue))
+        if self._paused:
+            log_event("queue_paused", level=30, reason=self._pause_reason, restored=True)
 
     # ------------------------------------------------------------------ capture thread
 
@@ -611,8 +697,9 @@ class CaptureService:
         if output is None:
             return next_sweep_path(self.data_root, template)
         if output.endswith("/"):
-            return next_sweep_path(resolve_output_path(self.data_root, output, directory=True), template)
-        path = resolve_output_path(self.data_root, output)
+            directory = resolve_output_path(self.data_root, output, directory=True, reserved=self.reserved)
+            return next_sweep_path(directory, template)
+        path = resolve_output_path(self.data_root, output, reserved=self.reserved)
         from mpitof.capture.output import prepare_directory
 
         prepare_directory(path.parent)
@@ -797,6 +884,7 @@ class CaptureService:
                     run.state = "pending"
                 self._paused = True
                 self._pause_reason = f"storage error: {message}"
+                self._journal_queue()
                 if self.stopping:
                     self._hold_for_restart(job)
                 else:

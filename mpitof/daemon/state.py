@@ -3,7 +3,9 @@
 The journal is a JSON-lines file, ``<state_directory>/journal.jsonl``: one line per
 change of a plan's state (not per frame), each the plan's whole record, appended
 and fsynced (by a writer thread that commits every line queued meanwhile with one
-fsync).  The last line of each plan wins.  A line torn by a crash is ignored.
+fsync).  The last line of each plan wins.  A line torn by a crash is ignored.  A
+line ``{"kind": "queue", ...}`` records whether the queue is paused, and why, so
+that a pause survives a restart (the last one wins too).
 At start-up the journal is compacted (rewritten atomically with the last record of
 each plan still kept), and again whenever it has grown well past that.
 
@@ -30,6 +32,10 @@ from mpitof.errors import StorageError
 
 #: Most files the start-up scan opens.
 MAX_SCANNED_FILES = 20_000
+#: ``kind`` of the journal line that records the queue's pause state.
+QUEUE_RECORD = "queue"
+#: Failed write batches remembered, to answer :meth:`Journal.wait`.
+_FAILURES_KEPT = 64
 
 
 class _Compaction:
@@ -67,19 +73,23 @@ class Journal:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StorageError(f"cannot create state directory {self.directory}: {exc.strerror}") from None
-        self._fh: Any = None
+        self._fd: int | None = None
         self._cond = threading.Condition()
         self._pending: list[tuple[int, str | _Compaction]] = []
         self._queued = 0
         self._written = 0
         self._thread: threading.Thread | None = None
         self._stop = False
+        self._failures: list[tuple[int, int, str]] = []
         self.lines = 0
         """Lines in the journal (written or queued)."""
+        self.queue_record: dict[str, Any] | None = None
+        """The last queue record :meth:`load` found (``paused``, ``reason``), or None."""
 
     def load(self) -> dict[int, dict[str, Any]]:
         """The last record of each plan, by id (empty for a new journal)."""
         records: dict[int, dict[str, Any]] = {}
+        self.queue_record = None
         if not self.path.exists():
             return records
         with self.path.open("r", encoding="utf-8", errors="replace") as fh:
@@ -89,8 +99,11 @@ class Journal:
                     continue
                 try:
                     record = json.loads(line)
-                    records[int(record["id"])] = record
-                except (ValueError, KeyError, TypeError):
+                    if record.get("kind") == QUEUE_RECORD:
+                        self.queue_record = {"paused": bool(record["paused"]), "reason": record.get("reason")}
+                    else:
+                        records[int(record["id"])] = record
+                except (ValueError, KeyError, TypeError, AttributeError):
                     log_event("journal_line_skipped", path=str(self.path), line=number)
         return records
 
@@ -119,10 +132,21 @@ class Journal:
         lines = [json.dumps(r, separators=(",", ":"), default=str) for r in records]
         return self._enqueue(_Compaction(lines))
 
-    def wait(self, ticket: int, timeout_s: float = 10.0) -> bool:
-        """Wait until the append or compaction ``ticket`` is on disk (or failed)."""
+    def wait(self, ticket: int, timeout_s: float = 10.0) -> None:
+        """Wait until the append or compaction ``ticket`` is on disk.
+
+        Raises
+        ------
+        StorageError
+            If it could not be written (full disk...), or was not written within
+            ``timeout_s`` (a hung file system).
+        """
         with self._cond:
-            return self._cond.wait_for(lambda: self._written >= ticket, timeout_s)
+            if not self._cond.wait_for(lambda: self._written >= ticket, timeout_s):
+                raise StorageError(f"the journal {self.path} was not written within {timeout_s:g} s")
+            for first, last, message in self._failures:
+                if first <= ticket <= last:
+                    raise StorageError(message)
 
     def close(self) -> None:
         """Write what is queued, stop the thread, close the file.  Idempotent."""
@@ -133,9 +157,7 @@ class Journal:
                 self._cond.notify_all()
             thread.join()
             self._thread = None
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+        self._close_fd()
 
     # -- writing ---------------------------------------------------------------------
 
@@ -147,6 +169,9 @@ class Journal:
             if self._thread is None:
                 try:
                     self._write([(ticket, item)])
+                except StorageError as exc:
+                    self._failed(ticket, ticket, str(exc))
+                    raise
                 finally:
                     self._written = ticket
                 return ticket
@@ -161,13 +186,22 @@ class Journal:
                 batch, self._pending = self._pending, []
                 if not batch and self._stop:
                     return
+            failure = None
             try:
                 self._write(batch)
             except StorageError as exc:
-                log_event("journal_write_failed", level=40, error=str(exc))
+                failure = str(exc)
+                log_event("journal_write_failed", level=40, error=failure, lines=len(batch))
             with self._cond:
+                if failure is not None:
+                    self._failed(batch[0][0], batch[-1][0], failure)
                 self._written = batch[-1][0]
                 self._cond.notify_all()
+
+    def _failed(self, first: int, last: int, message: str) -> None:
+        """Remember that tickets ``first..last`` were not written (lock held)."""
+        self._failures.append((first, last, message))
+        del self._failures[:-_FAILURES_KEPT]
 
     def _write(self, batch: list[tuple[int, str | _Compaction]]) -> None:
         """Write appends (one fsync per run of them) and compactions, in order."""
@@ -184,23 +218,39 @@ class Journal:
     def _append_lines(self, lines: list[str]) -> None:
         if not lines:
             return
+        data = memoryview("".join(line + "\n" for line in lines).encode("utf-8"))
+        start = None
         try:
-            if self._fh is None:
-                self._fh = self.path.open("a", encoding="utf-8")
-            self._fh.write("".join(line + "\n" for line in lines))
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
+            if self._fd is None:
+                self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
+            start = os.lseek(self._fd, 0, os.SEEK_END)
+            while data:
+                data = data[os.write(self._fd, data):]
+            os.fsync(self._fd)
         except OSError as exc:
+            # Cut what part of the batch reached the file: a line answered as lost
+            # must not come back at the next start.
+            if start is not None and self._fd is not None:
+                try:
+                    os.ftruncate(self._fd, start)
+                except OSError:
+                    pass
             raise StorageError(f"cannot write journal {self.path}: {exc.strerror}") from None
+
+    def _close_fd(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
     def _replace(self, lines: list[str]) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")
         try:
             with tmp.open("w", encoding="utf-8") as fh:
                 fh.write("".join(line + "\n" for line in lines))
-            if self._fh is not None:
-                self._fh.close()
-                self._fh = None
+            self._close_fd()
             replace_synced(tmp, self.path)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
