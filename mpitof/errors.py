@@ -22,6 +22,7 @@ with a distinct exit code.  The tree::
     ├── CalibrationError
     ├── CaptureInterrupted
     └── DaemonError
+        └── DaemonRefused
 """
 
 from __future__ import annotations
@@ -149,3 +150,12 @@ class DaemonError(MpitofError):
         super().__init__(message)
         self.status_code = status_code
         self.code = code
+
+
+class DaemonRefused(DaemonError):
+    """Raised when the capture daemon answered and refused a request (an HTTP error
+    status: no such sweep, a bad plan, the queue full, a caller not allowed...).
+
+    ``status_code`` and ``code`` are those of its JSON answer; the CLI exits with
+    its own code for it, apart from a daemon that cannot be reached.
+    """

@@ -447,8 +447,9 @@ def test_queue_cli_pause_cancel_resume(daemon):
         resumed = queue("--resume")
         assert resumed.returncode == 0 and resumed.stdout.startswith("queue running")
         assert client.status()["queue"]["paused"] is False
-    missing = queue("--cancel", "99999")
-    assert missing.returncode == 3 and "404 not_found" in missing.stderr and "Traceback" not in missing.stderr
+    missing = queue("--cancel", "99999")  # a refusal has its own exit code, not "device error"
+    assert missing.returncode == 6 and "404 not_found" in missing.stderr and "Traceback" not in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
     listing = json.loads(queue("--json", "-n", "5").stdout)
     assert len(listing["sweeps"]) <= 5 and listing["total"] >= 1
     status = json.loads(run_cli("status", "--config", str(daemon.config), "--json", cwd=daemon.directory).stdout)

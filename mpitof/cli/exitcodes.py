@@ -11,5 +11,7 @@ DEVICE = 3
 STORAGE = 4
 #: The solver could not decompose the data.
 SOLVER = 5
+#: The capture daemon answered and refused the request (its error code is in the message).
+DAEMON_REFUSED = 6
 #: The capture was interrupted by SIGINT/SIGTERM; the file is marked ``aborted``.
 INTERRUPTED = 130

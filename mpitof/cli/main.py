@@ -28,6 +28,7 @@ _EXIT_FOR = (
     (errors.StorageError, exitcodes.STORAGE),
     (errors.SolverError, exitcodes.SOLVER),
     (errors.CalibrationError, exitcodes.USAGE),
+    (errors.DaemonRefused, exitcodes.DAEMON_REFUSED),
     (errors.DaemonError, exitcodes.DEVICE),
     (errors.MpitofError, exitcodes.FAILURE),
 )

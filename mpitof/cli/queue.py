@@ -15,7 +15,8 @@ examples:
   mpitof queue --pause               # start no new sweep; the running one finishes
   mpitof queue --resume              # start again (also after a full disk paused it)
 
-exit codes: 0 done, 2 bad flags or config, 3 no daemon answers or it refuses.
+exit codes: 0 done, 2 bad flags or config, 3 no daemon answers, 6 the daemon refused
+(e.g. no such sweep: its error code is in the message).
 """
 
 

@@ -15,7 +15,7 @@ examples:
   mpitof status --json               # the raw GET /v1/status answer
   mpitof status --socket /run/mpitof/mpitof.sock
 
-exit codes: 0 done, 2 bad config, 3 no daemon answers (or it refuses you).
+exit codes: 0 done, 2 bad config, 3 no daemon answers, 6 the daemon refused you.
 """
 
 

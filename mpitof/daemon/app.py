@@ -359,12 +359,17 @@ def create_app(
         return _validation_response(exc)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = _HTTP_CODES.get(exc.status_code, "bad_request" if exc.status_code < 500 else "internal")
         message = str(exc.detail)
+        headers = dict(exc.headers or {})
         if exc.status_code == 400:  # FastAPI's "There was an error parsing the body"
             message = "the request body is not valid JSON (or not UTF-8): " + message[:1].lower() + message[1:]
-        return JSONResponse(error_body(code, message), status_code=exc.status_code, headers=exc.headers)
+        if exc.status_code == 405:  # Starlette names the first matching route's methods only
+            allowed = _allowed_methods(app, request.url.path)
+            headers["Allow"] = ", ".join(allowed)
+            message = f"{request.method} is not allowed on {request.url.path}; use {', '.join(allowed)}"
+        return JSONResponse(error_body(code, message), status_code=exc.status_code, headers=headers or None)
 
     @app.exception_handler(Exception)
     async def _internal(_request: Request, exc: Exception) -> JSONResponse:
@@ -441,6 +446,16 @@ def create_app(
         app, policy=policy, max_body_bytes=max_body_bytes, token=token, body_timeout_s=body_timeout_s
     )
     return CatchAllMiddleware(guard)
+
+
+def _allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """Every method some route of ``path`` answers."""
+    methods: set[str] = set()
+    for route in app.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(path) and getattr(route, "methods", None):
+            methods.update(route.methods)
+    return sorted(methods)
 
 
 def _document_security(app: FastAPI) -> None:

@@ -4,8 +4,9 @@
         sweep = daemon.submit({"frequencies": "1:20", "integration_time_us": 10_000})
         print(daemon.sweep(sweep["id"])["state"])
 
-Every refusal of the daemon becomes a :class:`~mpitof.errors.DaemonError` carrying
-the HTTP status and the error code of the JSON answer.
+Every refusal of the daemon becomes a :class:`~mpitof.errors.DaemonRefused` carrying
+the HTTP status and the error code of the JSON answer; a daemon that cannot be
+reached is a plain :class:`~mpitof.errors.DaemonError`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import httpx
 
 from mpitof.config import Config
 from mpitof.daemon import API_PREFIX, SOCKET_NAME
-from mpitof.errors import DaemonError
+from mpitof.errors import DaemonError, DaemonRefused
 
 
 def socket_path(config: Config) -> Path:
@@ -62,21 +63,22 @@ class DaemonClient:
         Raises
         ------
         DaemonError
-            If the daemon cannot be reached (``status_code`` None) or refuses
-            (``status_code`` and ``code`` from its answer).
+            If the daemon cannot be reached (``status_code`` None).
+        DaemonRefused
+            If it refuses (``status_code`` and ``code`` from its answer).
         """
         try:
             response = self._http.request(method, url, json=json, params=params)
         except httpx.TransportError as exc:
             raise DaemonError(f"cannot reach the daemon at {self.path}: {_reason(exc)}") from None
         if response.status_code >= 400:
-            code, message = "error", response.text.strip()[:300]
+            code, message = "unknown", response.text.strip()[:300]
             try:
                 body = response.json()["error"]
                 code, message = str(body["code"]), str(body["message"])
             except (ValueError, KeyError, TypeError):
                 pass
-            raise DaemonError(
+            raise DaemonRefused(
                 f"the daemon refused ({response.status_code} {code}): {message}",
                 status_code=response.status_code,
                 code=code,
@@ -176,14 +178,14 @@ def find_daemon(config: Config, *, path: Path | None = None, timeout_s: float = 
         "or pass --no-daemon and another --device"
     )
     if state == "denied":
-        raise DaemonError(refusal % "permission denied on the socket", code="forbidden")
+        raise DaemonRefused(refusal % "permission denied on the socket", code="forbidden")
     client = DaemonClient(path, timeout_s=timeout_s)
     try:
         info = client.ping()
     except DaemonError as exc:
         client.close()
         if exc.status_code == 403:
-            raise DaemonError(refusal % exc, status_code=403, code="forbidden") from None
+            raise DaemonRefused(refusal % exc, status_code=403, code="forbidden") from None
         return None
     if config.device_configured and info.get("device_url") != config.device_url:
         client.close()

@@ -102,6 +102,12 @@ def resolve_plan(
         indices = parse_frequencies(spec, max_index=top)
     except ConfigError as exc:
         raise refuse(400, "invalid_plan", str(exc)) from None
+    except (OverflowError, MemoryError, ValueError) as exc:  # a number too large to expand
+        raise refuse(
+            400, "invalid_plan",
+            f"frequencies: {spec[:40]!r}{'...' if len(spec) > 40 else ''} is too large to expand "
+            f"({type(exc).__name__}); the board's indices are 1..{top}",
+        ) from None
     t_us = request.integration_time_us or config.sweep.integration_time_us
     lo = float(device.get("min_integration_time_us") or MIN_INTEGRATION_TIME_US)
     hi = float(device.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
