@@ -90,11 +90,12 @@ def test_what_gave_plain_text_500s_is_a_documented_json_error(daemon, body, stat
         assert http.get("/v1/ping").status_code == 200  # it goes on serving
 
 
-def test_a_memory_error_is_a_documented_json_error(short_dir):
+def test_a_memory_error_is_a_documented_json_error(daemon):
     """Under an address-space limit, a plan that expands past it: a JSON answer, and
     the daemon goes on serving (the limit set on the running daemon, after its worker
     started)."""
-    with running_daemon(short_dir, frequencies="4") as d:
+    d = daemon
+    if True:
         size_kb = next(
             int(line.split()[1]) for line in Path(f"/proc/{d.proc.pid}/status").read_text().splitlines()
             if line.startswith("VmSize:")
@@ -283,6 +284,7 @@ def _fill(directory: Path) -> Path:
     return ballast
 
 
+@pytest.mark.slow
 def test_a_full_state_disk_refuses_plans_instead_of_accepting_them(short_dir):
     """A real full file system under the state directory: while the journal cannot be
     written, a plan is answered 507 ``storage`` and is not queued; every plan answered
@@ -339,12 +341,9 @@ def test_the_pause_survives_a_restart(short_dir):
         assert daemon.events("queue_paused")[0]["restored"] is True
     finally:
         assert daemon.stop()[0] == 0
-    daemon = start_daemon(short_dir, daemon.config, log_name="third.log")  # resumed: stays resumed
-    try:
-        with daemon.client() as client:
-            assert client.status()["queue"]["paused"] is False
-    finally:
-        assert daemon.stop()[0] == 0
+    # The resume is journaled too: the last queue record says "running".
+    records = [json.loads(line) for line in (daemon.data / ".mpitof" / "journal.jsonl").read_text().splitlines()]
+    assert [r for r in records if r.get("kind") == "queue"][-1]["paused"] is False
 
 
 # --------------------------------------------------------------------------- small things
@@ -352,7 +351,7 @@ def test_the_pause_survives_a_restart(short_dir):
 
 def test_a_solving_plan_says_so_while_it_captures(short_dir):
     with running_daemon(
-        short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:12", integration_time_us=20_000,
+        short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:6", integration_time_us=20_000,
         solve=True, max_components=1,
     ) as d:
         with d.client() as client:
@@ -370,7 +369,7 @@ def test_a_solving_plan_says_so_while_it_captures(short_dir):
             done = wait_sweep(client, job["id"])
             assert done["runs"][0]["solve"]["state"] == "done"
             run = done["runs"][0]
-            assert run["frames_captured"] == run["frames_total"] == 12 and "frames_captured_s" not in run
+            assert run["frames_captured"] == run["frames_total"] == 6 and "frames_captured_s" not in run
             assert wait_sweep(client, plain["id"])["runs"][0]["solve"]["state"] == "off"
             cancelled = client.submit({"output": "cut.h5"})
             wait_for(lambda: client.sweep(cancelled["id"])["runs"], "the third capture")

@@ -64,9 +64,16 @@ from mpitof.errors import ConfigError, DaemonError
 _STATUS_PERIOD_S = 0.5
 #: A peer whose credentials could not be read: refused by every policy.
 _UNKNOWN_PEER = Peer(pid=-1, uid=-1, gid=-1, groups=frozenset())
-#: File descriptors kept free of connections for the daemon's own files, pipes,
-#: the device and the journal.
-FD_RESERVE = 128
+#: Connections the event loop accepts in one go on a listener (and the listen
+#: backlog): a burst over a cap holds this many descriptors until they are closed.
+ACCEPT_BATCH = 64
+#: Listen backlog of the Unix socket: connections the kernel holds before the daemon
+#: accepts them (they cost the daemon no descriptor).  A full backlog makes a
+#: client's non-blocking ``connect()`` fail with EAGAIN at once, so it is kept deep.
+UNIX_BACKLOG = 1024
+#: File descriptors kept free of connections for the daemon's own files, pipes, the
+#: device and the journal, and for one accept burst on each listener.
+FD_RESERVE = 128 + 2 * ACCEPT_BATCH
 #: Shortest time between two log lines for the same kind of event-loop error, seconds.
 LOOP_ERROR_PERIOD_S = 10.0
 
@@ -292,6 +299,11 @@ class DaemonServer(uvicorn.Server):
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         asyncio.get_running_loop().set_exception_handler(LoopErrors())
         await super().startup(sockets=sockets)
+        for sock in sockets or []:
+            if sock.family == socket.AF_UNIX:
+                # asyncio set the backlog to its accept batch (ACCEPT_BATCH); the
+                # kernel's queue may be deeper without costing descriptors.
+                sock.listen(UNIX_BACKLOG)
         if self.started:
             self._watch = asyncio.get_running_loop().create_task(self._notify_loop())
 
@@ -403,7 +415,7 @@ def bind_unix_socket(path: Path, gid: int) -> tuple[socket.socket, int]:
     except OSError as exc:
         log_event("socket_group_unchanged", level=30, socket=str(path), gid=gid, error=exc.strerror)
     os.chmod(path, 0o660)
-    sock.listen(128)
+    sock.listen(ACCEPT_BATCH)
     sock.setblocking(False)
     return sock, os.stat(path).st_ino
 
@@ -418,7 +430,7 @@ def bind_tcp_socket(host: str, port: int) -> socket.socket:
     """
     try:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        sock = socket.create_server((host, port), family=family, backlog=128, reuse_port=False)
+        sock = socket.create_server((host, port), family=family, backlog=ACCEPT_BATCH, reuse_port=False)
     except OSError as exc:
         raise DaemonError(f"cannot listen on TCP {host}:{port}: {exc.strerror}") from None
     sock.setblocking(False)
@@ -533,6 +545,7 @@ def run_daemon(config: Config, *, notifier: Notifier | None = None) -> int:
                 # uvicorn's own bound on connections and requests in flight; the
                 # listeners' caps keep below it (uvicorn would answer in plain text).
                 limit_concurrency=caps["unix"] + caps["tcp"] + 1,
+                backlog=ACCEPT_BATCH,
                 ws="none",
                 lifespan="off",
                 loop="asyncio",
