@@ -411,3 +411,57 @@ def test_many_supplementary_groups_come_from_so_peergroups(tmp_path):
     finally:
         child.communicate(b"", timeout=10)
         server.close()
+
+
+def test_a_tcp_listener_off_loopback_is_warned_about(short_dir):
+    """Bound to 0.0.0.0 inside a network namespace of its own (only a loopback
+    device, so nothing is reachable from outside): one warning line at start."""
+    import signal
+    import sys
+
+    from clihelp import cli_env
+    from test_daemon import write_config
+
+    if shutil.which("unshare") is None or subprocess.run(["unshare", "-n", "true"]).returncode != 0:
+        pytest.skip("cannot make a network namespace here (needs unshare and root)")
+    token = short_dir / "token"
+    token.write_text("a-token-for-the-namespace-test\n")
+    os.chmod(token, 0o600)
+    config = write_config(short_dir, tcp_enabled=True, tcp_host="0.0.0.0", tcp_port=0, tcp_token_file=str(token))
+    log = short_dir / "daemon.log"
+    with log.open("wb") as err:
+        proc = subprocess.Popen(
+            ["unshare", "-n", sys.executable, "-m", "mpitof", "daemon", "--config", str(config)],
+            cwd=short_dir, env=cli_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+        )
+    try:
+        events = lambda: [json.loads(line) for line in log.read_text().splitlines()]  # noqa: E731
+        wait_for(lambda: any(e["event"] == "ready" for e in events()) or proc.poll() is not None, "ready")
+        [warning] = [e for e in events() if e["event"] == "tcp_not_loopback"]
+        assert warning["level"] == "warning" and warning["host"] == "0.0.0.0"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0, log.read_text()
+
+
+def test_the_shipped_unit_and_udev_rule():
+    repo = Path(__file__).resolve().parents[1]
+    for name in ("mpitof.service", "99-mpitof.rules"):
+        assert (repo / "configs" / name).read_bytes() == (repo / "mpitof" / "data" / name).read_bytes(), name
+    lines = [line for line in (repo / "configs" / "mpitof.service").read_text().splitlines() if "=" in line and not line.startswith("#")]
+    unit: dict[str, list[str]] = {}
+    for line in lines:
+        key, _, value = line.partition("=")
+        unit.setdefault(key, []).append(value)
+    assert unit["ExecStart"][0].startswith("/opt/mpitof/bin/mpitof daemon")  # not under /home: ProtectHome
+    assert unit["ProtectHome"] == ["yes"] and int(unit["LimitNOFILE"][0]) >= 1024 + 512
+    assert "-/run/lock" in unit["ReadWritePaths"][0].split()  # the default [daemon] lock_directory
+    assert "char-usb_device rw" in unit["DeviceAllow"] and unit["CapabilityBoundingSet"] == [""]
+    analyze = shutil.which("systemd-analyze")
+    if analyze is not None:
+        out = subprocess.run(
+            [analyze, "security", "--offline=yes", str(repo / "configs" / "mpitof.service")],
+            capture_output=True, text=True, timeout=60,
+        ).stdout
+        score = float(out.rsplit("Overall exposure level for mpitof.service:", 1)[1].split()[0])
+        assert score <= 2.0, out
