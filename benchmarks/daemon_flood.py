@@ -135,7 +135,7 @@ class Flood:
     (after 0.2 s) each one the daemon closes."""
 
     def __init__(self, port: int, sock_path: Path, tcp: int, unix: int):
-        self.targets = [("tcp", port)] * tcp + [("unix", str(sock_path))] * unix
+        self.targets = [("unix", str(sock_path))] * unix + [("tcp", port)] * tcp
         self.stop = threading.Event()
         self.opened = {"tcp": 0, "unix": 0}
         self.closed_by_daemon = {"tcp": 0, "unix": 0}
@@ -224,7 +224,10 @@ def run(args: argparse.Namespace, *, unbounded: bool) -> dict:
         baseline, base_failed = timed_requests(sock_path, args.baseline_seconds, args.every)
         flood = Flood(port, sock_path, args.tcp, args.unix)
         flood.thread.start()
-        time.sleep(args.ramp)
+        ramp_end = time.monotonic() + args.ramp
+        while time.monotonic() < ramp_end and sum(flood.opened.values()) < args.tcp + args.unix:
+            time.sleep(0.05)  # every flood connection tried once (at most --ramp seconds)
+        ramp = args.ramp - (ramp_end - time.monotonic())
         during, failed = timed_requests(sock_path, args.seconds, args.every)
         flood.stop.set()
         flood.thread.join()
@@ -248,6 +251,7 @@ def run(args: argparse.Namespace, *, unbounded: bool) -> dict:
             "baseline": baseline, "baseline_failed": base_failed, "during": during, "failed": failed,
             "flood": flood, "exit": code, "stderr_lines": len(lines), "stderr_bytes": sum(map(len, lines)),
             "non_json": non_json, "events": events, "fds_after_flood": fds, "loop_errors": loop_errors,
+            "ramp": ramp,
         }
     finally:
         if proc is not None and proc.poll() is None:
@@ -273,6 +277,7 @@ def report(name: str, r: dict) -> None:
             f"p99 {percentile(d, .99) / percentile(b, .99):.2f}x"
         )
     f = r["flood"]
+    print(f"  ramp {r['ramp']:.1f} s until every flood connection was tried once")
     print(f"  flood connections opened {f.opened}, closed by the daemon {f.closed_by_daemon}, answers {f.answers}, "
           f"connect errors {f.connect_errors}")
     print(f"  daemon fds after the flood {r['fds_after_flood']}; exit code {r['exit']}")
@@ -288,7 +293,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=15.0, help="flood duration (after the ramp)")
     parser.add_argument("--baseline-seconds", type=float, default=5.0)
-    parser.add_argument("--ramp", type=float, default=2.0, help="seconds for the flood to build up before timing")
+    parser.add_argument("--ramp", type=float, default=8.0, help="most seconds for the flood to build up before timing")
     parser.add_argument("--every", type=float, default=0.02, help="pause between authorised requests")
     parser.add_argument("--tcp", type=int, default=1100)
     parser.add_argument("--unix", type=int, default=300)
@@ -302,7 +307,7 @@ def main() -> None:
           f"daemon RLIMIT_NOFILE 1024; authorised GET /v1/status on the Unix socket every {args.every:g} s")
     report("default limits", run(args, unbounded=False))
     if args.unbounded:
-        report("limits opened wide (600 s timeouts, caps 100000)", run(args, unbounded=True))
+        report("limits opened wide (600 s timeouts, caps 100000, then fitted under the descriptor limit)", run(args, unbounded=True))
 
 
 if __name__ == "__main__":

@@ -249,3 +249,35 @@ def test_sweep_request_model():
         with pytest.raises(ValidationError):
             SweepRequest.model_validate(bad)
     assert SweepRequest.model_validate({"repeat": 2, "output": "dir/"}).repeat == 2
+
+
+def test_reserved_hidden_and_long_paths(root):
+    state = root / "state"
+    with pytest.raises(DaemonError, match="state directory") as err:
+        resolve_output_path(root, "state/x.h5", reserved=(state,))
+    assert err.value.code == "path_refused"
+    with pytest.raises(DaemonError, match="state directory"):
+        resolve_output_path(root, "state/", directory=True, reserved=(state,))
+    assert resolve_output_path(root, "stateless/x.h5", reserved=(state,)) == root / "stateless" / "x.h5"
+    with pytest.raises(DaemonError, match="hidden directory '.cache'"):
+        resolve_output_path(root, "sub/.cache/x.h5")
+    assert resolve_output_path(root, ".x.h5") == root / ".x.h5"  # a hidden file is still scanned
+    limit = os.pathconf(root, "PC_NAME_MAX")
+    fits = "n" * (limit - 24 - 3) + ".h5"
+    assert resolve_output_path(root, fits) == root / fits
+    with pytest.raises(DaemonError, match="file name of"):
+        resolve_output_path(root, "n" + fits)
+    with pytest.raises(DaemonError, match="directory name of"):
+        resolve_output_path(root, "d" * (limit + 1) + "/x.h5")
+    assert resolve_output_path(root, "é" * 100 + ".h5").name.startswith("é")  # 200 bytes: fits
+    with pytest.raises(DaemonError, match="file name of 2"):
+        resolve_output_path(root, "é" * 120 + ".h5")  # 120 characters, 243 bytes
+
+
+def test_symlink_loops_are_refused(root):
+    (root / "loop").symlink_to(root / "loop")
+    for path in ("loop/x.h5", "loop/deeper/x.h5"):
+        with pytest.raises(DaemonError, match="symlink loop"):
+            resolve_output_path(root, path)
+    with pytest.raises(DaemonError, match="symlink loop"):
+        resolve_output_path(root, "loop/", directory=True)

@@ -80,7 +80,22 @@ def peer_credentials(sock: socket.socket) -> Peer | None:
         return None
     raw = sock.getsockopt(socket.SOL_SOCKET, option, struct.calcsize("3i"))
     pid, uid, gid = struct.unpack("3i", raw)
-    return Peer(pid=pid, uid=uid, gid=gid, groups=frozenset({gid, *peer_groups(sock)}))
+    try:
+        groups = peer_groups(sock)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOPROTOOPT, errno.EINVAL):
+            raise
+        groups = _user_groups(uid, gid)  # a kernel before 4.13: the user's groups, by uid (never by pid)
+    return Peer(pid=pid, uid=uid, gid=gid, groups=frozenset({gid, *groups}))
+
+
+def _user_groups(uid: int, gid: int) -> set[int]:
+    import pwd
+
+    try:
+        return set(os.getgrouplist(pwd.getpwuid(uid).pw_name, gid))
+    except (KeyError, OSError):
+        return set()
 
 
 def peer_groups(sock: socket.socket) -> set[int]:
@@ -249,6 +264,7 @@ def resolve_output_path(
     candidate = Path(pure) if pure.is_absolute() else root / pure
     _check_names(root, candidate, text, directory=directory)
     try:
+        _refuse_loops(candidate)
         resolved = candidate.resolve(strict=False)
     except (OSError, RuntimeError) as exc:  # RuntimeError: a symlink loop (Python < 3.13)
         why = "a symlink loop" if isinstance(exc, RuntimeError) or exc.errno == errno.ELOOP else str(exc)
@@ -273,6 +289,22 @@ def resolve_output_path(
                 "(or end in '/' for an auto-numbered file in that directory)"
             )
     return resolved
+
+
+def _refuse_loops(candidate: Path) -> None:
+    """Raise ``OSError(ELOOP)`` if the deepest existing part of ``candidate`` is a
+    symlink loop (``Path.resolve`` does not say so on every Python version)."""
+    probe = candidate
+    while not os.path.lexists(probe):
+        if probe.parent == probe:
+            return
+        probe = probe.parent
+    try:
+        os.stat(probe)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise
+    return
 
 
 def name_max(root: Path) -> int:
