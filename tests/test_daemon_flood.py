@@ -98,7 +98,10 @@ def test_a_tcp_flood_neither_starves_the_socket_nor_lingers(flooded):
         assert wait_for(lambda: client.sweep(job["id"])["state"] == "done", "the sweep")
         metrics = client.metrics()
     assert daemon.events("connections_refused")[0]["listener"] == "tcp"
-    assert "mpitof_frames_total" in metrics
+    samples = dict(line.rsplit(" ", 1) for line in metrics.splitlines() if line and not line.startswith("#"))
+    assert float(samples['mpitof_connections_refused_total{listener="tcp"}']) == len(busy)
+    assert float(samples["mpitof_connections_timed_out_total"]) >= len(timed_out) + 10  # + the idle Unix ones
+    assert float(samples['mpitof_connections_open{listener="unix"}']) >= 1  # this very request
 
 
 def test_the_unix_cap_answers_busy_and_frees_with_the_timeout(flooded):

@@ -96,6 +96,7 @@ def render(
     device_connected: bool,
     solve_backlog: int,
     start_time_s: float,
+    connections: Mapping[str, Mapping[str, int]] | None = None,
 ) -> str:
     """The Prometheus text exposition of the daemon's metrics.
 
@@ -113,6 +114,9 @@ def render(
         Completed sweeps waiting for (or in) the solver.
     start_time_s : float
         Unix time at which the daemon started.
+    connections : mapping, optional
+        ``{"open": {listener: n}, "refused": {listener: n}, "timed_out": {"all": n}}``
+        from the connection limits (absent outside a served daemon).
     """
     out: list[str] = []
     out += _lines("mpitof_frames_total", "counter", "Frames captured and written to sweep files.", [("", counters.frames)])
@@ -158,4 +162,18 @@ def render(
     ]
     out += _lines("mpitof_solve_backlog", "gauge", "Completed sweeps waiting for or in the solver.", [("", solve_backlog)])
     out += _lines("mpitof_start_time_seconds", "gauge", "Unix time the daemon started.", [("", float(start_time_s))])
+    if connections is not None:
+        out += _lines(
+            "mpitof_connections_open", "gauge", "HTTP connections open, by listener.",
+            _labelled("listener", connections["open"], ("unix", "tcp")),
+        )
+        out += _lines(
+            "mpitof_connections_refused_total", "counter", "Connections closed at once: the listener was at its cap.",
+            _labelled("listener", connections["refused"], ("unix", "tcp")),
+        )
+        out += _lines(
+            "mpitof_connections_timed_out_total", "counter",
+            "Connections closed because no request head arrived within header_timeout_s.",
+            [("", int(connections["timed_out"].get("all", 0)))],
+        )
     return "\n".join(out) + "\n"

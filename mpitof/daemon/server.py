@@ -537,7 +537,9 @@ def run_daemon(config: Config, *, notifier: Notifier | None = None) -> int:
             body_timeout_s=d.body_timeout_s,
         )
         caps = fit_connection_caps(d.max_connections_unix, d.max_connections_tcp if d.tcp_enabled else None)
-        protocol = type("DaemonProtocol", (PeerCredProtocol,), {"limits": ConnectionLimits(caps, d.header_timeout_s)})
+        limits = ConnectionLimits(caps, d.header_timeout_s)
+        service.connections = limits
+        protocol = type("DaemonProtocol", (PeerCredProtocol,), {"limits": limits})
         server = DaemonServer(
             uvicorn.Config(
                 app,

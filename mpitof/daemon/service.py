@@ -129,6 +129,9 @@ class CaptureService:
         self._driver_closed: dict[str, int] = {}
         self._driver_live: dict[str, int] = {}
         self.counters = metrics.Counters()
+        self.connections: Any = None
+        """The server's connection limits (``open``, ``refused``, ``timed_out``), for the
+        metrics; set by :func:`~mpitof.daemon.server.run_daemon`."""
         self.incomplete: list[IncompleteFile] = []
         self.start_time = time.time()
         self._calibration: Any = None
@@ -478,6 +481,11 @@ class CaptureService:
                 device_connected=self._camera is not None,
                 solve_backlog=self._solve_backlog(),
                 start_time_s=self.start_time,
+                connections=None if self.connections is None else {
+                    "open": dict(self.connections.open),
+                    "refused": dict(self.connections.refused),
+                    "timed_out": {"all": self.connections.timed_out},
+                },
             )
 
     # ------------------------------------------------------------------ lookups (lock held)
