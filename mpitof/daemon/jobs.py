@@ -96,7 +96,8 @@ class Run:
         return "planned" if self.state in ("pending", "capturing") else "skipped"
 
     def info(self, data_root: Path, *, solve_planned: bool = False) -> RunInfo:
-        solve = SolveInfo(**{**dataclasses.asdict(self.solve), "state": self.solve_state(solve_planned)})  # type: ignore[arg-type]
+        fields = {**dataclasses.asdict(self.solve), "state": self.solve_state(solve_planned)}
+        solve = SolveInfo(**fields)  # type: ignore[arg-type]
         return RunInfo(
             number=self.number,
             path=str(self.path),
