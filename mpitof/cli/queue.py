@@ -15,7 +15,8 @@ examples:
   mpitof queue --pause               # start no new sweep; the running one finishes
   mpitof queue --resume              # start again (also after a full disk paused it)
 
-exit codes: 0 done, 2 bad flags or config, 3 no daemon answers or it refuses.
+exit codes: 0 done, 2 bad flags or config, 3 no daemon answers, 6 the daemon refused
+(e.g. no such sweep: its error code is in the message).
 """
 
 
@@ -83,7 +84,7 @@ def format_sweeps(sweeps: list[dict[str, Any]]) -> list[str]:
                 job["state"],
                 f"{run['frames_done']}/{run['frames_total']}" if run else f"0/{len(job['plan']['frequency_index'])}",
                 f"{job['runs_done']}/{repeat if repeat is not None else 'inf'}",
-                run["solve"]["state"] if run else ("pending" if job["plan"]["solve"] else "off"),
+                run["solve"]["state"] if run else ("planned" if job["plan"]["solve"] else "off"),
                 run["relative_path"] if run else (job["plan"]["output"] or "(auto)"),
                 job["label"] or "",
             )

@@ -41,6 +41,8 @@ class Counters:
     """Sweep plans accepted."""
     refused_queue_full: int = 0
     """Sweep plans refused because the queue was full."""
+    refused_storage: int = 0
+    """Sweep plans refused because the journal could not be written."""
     sweeps: dict[str, int] = dataclasses.field(default_factory=dict)
     """Sweeps finished, by result (complete, aborted, failed, incomplete)."""
     solves: dict[str, int] = dataclasses.field(default_factory=dict)
@@ -94,6 +96,7 @@ def render(
     device_connected: bool,
     solve_backlog: int,
     start_time_s: float,
+    connections: Mapping[str, Mapping[str, int]] | None = None,
 ) -> str:
     """The Prometheus text exposition of the daemon's metrics.
 
@@ -111,6 +114,9 @@ def render(
         Completed sweeps waiting for (or in) the solver.
     start_time_s : float
         Unix time at which the daemon started.
+    connections : mapping, optional
+        ``{"open": {listener: n}, "refused": {listener: n}, "timed_out": {"all": n}}``
+        from the connection limits (absent outside a served daemon).
     """
     out: list[str] = []
     out += _lines("mpitof_frames_total", "counter", "Frames captured and written to sweep files.", [("", counters.frames)])
@@ -125,7 +131,7 @@ def render(
         "mpitof_sweeps_refused_total",
         "counter",
         "Sweep plans refused, by reason.",
-        [('{reason="queue_full"}', counters.refused_queue_full)],
+        [('{reason="queue_full"}', counters.refused_queue_full), ('{reason="storage"}', counters.refused_storage)],
     )
     for name, help_text in DRIVER_HELP.items():
         out += _lines(f"mpitof_driver_{name}_total", "counter", help_text, [("", int(driver.get(name, 0)))])
@@ -156,4 +162,18 @@ def render(
     ]
     out += _lines("mpitof_solve_backlog", "gauge", "Completed sweeps waiting for or in the solver.", [("", solve_backlog)])
     out += _lines("mpitof_start_time_seconds", "gauge", "Unix time the daemon started.", [("", float(start_time_s))])
+    if connections is not None:
+        out += _lines(
+            "mpitof_connections_open", "gauge", "HTTP connections open, by listener.",
+            _labelled("listener", connections["open"], ("unix", "tcp")),
+        )
+        out += _lines(
+            "mpitof_connections_refused_total", "counter", "Connections closed at once: the listener was at its cap.",
+            _labelled("listener", connections["refused"], ("unix", "tcp")),
+        )
+        out += _lines(
+            "mpitof_connections_timed_out_total", "counter",
+            "Connections closed because no request head arrived within header_timeout_s.",
+            [("", int(connections["timed_out"].get("all", 0)))],
+        )
     return "\n".join(out) + "\n"
