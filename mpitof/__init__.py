@@ -12,15 +12,31 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from mpitof.capture.sweep import Sweep, SweepProgress, load_sweep  # noqa: E402
-from mpitof.driver import Camera, Frame, open_camera  # noqa: E402
+#: Public names and the modules that hold them, imported on first use so that
+#: ``import mpitof`` (and the ``mpitof`` command's start-up) stays light.
+_LAZY = {
+    "Sweep": "mpitof.capture.sweep",
+    "SweepProgress": "mpitof.capture.sweep",
+    "load_sweep": "mpitof.capture.sweep",
+    "Camera": "mpitof.driver",
+    "Frame": "mpitof.driver",
+    "open_camera": "mpitof.driver",
+}
 
 __all__ = ["Camera", "Frame", "Sweep", "SweepProgress", "load_sweep", "open_camera", "solver", "__version__"]
 
 
 def __getattr__(name: str):
-    if name == "solver":  # scipy-heavy: import it only when asked for
-        import importlib
+    import importlib
 
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name == "solver":  # scipy-heavy: import it only when asked for
         return importlib.import_module("mpitof.solver")
     raise AttributeError(f"module 'mpitof' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

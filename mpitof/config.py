@@ -17,6 +17,7 @@ names the file (or variable, or flag), the field and what is wrong.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tomllib
@@ -43,6 +44,13 @@ class DeviceConfig(_Model):
 
     url: str | None = None
     """Device URL (see docs/urls.md); unset means the embedded emulator."""
+
+    @field_validator("url")
+    @classmethod
+    def _url_not_blank(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("empty device URL; give one (e.g. usb://1209:0001) or leave it unset for the emulator")
+        return value
     timeout_s: float = Field(2.0, gt=0, le=600)
     """Seconds to wait for one reply before retrying."""
     retries: int = Field(5, ge=0, le=100)
@@ -83,15 +91,57 @@ class OutputConfig(_Model):
     @field_validator("filename_template")
     @classmethod
     def _template_ok(cls, value: str) -> str:
-        if "/" in value or "\\" in value:
-            raise ValueError("must be a file name, not a path (set output.directory instead)")
-        if "{n" not in value:
-            raise ValueError("must contain {n} so that file names auto-increment")
-        try:
-            value.format(n=1, date="20260101")
-        except (KeyError, IndexError, ValueError) as exc:
-            raise ValueError(f"bad placeholder: {exc}; use {{n}} and {{date}}") from None
-        return value
+        return check_filename_template(value)
+
+
+#: Widest ``{n:0Wd}`` a file name template may ask for.
+MAX_TEMPLATE_WIDTH = 12
+_N_SPEC = re.compile(r"(0?)([0-9]{0,2})d?", flags=re.ASCII)
+
+
+def check_filename_template(value: str) -> str:
+    """Check ``[output] filename_template``: a file name with ``{n}`` and ``{date}``.
+
+    Only those two fields are allowed, without attribute access, indexing or
+    conversions (``{n.__class__}``, ``{n!r}``); ``{n}`` takes a plain integer spec
+    such as ``04d`` of width at most :data:`MAX_TEMPLATE_WIDTH`, ``{date}`` none.
+    ``{{`` and ``}}`` are literal braces.
+
+    Raises
+    ------
+    ValueError
+        Naming what is wrong.
+    """
+    import string
+
+    if "/" in value or "\\" in value or "\0" in value:
+        raise ValueError("must be a file name, not a path (set output.directory instead)")
+    try:
+        parts = list(string.Formatter().parse(value))
+    except ValueError as exc:
+        raise ValueError(f"bad placeholder: {exc}; use {{n}} and {{date}}") from None
+    fields = []
+    for _literal, name, spec, conversion in parts:
+        if name is None:
+            continue
+        if name not in ("n", "date") or conversion is not None:
+            shown = "{" + name + (f"!{conversion}" if conversion else "") + "}"
+            raise ValueError(f"bad placeholder {shown}; only {{n}} and {{date}} are allowed")
+        if name == "n":
+            m = _N_SPEC.fullmatch(spec)
+            if m is None:
+                raise ValueError(f"bad format {{n:{spec}}}; use {{n}} or a zero-padded width such as {{n:04d}}")
+            if m.group(2) and int(m.group(2)) > MAX_TEMPLATE_WIDTH:
+                raise ValueError(f"{{n:{spec}}} is wider than {MAX_TEMPLATE_WIDTH} digits")
+        elif spec:
+            raise ValueError(f"bad format {{date:{spec}}}; {{date}} takes no format")
+        fields.append(name)
+    if "n" not in fields:
+        raise ValueError("must contain {n} so that file names auto-increment")
+    sample = value.format(n=10**MAX_TEMPLATE_WIDTH - 1, date="20260101")
+    if len(sample.encode("utf-8")) > 255:
+        raise ValueError("makes file names longer than 255 bytes")
+    return value
 
 
 class SolverConfig(_Model):
@@ -182,37 +232,84 @@ class Config(_Model):
 
 def frequency_spec_text(value: Any, *, max_items: int | None = None) -> Any:
     """Turn an integer or a list of integers (from TOML or JSON) into the text form
-    of a frequency specification; anything else is returned as it is.
+    of a frequency specification; text is returned as it is.
+
+    Integers are bounded before they are turned into text (a huge one is refused,
+    not expanded), and booleans and floats are refused: ``true`` is not a count and
+    ``3.0`` is not an index.
 
     Raises
     ------
     ValueError
-        For a boolean, or a list that holds anything but integers (or more than
-        ``max_items`` of them).
+        For a boolean, a float or any other non-integer, non-text value, an integer
+        of more than :data:`MAX_INDEX_DIGITS` digits, or a list that holds anything
+        but such integers (or more than ``max_items`` of them).
     """
+    if isinstance(value, str):
+        return value
     if isinstance(value, bool):
-        raise ValueError("expected a count, a range 'a:b' or a list")
+        raise ValueError("expected a count, a range 'a:b' or a list of indices, got a boolean")
     if isinstance(value, int):
-        return str(value)
+        return _bounded_int_text(value)
     if isinstance(value, list):
         too_many = max_items is not None and len(value) > max_items
         if too_many or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
             raise ValueError("a list of frequencies must hold integer indices")
-        return ",".join(str(v) for v in value)
-    return value
+        return ",".join(_bounded_int_text(v) for v in value)
+    raise ValueError(
+        f"expected a count, a range 'a:b' or a list of indices, got a {type(value).__name__}"
+    )
+
+
+def _bounded_int_text(value: int) -> str:
+    if abs(value) > MAX_PROTOCOL_INDEX:
+        if value.bit_length() > 64:  # never turned into digits: it may have thousands
+            shown = f"of about {int(value.bit_length() * 0.30103) + 1} digits"
+        else:
+            shown = str(value)
+        raise ValueError(f"index {shown} is out of range; indices are 1..{MAX_PROTOCOL_INDEX} at most")
+    return str(value)
+
+
+#: Highest frequency index the wire protocol can carry (a u16); a board's own top
+#: (``max_frequency_index``, 77 on the paper's board) is lower.
+MAX_PROTOCOL_INDEX = 0xFFFF
+#: Longest frequency specification accepted, characters.
+MAX_SPEC_CHARS = 2_000
+#: Most digits read as one number; longer ones are refused without conversion.
+MAX_INDEX_DIGITS = 9
+
+_GRAMMAR = "give a count (77), a range (3:40) or a list (1,2,5,9)"
+_NUMBER = r"-?[0-9]+"
+_RANGE = re.compile(rf"({_NUMBER})[ \t]*:[ \t]*({_NUMBER})")
+_SINGLE = re.compile(_NUMBER)
+
+
+def _short_number(digits: str) -> str:
+    return digits if len(digits) <= 12 else f"{digits[:6]}...({len(digits)} digits)"
+
+
+def _short_text(text: str) -> str:
+    return repr(text) if len(text) <= 60 else repr(text[:57] + "...")
 
 
 def parse_frequencies(spec: str, max_index: int | None = None) -> list[int]:
     """Parse a frequency-index specification.
+
+    Every count, index and range is checked against the top index before anything
+    is expanded, and overlaps are found by sorting the ranges, so the work is
+    bounded by the length of the text and by the top index, whatever the text says.
 
     Parameters
     ----------
     spec : str
         ``"77"`` (a count: indices 1..77), ``"3:40"`` (inclusive range), or a
         comma-separated list of indices and ranges such as ``"1,2,5,9"`` or
-        ``"1:10,20"``.
+        ``"1:10,20"``.  Digits are ASCII ``0-9`` only; at most
+        :data:`MAX_SPEC_CHARS` characters.
     max_index : int, optional
-        The board's highest index; indices above it are refused.
+        The board's highest index; indices above it are refused.  Without it the
+        protocol's highest index, :data:`MAX_PROTOCOL_INDEX`, applies.
 
     Returns
     -------
@@ -222,48 +319,75 @@ def parse_frequencies(spec: str, max_index: int | None = None) -> list[int]:
     Raises
     ------
     ConfigError
-        For malformed text, zero or negative indices, duplicates, or indices above
-        ``max_index``.
+        For text that is empty, too long or malformed, zero or negative indices,
+        ranges that run backwards, duplicates or overlaps, or indices above the top.
     """
-    text = str(spec).strip()
+    if not isinstance(spec, str):
+        try:
+            spec = frequency_spec_text(spec)
+        except ValueError as exc:
+            raise ConfigError(f"frequencies: {exc}") from None
+    if len(spec) > MAX_SPEC_CHARS:
+        raise ConfigError(
+            f"frequencies: the specification is {len(spec)} characters long, more than "
+            f"{MAX_SPEC_CHARS}; use ranges (1:77)"
+        )
+    text = spec.strip()
     if not text:
-        raise ConfigError("frequencies: empty; give a count (77), a range (3:40) or a list (1,2,5,9)")
-    indices: list[int] = []
-    if re.fullmatch(r"\d+", text):
-        count = int(text)
+        raise ConfigError(f"frequencies: empty; {_GRAMMAR}")
+    top = MAX_PROTOCOL_INDEX if max_index is None else int(max_index)
+    whose = "the protocol's" if max_index is None else "the board's"
+    intervals: list[tuple[int, int]] = []
+    if re.fullmatch("[0-9]+", text):
+        count = _index(text, top, whose, text, what="count")
         if count < 1:
             raise ConfigError(f"frequencies: count {count} must be at least 1")
-        indices = list(range(1, count + 1))
+        intervals.append((1, count))
     else:
         for item in text.split(","):
-            item = item.strip()
-            m = re.fullmatch(r"(-?\d+)\s*:\s*(-?\d+)", item)
+            item = item.strip(" \t\r\n")
+            m = _RANGE.fullmatch(item)
             if m:
-                lo, hi = int(m.group(1)), int(m.group(2))
+                lo = _index(m.group(1), top, whose, text)
+                hi = _index(m.group(2), top, whose, text)
                 if lo > hi:
                     raise ConfigError(f"frequencies: range {item!r} runs backwards; write {hi}:{lo}")
-                indices.extend(range(lo, hi + 1))
-            elif re.fullmatch(r"-?\d+", item):
-                indices.append(int(item))
+                intervals.append((lo, hi))
+            elif _SINGLE.fullmatch(item):
+                n = _index(item, top, whose, text)
+                intervals.append((n, n))
             else:
-                raise ConfigError(
-                    f"frequencies: cannot read {item!r} in {text!r}; "
-                    "give a count (77), a range (3:40) or a list (1,2,5,9)"
-                )
-    bad = [n for n in indices if n < 1]
-    if bad:
-        raise ConfigError(f"frequencies: index {bad[0]} is not allowed; indices start at 1 (f = n*f0)")
-    if len(set(indices)) != len(indices):
-        dup = sorted({n for n in indices if indices.count(n) > 1})
-        raise ConfigError(f"frequencies: index {dup[0]} is given twice in {text!r}")
-    if max_index is not None:
-        over = [n for n in indices if n > max_index]
-        if over:
-            raise ConfigError(
-                f"frequencies: index {over[0]} is above the board's highest index {max_index}; "
-                f"allowed 1..{max_index}"
-            )
-    return sorted(indices)
+                raise ConfigError(f"frequencies: cannot read {_short_text(item)} in {_short_text(text)}; {_GRAMMAR}")
+    intervals.sort()
+    for (_, prev_hi), (lo, _) in zip(intervals, intervals[1:]):
+        if lo <= prev_hi:
+            raise ConfigError(f"frequencies: index {lo} is given twice in {_short_text(text)}")
+    indices: list[int] = []
+    for lo, hi in intervals:  # distinct and within 1..top: at most `top` indices
+        indices.extend(range(lo, hi + 1))
+    return indices
+
+
+def _index(digits: str, top: int, whose: str, text: str, *, what: str = "index") -> int:
+    """One number of the grammar, checked against 1..top before it is used."""
+    negative = digits.startswith("-")
+    body = digits.lstrip("-")
+    if negative:
+        shown = _short_number(body)
+        raise ConfigError(f"frequencies: index -{shown} is not allowed; indices start at 1 (f = n*f0)")
+    if len(body.lstrip("0")) > MAX_INDEX_DIGITS:
+        raise ConfigError(
+            f"frequencies: {what} {_short_number(body)} is above {whose} highest index {top}; "
+            f"allowed 1..{top}"
+        )
+    value = int(body, 10)
+    if value == 0 and what == "index":
+        raise ConfigError("frequencies: index 0 is not allowed; indices start at 1 (f = n*f0)")
+    if value > top:
+        raise ConfigError(
+            f"frequencies: {what} {value} is above {whose} highest index {top}; allowed 1..{top}"
+        )
+    return value
 
 
 _UNITS_US = {"us": 1.0, "µs": 1.0, "μs": 1.0, "ms": 1e3, "s": 1e6}
@@ -272,14 +396,53 @@ _UNITS_US = {"us": 1.0, "µs": 1.0, "μs": 1.0, "ms": 1e3, "s": 1e6}
 def parse_duration_us(text: str) -> float:
     """Parse an integration time such as ``47ms``, ``47000us``, ``0.047s`` or ``47000``.
 
-    A bare number is microseconds.  Raises :class:`ConfigError` for anything else.
+    A bare number is microseconds.  Digits are ASCII only.  Raises
+    :class:`ConfigError` for anything else, or for a value too large to be finite.
     """
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s*([a-zµμ]*)\s*", str(text))
+    m = re.fullmatch(
+        r"\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]{1,4})?)\s*([a-zµμ]*)\s*", str(text), flags=re.ASCII
+    )
     if not m or m.group(2) not in {"", *_UNITS_US}:
         raise ConfigError(
-            f"integration time: cannot read {text!r}; write e.g. 47ms, 47000us or 0.047s"
+            f"integration time: cannot read {_short_text(str(text))}; write e.g. 47ms, 47000us or 0.047s "
+            "(a bare number is microseconds)"
         )
-    return float(m.group(1)) * _UNITS_US.get(m.group(2), 1.0)
+    value = float(m.group(1)) * _UNITS_US.get(m.group(2), 1.0)
+    if not math.isfinite(value):
+        raise ConfigError(f"integration time: {_short_text(str(text))} is too large; write e.g. 47ms")
+    return value
+
+
+def ascii_int(text: str) -> int:
+    """``int(text)`` for ASCII decimal digits only (an optional sign, no ``_``).
+
+    Python's ``int()`` also reads other scripts' digits (``'٣'``) and underscores;
+    every number mpitof reads from text goes through here or :func:`ascii_float`.
+
+    Raises
+    ------
+    ValueError
+        For anything else, or more than 18 digits.
+    """
+    if not re.fullmatch(r"\s*[-+]?[0-9]{1,18}\s*", str(text), flags=re.ASCII):
+        raise ValueError(f"expected an integer written in ASCII digits 0-9, got {_short_text(str(text))}")
+    return int(text, 10)
+
+
+def ascii_float(text: str) -> float:
+    """``float(text)`` for ASCII decimal notation only (``1.5``, ``-2e-3``), finite.
+
+    Raises
+    ------
+    ValueError
+        For anything else (other scripts' digits, ``_``, ``inf``, ``nan``, hex).
+    """
+    if not re.fullmatch(r"\s*[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]{1,4})?\s*", str(text), flags=re.ASCII):
+        raise ValueError(f"expected a number written in ASCII digits 0-9, got {_short_text(str(text))}")
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{_short_text(str(text))} is too large")
+    return value
 
 
 # --------------------------------------------------------------------------- loading
@@ -300,6 +463,8 @@ def find_config_file(
     """
     env = os.environ if environ is None else environ
     for origin, value in (("--config", explicit), ("MPITOF_CONFIG", env.get("MPITOF_CONFIG"))):
+        if value is not None and not str(value).strip():
+            raise ConfigError(f"{origin} is empty; give the path of a config file")
         if value:
             path = Path(value)
             if not path.is_file():
@@ -348,6 +513,11 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
+            "a config file is TOML, saved as UTF-8"
+        ) from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
 
@@ -376,8 +546,10 @@ def _env_overrides(environ: dict[str, str]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for name, (section, field) in _ENV_FIELDS.items():
         value = environ.get(ENV_PREFIX + name)
-        if value is None or value == "":
+        if value is None:
             continue
+        if not value.strip():  # never a silent fall-back to the default
+            raise ConfigError(f"{ENV_PREFIX}{name} is set but empty; unset it or give a value")
         if field == "integration_time_us":
             try:
                 value = parse_duration_us(value)
@@ -416,7 +588,7 @@ def load_config(
         file or variable and the field.
     """
     environ = dict(os.environ if environ is None else environ)
-    wanted = path or search or environ.get("MPITOF_CONFIG")
+    wanted = path is not None or search or environ.get("MPITOF_CONFIG") is not None
     file_path = find_config_file(path, environ) if wanted else None
     layers: list[tuple[str, dict[str, Any]]] = []
     data: dict[str, Any] = {}

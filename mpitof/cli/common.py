@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from mpitof.config import Config, load_config, parse_duration_us
+from mpitof.errors import ConfigError
 
 
 def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) -> None:
@@ -38,18 +39,20 @@ def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) ->
             "--integration-time",
             "-t",
             metavar="TIME",
-            help="integration time per frame, e.g. 47ms, 47000us, 0.047s (bare number: us)",
+            help="integration time per frame, e.g. 47ms, 47000us, 0.047s; a bare number is "
+            "microseconds (-t 47 is 47 us, not 47 ms)",
         )
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
     """Load the effective config, with flags taking precedence over everything."""
     overrides: dict[str, dict[str, Any]] = {}
-    if getattr(args, "device", None):
+    # ``is not None``: an empty flag (``-f ''``) is refused, never the default.
+    if getattr(args, "device", None) is not None:
         overrides.setdefault("device", {})["url"] = args.device
-    if getattr(args, "frequencies", None):
+    if getattr(args, "frequencies", None) is not None:
         overrides.setdefault("sweep", {})["frequencies"] = args.frequencies
-    if getattr(args, "integration_time", None):
+    if getattr(args, "integration_time", None) is not None:
         overrides.setdefault("sweep", {})["integration_time_us"] = parse_duration_us(args.integration_time)
     if getattr(args, "max_components", None) is not None:
         overrides.setdefault("solver", {})["max_components"] = args.max_components
@@ -57,7 +60,9 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("solver", {})["noise_sigma"] = args.noise_sigma
     if getattr(args, "method", None):
         overrides.setdefault("solver", {})["method"] = args.method
-    if getattr(args, "calibration", None):
+    if getattr(args, "calibration", None) is not None:
+        if not args.calibration.strip():
+            raise ConfigError("--calibration is empty; give a calibration file")
         overrides.setdefault("solver", {})["calibration"] = args.calibration
     return load_config(getattr(args, "config", None), overrides=overrides)
 

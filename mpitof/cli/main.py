@@ -12,9 +12,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
 
-from mpitof import __version__, errors
+from mpitof import __version__, errors, interrupts
 from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
@@ -34,15 +36,25 @@ _EXIT_FOR = (
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``mpitof`` parser with every subcommand.
+
+    ``--debug`` and ``--config`` are accepted before and after the subcommand's
+    name; numeric options read ASCII digits only.
+    """
     parser = argparse.ArgumentParser(
         prog="mpitof",
         description="Multi-frequency time-of-flight camera: capture sweeps, "
         "emulate the board, decompose multi-path interference.",
     )
     parser.add_argument("--version", action="version", version=f"mpitof {__version__}")
+    _add_debug_flag(parser)
     parser.add_argument(
-        "--debug", action="store_true", help="show full tracebacks instead of one-line errors"
+        "--config",
+        metavar="FILE",
+        default=argparse.SUPPRESS,
+        help="config file (also accepted after the command)",
     )
+    parser.set_defaults(debug=False, config=None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -52,7 +64,59 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    for subparser in sub.choices.values():
+        _harmonise(subparser)
+    _ascii_numbers(parser)
     return parser
+
+
+def _add_debug_flag(parser: argparse.ArgumentParser) -> None:
+    # SUPPRESS: a subcommand's unset flag must not overwrite one given before it.
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show full tracebacks instead of one-line errors",
+    )
+
+
+def _harmonise(parser: argparse.ArgumentParser) -> None:
+    """Give a subcommand ``--debug``, and leave ``--config`` unset unless given."""
+    options = {s for action in parser._actions for s in action.option_strings}
+    if "--debug" not in options:
+        _add_debug_flag(parser)
+    for action in parser._actions:
+        if "--config" in action.option_strings:
+            action.default = argparse.SUPPRESS
+
+
+def _ascii_numbers(parser: argparse.ArgumentParser) -> None:
+    """Make every ``type=int`` / ``type=float`` option read ASCII digits only.
+
+    ``int('٣')`` is 3 and ``float('1_0')`` is 10.0 in Python; a flag is refused
+    instead (exit 2 with argparse's one line).
+    """
+    from mpitof.config import ascii_float, ascii_int
+
+    for action in parser._actions:
+        if action.type is int:
+            action.type = _named(ascii_int, "integer")
+        elif action.type is float:
+            action.type = _named(ascii_float, "number")
+        if isinstance(action, argparse._SubParsersAction):
+            for subparser in action.choices.values():
+                _ascii_numbers(subparser)
+
+
+def _named(convert, name: str):
+    def parse(text: str):
+        try:
+            return convert(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = name
+    return parse
 
 
 def exit_code_for(exc: BaseException) -> int:
@@ -64,8 +128,28 @@ def exit_code_for(exc: BaseException) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run the command; return its exit code (the README's table)."""
+    # From here on SIGTERM is a Ctrl-C: every phase (start-up, device open, capture,
+    # solve) ends with one line and exit code 130, never the default action.
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.signal(sig, interrupts.raise_interrupt) for sig in _SIGNALS} if in_main_thread else {}
+    try:
+        return _main(argv)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _main(argv: list[str] | None) -> int:
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print(f"mpitof: interrupted ({interrupts.signal_name()})", file=sys.stderr)
+        return exitcodes.INTERRUPTED
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return exitcodes.USAGE
@@ -86,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             os._exit(exit_code_for(exc))
         return exit_code_for(exc)
     except KeyboardInterrupt:
-        print(f"mpitof {args.command}: interrupted", file=sys.stderr)
+        print(f"mpitof {args.command}: interrupted ({interrupts.signal_name()})", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -1,0 +1,68 @@
+"""Critical sections that a Ctrl-C or SIGTERM must not cut in half.
+
+The ``mpitof`` command turns SIGINT and SIGTERM into :class:`KeyboardInterrupt`
+from its first line on, so that every phase (start-up, opening the device,
+decomposing) stops at once with exit code 130.  A few steps must not be cut in
+half, such as writing a decomposition into a sweep file: they run inside
+:func:`critical_section`.  A signal that arrives meanwhile is held, and raised as
+:class:`KeyboardInterrupt` when the outermost section ends.
+
+Library code only marks its sections; it never installs signal handlers (a
+library may run in a worker thread, where it could not).  The handler that honours
+the sections is :func:`raise_interrupt`, installed by the command.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+
+_lock = threading.Lock()
+_depth = 0
+_pending: int | None = None
+#: The last signal :func:`raise_interrupt` received, or None.
+last_signal: int | None = None
+
+
+@contextlib.contextmanager
+def critical_section() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM (as handled by :func:`raise_interrupt`) until the block ends.
+
+    Raises
+    ------
+    KeyboardInterrupt
+        On leaving the outermost section, in the main thread, when a signal came in
+        meanwhile (and the block itself raised nothing).
+    """
+    global _depth, _pending
+    with _lock:
+        _depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            held = _pending if _depth == 0 else None
+            if held is not None:
+                _pending = None
+    if held is not None and threading.current_thread() is threading.main_thread():
+        raise KeyboardInterrupt(signal.Signals(held).name)
+
+
+def raise_interrupt(signum: int, _frame: object = None) -> None:
+    """Signal handler: raise :class:`KeyboardInterrupt` now, or when the running
+    critical section ends."""
+    global _pending, last_signal
+    last_signal = signum
+    with _lock:
+        if _depth > 0:
+            _pending = signum
+            return
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def signal_name() -> str:
+    """``"SIGTERM"``, ``"SIGINT"``..., or ``"a signal"`` before any arrived."""
+    return signal.Signals(last_signal).name if last_signal is not None else "a signal"
