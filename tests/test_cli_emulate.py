@@ -113,13 +113,25 @@ def test_info_defaults_to_the_emulator_and_says_so(capsys, monkeypatch, tmp_path
     assert main(["info"]) == 0
     out, err = capsys.readouterr()
     assert "no device configured; using the built-in emulator" in err
-    assert out.startswith("device: emulator://paper (the emulator, not a real board)")
+    # No seed given: one is drawn and named, so that the run can be repeated.
+    assert re.match(r"device: emulator://paper\?seed=\d+ \(the emulator, not a real board\)", out), out
+
+
+def test_info_names_the_seed_given_or_drawn(capsys):
+    assert main(["info", "--device", "emulator://paper?seed=7", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["device"] == "emulator://paper?seed=7"
+    seeds = set()
+    for _ in range(2):
+        assert main(["info", "--device", "emulator://paper", "--json"]) == 0
+        device = json.loads(capsys.readouterr().out)["device"]
+        seeds.add(re.fullmatch(r"emulator://paper\?seed=(\d+)", device).group(1))
+    assert len(seeds) == 2  # drawn afresh each time (a clash has probability 2**-31)
 
 
 def test_info_json_on_an_emulator_url(capsys):
-    assert main(["info", "--device", "emulator+pty://paper", "--json"]) == 0
+    assert main(["info", "--device", "emulator+pty://paper?seed=2", "--json"]) == 0
     identity = json.loads(capsys.readouterr().out)
-    assert identity["device"] == "emulator+pty://paper"
+    assert identity["device"] == "emulator+pty://paper?seed=2"
     assert identity["emulator"] is True
 
 

@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--scene", default="paper", help="scene name in configs/scenes (default: paper)")
-    p.add_argument("--seed", type=int, default=None, help="noise seed, for reproducible frames")
+    p.add_argument("--seed", type=int, default=None, help="noise seed, for reproducible frames (default: drawn at random, and printed)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (default)")
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on this TCP port (0: a free one)")
@@ -89,7 +89,7 @@ def _serve(args: argparse.Namespace, board: Any):
 
 
 def run(args: argparse.Namespace) -> int:
-    from mpitof.emulator import make_board
+    from mpitof.emulator import make_board, seed_of
 
     board = make_board(args.scene, board_options(args))
     stop = threading.Event()
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         server, where = _serve(args, board)
         print(where, flush=True)
-        print(f"mpitof emulate: emulated board (scene {args.scene!r}) on {where}; "
+        print(f"mpitof emulate: emulated board (scene {args.scene!r}, seed {seed_of(board)}) on {where}; "
               "SIGINT or SIGTERM stops it", file=sys.stderr, flush=True)
         while not stop.wait(0.2):
             if not server.running:

@@ -33,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
     url = config.device_url
     with mpitof.open_camera(url, timeout_s=config.device.timeout_s, retries=config.device.retries) as camera:
         identity = camera.info.model_dump(mode="json")
+        url = camera.url  # an emulator's URL names the seed it drew
     emulated = bool(identity.get("is_emulator")) or is_emulator(url)
     if args.json:
         print(json.dumps({"device": url, "emulator": emulated, **identity}, indent=2))

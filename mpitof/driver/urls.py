@@ -51,7 +51,9 @@ def _parse_bool(text: str) -> bool:
 
 
 def _parse_baudrate(text: str) -> int:
-    value = int(text)
+    from mpitof.config import ascii_int
+
+    value = ascii_int(text)
     if value <= 0:
         raise ValueError(f"must be a positive integer, got {value}")
     return value
@@ -77,6 +79,14 @@ def query_options(url: str, query: str) -> dict[str, str]:
             raise ConfigError(f"{url}: option {key!r} given twice")
         options[key] = value
     return options
+
+
+def with_query_option(url: str, key: str, value: str) -> str:
+    """``url`` with ``key=value`` appended to its query string."""
+    parts = urllib.parse.urlsplit(url)
+    pair = urllib.parse.urlencode({key: value})
+    query = f"{parts.query}&{pair}" if parts.query else pair
+    return urllib.parse.urlunsplit(parts._replace(query=query))
 
 
 def _scheme_of(url: str) -> str:
@@ -173,7 +183,7 @@ def _open_usb(url: str, parts: urllib.parse.SplitResult) -> Transport:
 
 
 def _open_emulator(url: str, scheme: str, parts: urllib.parse.SplitResult) -> Transport:
-    from mpitof.emulator import make_board
+    from mpitof.emulator import make_board, seed_of
 
     if parts.path not in ("", "/"):
         raise ConfigError(f"{url}: expected {scheme}://SCENE?OPTIONS, e.g. {SCHEMES[scheme][0]}")
@@ -181,7 +191,10 @@ def _open_emulator(url: str, scheme: str, parts: urllib.parse.SplitResult) -> Tr
     # The in-process and USB paths can unplug the device (``on_disconnect``); a
     # pty or a TCP port cannot.
     unpluggable = scheme in ("emulator", "emulator+usb")
-    board = make_board(scene, query_options(url, parts.query), disconnect_capable=unpluggable)
+    options = query_options(url, parts.query)
+    board = make_board(scene, options, disconnect_capable=unpluggable)
+    if "seed" not in options:  # record the seed drawn, so the run can be repeated
+        url = with_query_option(url, "seed", str(seed_of(board)))
     if scheme == "emulator":
         from mpitof.driver.transports.inprocess import InProcessTransport
 

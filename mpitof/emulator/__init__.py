@@ -6,8 +6,11 @@
 Options (all given as text, as in a URL query):
 
 ``seed``
-    integer >= 0 (default 0): seeds the sensor noise and the board's boot
-    identifiers; the fault positions too unless ``fault_seed`` is given.
+    integer >= 0: seeds the sensor noise and the board's boot identifiers; the
+    fault positions too unless ``fault_seed`` is given.  Without it a seed is
+    drawn at random (so that repeated sweeps have independent noise, as a real
+    sensor's do), and the board's ``seed`` attribute says which: device URLs then
+    carry it (``emulator://paper?seed=N``), so files and ``mpitof info`` record it.
 ``realtime``
     ``0`` (default: a simulated clock, exposures cost no wall-clock time) or ``1``
     (a 47 ms exposure takes 47 ms).
@@ -36,9 +39,12 @@ table (the paper scene has ``sheet_distance_m``, ``left_sheet_distance_m``,
 
 from __future__ import annotations
 
+import secrets
+
 from mpitof.emulator.board import Board
 from mpitof.emulator.clock import RealTimeClock, SimulatedClock
 from mpitof.emulator.faults import FaultPlan, FaultyLink
+from mpitof.config import ascii_int
 from mpitof.errors import ConfigError, SettingError
 
 __all__ = [
@@ -48,7 +54,9 @@ __all__ = [
     "FaultyLink",
     "RealTimeClock",
     "SimulatedClock",
+    "draw_seed",
     "make_board",
+    "seed_of",
 ]
 
 #: The options :func:`make_board` understands besides scene overrides.
@@ -113,7 +121,9 @@ def make_board(
         )
     loaded = Scene.load(scene, options) if options else base
 
-    seed = _integer(ours, "seed", 0)
+    seed = _integer(ours, "seed", None)
+    if seed is None:
+        seed = draw_seed()
     fault_seed = _integer(ours, "fault_seed", seed)
     chunk_bytes = _integer(ours, "chunk_bytes", 19_200)
     realtime = _choice(ours, "realtime", ("0", "1"), "0") == "1"
@@ -149,12 +159,27 @@ def _is_scene_key(scene, key: str) -> bool:  # noqa: ANN001 - a Scene
     return head in type(scene).model_fields and head != "parameters"
 
 
-def _integer(options: dict[str, str], key: str, default: int) -> int:
+#: Seeds drawn when none is given lie in 0..SEED_RANGE-1.
+SEED_RANGE = 2**31
+
+
+def draw_seed() -> int:
+    """A fresh random seed for an emulated board given none."""
+    return secrets.randbelow(SEED_RANGE)
+
+
+def seed_of(link: Board | FaultyLink) -> int:
+    """The seed of the board behind ``link`` (what ``make_board`` used or drew)."""
+    board = link.board if isinstance(link, FaultyLink) else link
+    return int(board.seed)
+
+
+def _integer(options: dict[str, str], key: str, default: int | None) -> int | None:
     if key not in options:
         return default
     text = options[key].strip()
     try:
-        value = int(text, 10)
+        value = ascii_int(text)
     except ValueError:
         raise ConfigError(f"emulator option {key}={text!r}: expected an integer") from None
     if value < 0:
@@ -174,7 +199,7 @@ def _choice(options: dict[str, str], key: str, allowed: tuple[str, ...], default
 def _firmware(text: str) -> tuple[int, int, int]:
     parts = text.strip().split(".")
     try:
-        numbers = tuple(int(p, 10) for p in parts)
+        numbers = tuple(ascii_int(p) for p in parts)
     except ValueError:
         numbers = ()
     if len(numbers) != 3 or not all(0 <= n <= 255 for n in numbers):

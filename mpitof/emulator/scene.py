@@ -383,7 +383,7 @@ def _set_path(
     for depth, part in enumerate(path):
         last = depth == len(path) - 1
         if isinstance(node, list):
-            if not part.isdigit() or int(part) >= len(node):
+            if not (part.isascii() and part.isdigit()) or int(part) >= len(node):
                 raise unknown(f"no element {part!r} in {'.'.join(path[:depth])}")
             if last:
                 node[int(part)] = value
