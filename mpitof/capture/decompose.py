@@ -12,6 +12,7 @@ import numpy as np
 from mpitof.capture.store import write_decomposition
 from mpitof.capture.sweep import Sweep, load_sweep
 from mpitof.errors import SolverError
+from mpitof.interrupts import critical_section
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +193,8 @@ def decompose_file(
         "solve_time_s": float(seconds),
         **calibration_attrs,
     }
-    write_decomposition(path, arrays, attrs)
+    with critical_section():  # a Ctrl-C waits until the file is whole again
+        write_decomposition(path, arrays, attrs)
     values, counts = np.unique(count, return_counts=True)
     return SolveSummary(
         path=Path(path),

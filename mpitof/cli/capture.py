@@ -7,8 +7,16 @@ import sys
 import time
 from pathlib import Path
 
-from mpitof.cli.common import add_config_flags, announce_device, config_from_args, stop_on_signals
+from mpitof import interrupts
+from mpitof.cli.common import (
+    add_config_flags,
+    announce_device,
+    components_for,
+    config_from_args,
+    stop_on_signals,
+)
 from mpitof.config import parse_frequencies
+from mpitof.errors import CaptureInterrupted, MpitofError
 
 EPILOG = """\
 examples:
@@ -90,7 +98,6 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     import mpitof
-    from mpitof.capture.decompose import decompose_file
     from mpitof.capture.output import resolve_output
     from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
 
@@ -100,12 +107,14 @@ def run(args: argparse.Namespace) -> int:
         from mpitof.daemon.follow import capture_through_daemon
 
         return capture_through_daemon(args, config, daemon)
+    solving = config.solver.enabled and not args.no_solve
     calibration = None
-    if config.solver.enabled and not args.no_solve and config.solver.calibration is not None:
+    if solving and config.solver.calibration is not None:
         from mpitof.calibration import check_plan, load_calibration
 
         calibration = load_calibration(config.solver.calibration)
     announce_device(config)
+    k = config.solver.max_components
     with mpitof.open_camera(
         config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
     ) as cam:
@@ -114,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
             path = Path(args.resume)
             before = load_sweep(path)
             missing = before.metadata["missing_indices"]
+            if solving:  # checked before capturing, as for a new sweep
+                k = _components(config, args, len(before) + len(missing))
             progress = _Progress(len(missing), quiet=args.quiet, desc="resume")
             start = time.perf_counter()
             try:
@@ -124,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
             captured_now = len(missing)
         else:
             indices = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
+            if solving:
+                k = _components(config, args, len(indices))
             if calibration is not None:  # refuse a calibration that cannot apply before capturing
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
@@ -148,19 +161,56 @@ def run(args: argparse.Namespace) -> int:
         stats = getattr(cam, "stats", None)
 
     print_summary(path, sweep, captured_now, elapsed, stats)
-    if config.solver.enabled and not args.no_solve:
+    if stop.is_set():  # the signal came during the last frame: the capture is whole
+        raise CaptureInterrupted(
+            f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is complete "
+            + (f"(every frame kept) but not decomposed; decompose it with: mpitof solve {path}" if solving else "(every frame kept)")
+        )
+    if solving:
+        _decompose(path, config, k, calibration)
+    return 0
+
+
+def _components(config, args: argparse.Namespace, n_frequencies: int) -> int:
+    return components_for(
+        config, n_frequencies, explicit=args.max_components is not None, no_solve="pass --no-solve"
+    )
+
+
+def _decompose(path: Path, config, k: int, calibration) -> None:
+    """Decompose the complete sweep in ``path``; an interrupt says what the file holds."""
+    from mpitof.capture.decompose import decompose_file
+
+    try:
         summary = decompose_file(
             path,
-            max_components=config.solver.max_components,
+            max_components=k,
             method=config.solver.method,
             noise_sigma=config.solver.noise_sigma,
             calibration=calibration,
         )
-        if calibration is not None:
-            print(f"calibration: {config.solver.calibration}")
-        for line in summary.lines():
-            print(line)
-    return 0
+    except KeyboardInterrupt:
+        if _has_decomposition(path):  # the signal came while it was written: it was finished
+            state = "complete and decomposed (the decomposition was written in full)"
+        else:
+            state = f"complete (every frame kept) but not decomposed; decompose it with: mpitof solve {path}"
+        raise CaptureInterrupted(
+            f"interrupted ({interrupts.signal_name()}) while decomposing: {path} is {state}"
+        ) from None
+    if calibration is not None:
+        print(f"calibration: {config.solver.calibration}")
+    for line in summary.lines():
+        print(line)
+
+
+def _has_decomposition(path: Path) -> bool:
+    from mpitof.capture.store import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            return "decomposition" in h5["entry"]
+    except (MpitofError, OSError, KeyError):
+        return False
 
 
 def _daemon_client(config):

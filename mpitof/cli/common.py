@@ -10,8 +10,9 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
+from mpitof import interrupts
 from mpitof.config import Config, load_config, parse_duration_us
-from mpitof.errors import ConfigError
+from mpitof.errors import ConfigError, SettingError
 
 
 def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) -> None:
@@ -67,6 +68,47 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(getattr(args, "config", None), overrides=overrides)
 
 
+def components_for(config: Config, n_frequencies: int, *, explicit: bool, no_solve: str) -> int:
+    """The most paths per pixel to decompose ``n_frequencies`` into.
+
+    K paths need 2K+1 frequencies.  A K that came from a flag (``explicit``) and
+    cannot be met is refused; the configured or default K is lowered to what the
+    frequencies allow, with a one-line notice on stderr.
+
+    Parameters
+    ----------
+    no_solve : str
+        How to go without decomposing, for the message (e.g. ``"pass --no-solve"``).
+
+    Raises
+    ------
+    SettingError
+        If K was given explicitly and needs more frequencies, or if there are fewer
+        than 3 frequencies (not even one path can be fitted).
+    """
+    k = int(config.solver.max_components)
+    n = int(n_frequencies)
+    if n >= 2 * k + 1:
+        return k
+    most = (n - 1) // 2
+    if most < 1:
+        raise SettingError(
+            f"{n} frequencies cannot be decomposed: one path needs 3 (2K+1); "
+            f"add frequencies or {no_solve}"
+        )
+    if explicit:
+        raise SettingError(
+            f"--max-components {k} needs at least {2 * k + 1} frequencies (2K+1), the sweep has {n}; "
+            f"use --max-components {most} or add frequencies"
+        )
+    print(
+        f"mpitof: {n} frequencies allow at most {most} path{'s' if most > 1 else ''} per pixel "
+        f"(K paths need 2K+1 frequencies); decomposing with K={most} instead of {k}",
+        file=sys.stderr,
+    )
+    return most
+
+
 def announce_device(config: Config, *, quiet: bool = False) -> None:
     """Say plainly when the emulator stands in because no device is configured."""
     if not config.device_configured and not quiet:
@@ -88,6 +130,7 @@ def stop_on_signals() -> Iterator[threading.Event]:
     previous: dict[int, Any] = {}
 
     def handler(signum: int, _frame: Any) -> None:
+        interrupts.last_signal = signum
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()

@@ -31,12 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mpitof.capture.decompose import decompose_file
-    from mpitof.cli.common import config_from_args
+    from mpitof.cli.common import components_for, config_from_args
 
     config = config_from_args(args)
+    k = components_for(
+        config, _frequency_count(args.file), explicit=args.max_components is not None, no_solve="capture more"
+    )
     summary = decompose_file(
         args.file,
-        max_components=config.solver.max_components,
+        max_components=k,
         method=config.solver.method,
         noise_sigma=config.solver.noise_sigma,
         calibration=config.solver.calibration,
@@ -47,3 +50,11 @@ def run(args: argparse.Namespace) -> int:
     for line in summary.lines():
         print(line)
     return 0
+
+
+def _frequency_count(path: str) -> int:
+    """Planned frequencies of the sweep file (read before anything is computed)."""
+    from mpitof.capture.store import open_sweep_file
+
+    with open_sweep_file(path) as h5:
+        return int(h5["entry/sweep/frequency_index"].shape[0])
