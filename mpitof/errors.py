@@ -13,6 +13,7 @@ with a distinct exit code.  The tree::
     │   │       └── BoardNotResponding
     │   ├── ProtocolError
     │   │   ├── IncompatibleFirmware
+    │   │   ├── ImplausibleReply
     │   │   └── BoardError
     │   └── FrameLostError
     ├── SettingError
@@ -78,6 +79,14 @@ class ProtocolError(DeviceError):
 
 class IncompatibleFirmware(ProtocolError):
     """Raised when the board speaks a protocol version this driver does not support."""
+
+
+class ImplausibleReply(ProtocolError):
+    """Raised when a reply is well-formed but a value in it cannot be right: a NaN or
+    infinite read-back, a frequency far from n*f0, an integration time that is not
+    the one programmed, a temperature no sensor reaches, an IDENTIFY whose limits
+    contradict each other.  The message names the field and the value.  Nothing
+    with such a value is stored."""
 
 
 class BoardError(ProtocolError):

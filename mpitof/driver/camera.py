@@ -34,10 +34,12 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
+from pydantic import ValidationError
 
 from mpitof import errors
 from mpitof.driver.models import BoardStatus, CameraInfo, Frame, Stats
 from mpitof.driver.transports.base import Transport
+from mpitof.printable import printable
 from mpitof.protocol import (
     MAX_SEQ,
     MAX_STATUS_WAIT_US,
@@ -80,6 +82,11 @@ DEFAULT_RECONNECT_TIMEOUT_S = 10.0
 DEFAULT_BACKOFF_S = 0.05
 #: Longest pause between reconnection attempts, seconds.
 _MAX_BACKOFF_S = 1.0
+#: A read-back modulation frequency further than this from n * f0 is refused,
+#: parts per million (docs/protocol.md, section 9: the PLL lands within 62 ppm).
+PLL_TOLERANCE_PPM = 100.0
+#: Sensor temperatures outside this range, degrees Celsius, are not readings.
+TEMPERATURE_RANGE_C = (-60.0, 150.0)
 
 _T = TypeVar("_T")
 
@@ -108,6 +115,8 @@ class _Shot:
     frame_counter: int
     integration_cycles: int
     exposure_us: float
+    frequency_hz: float
+    start_time_us: int
 
 
 class Camera:
@@ -179,6 +188,7 @@ class Camera:
         self._integration_us: float | None = None
         self._integration_cycles: int | None = None
         self._frequency_index: int | None = None
+        self._frequency_hz = math.nan
         self._info = self._identify()
         self._boot_id = self._info.boot_id
 
@@ -634,10 +644,10 @@ class Camera:
         if refusal.code == ErrorCode.BAD_VERSION:
             raise errors.IncompatibleFirmware(
                 f"{self.url}: the board refuses protocol version {PROTOCOL_VERSION}: "
-                f"{refusal.message or 'BAD_VERSION'}"
+                f"{printable(refusal.message) or 'BAD_VERSION'}"
             )
         raise errors.BoardError(
-            f"{self.url}: the board refused {ptype.name}: {refusal.describe()}", code=refusal.code
+            f"{self.url}: the board refused {ptype.name}: {printable(refusal.describe())}", code=refusal.code
         )
 
     def _flush_input(self) -> None:
@@ -669,8 +679,8 @@ class Camera:
             )
         fw = reply.firmware_version
         try:
-            return CameraInfo(
-                serial_number=reply.serial_number,
+            info = CameraInfo(
+                serial_number=printable(reply.serial_number),
                 firmware_version=f"{fw >> 16 & 0xFF}.{fw >> 8 & 0xFF}.{fw & 0xFF}",
                 protocol_version=f"{reply.protocol_major}.{reply.protocol_minor}",
                 is_emulator=bool(reply.flags & BoardFlag.EMULATOR),
@@ -688,8 +698,24 @@ class Camera:
                 frame_buffer_depth=reply.frame_buffer_depth,
                 boot_id=reply.boot_id,
             )
-        except ValueError as exc:
-            raise errors.ProtocolError(f"{self.url}: IDENTIFY reply makes no sense: {exc}") from exc
+        except ValidationError as exc:
+            raise errors.ImplausibleReply(
+                f"{self.url}: IDENTIFY reply makes no sense: {_first_problem(exc)}"
+            ) from None
+        for low, high in (
+            ("min_frequency_index", "max_frequency_index"),
+            ("min_integration_time_us", "max_integration_time_us"),
+        ):
+            if getattr(info, low) > getattr(info, high):
+                raise errors.ImplausibleReply(
+                    f"{self.url}: IDENTIFY reply makes no sense: {low} {getattr(info, low):g} is above "
+                    f"{high} {getattr(info, high):g}"
+                )
+        if info.min_frequency_index < 1:
+            raise errors.ImplausibleReply(
+                f"{self.url}: IDENTIFY reply makes no sense: min_frequency_index is 0 (indices start at 1)"
+            )
+        return info
 
     def _apply_frequency(self, index: int) -> float:
         reply: SetFrequencyReply = self._command(
@@ -700,16 +726,51 @@ class Camera:
             raise errors.ProtocolError(
                 f"{self.url}: asked for frequency index {index}, the board set {reply.frequency_index}"
             )
+        self._check_frequency("SET_FREQUENCY frequency_hz", index, reply.frequency_hz)
         ref = int(self._info.reference_clock_hz)
-        if reply.pll_n and reply.pll_c:
-            synthesized = (ref * reply.pll_m) / (reply.pll_n * reply.pll_c)
-            if not math.isclose(synthesized, reply.frequency_hz, rel_tol=1e-9):
-                raise errors.ProtocolError(
-                    f"{self.url}: PLL M/N/C {reply.pll_m}/{reply.pll_n}/{reply.pll_c} give "
-                    f"{synthesized} Hz but the board reports {reply.frequency_hz} Hz"
-                )
+        if not (reply.pll_m and reply.pll_n and reply.pll_c):
+            raise errors.ImplausibleReply(
+                f"{self.url}: SET_FREQUENCY reply has PLL M/N/C {reply.pll_m}/{reply.pll_n}/{reply.pll_c}; "
+                "none may be 0"
+            )
+        synthesized = (ref * reply.pll_m) / (reply.pll_n * reply.pll_c)
+        if not math.isclose(synthesized, reply.frequency_hz, rel_tol=1e-9):
+            raise errors.ImplausibleReply(
+                f"{self.url}: PLL M/N/C {reply.pll_m}/{reply.pll_n}/{reply.pll_c} give "
+                f"{synthesized} Hz but the board reports {reply.frequency_hz} Hz"
+            )
         self._frequency_index = index
+        self._frequency_hz = reply.frequency_hz
         return reply.frequency_hz
+
+    def _check_frequency(self, field: str, index: int, frequency_hz: float) -> None:
+        """A read-back frequency must be finite and within the PLL's tolerance of n * f0."""
+        nominal = index * self._info.base_frequency_hz
+        off_ppm = abs(frequency_hz - nominal) / nominal * 1e6 if math.isfinite(frequency_hz) else math.inf
+        if not off_ppm <= PLL_TOLERANCE_PPM:
+            raise errors.ImplausibleReply(
+                f"{self.url}: the board reports {field} = {frequency_hz!r} Hz for index {index}; "
+                f"n*f0 is {nominal:.1f} Hz and the PLL lands within {PLL_TOLERANCE_PPM:g} ppm of it"
+            )
+
+    def _check_integration_readback(self, field: str, cycles: int, us: float) -> None:
+        """A read-back integration time must be the timer's cycles in microseconds."""
+        expected = cycles * 1e6 / self._info.reference_clock_hz
+        if not (math.isfinite(us) and math.isclose(us, expected, rel_tol=1e-9, abs_tol=1e-9)):
+            raise errors.ImplausibleReply(
+                f"{self.url}: the board reports {field} = {us!r} us, but {cycles} cycles of its "
+                f"{self._info.reference_clock_hz:g} Hz clock are {expected:g} us"
+            )
+
+    def _check_temperature(self, field: str, millidegrees: int) -> float:
+        celsius = millidegrees / 1000.0
+        lo, hi = TEMPERATURE_RANGE_C
+        if not lo <= celsius <= hi:
+            raise errors.ImplausibleReply(
+                f"{self.url}: the board reports {field} = {celsius:g} degrees C; "
+                f"a sensor reading lies in {lo:g}..{hi:g}"
+            )
+        return celsius
 
     def _apply_integration(self, us: float) -> float:
         ns = round(us * 1000.0)
@@ -717,6 +778,15 @@ class Camera:
             PacketType.SET_INTEGRATION, SetIntegrationRequest(ns).pack(), SetIntegrationReply
         )
         self._check_boot(reply.boot_id)
+        wanted = (ns * int(self._info.reference_clock_hz) + 500_000_000) // 1_000_000_000
+        if abs(reply.integration_cycles - wanted) > 1:
+            raise errors.ImplausibleReply(
+                f"{self.url}: asked for {us:g} us ({wanted} cycles), the board set "
+                f"{reply.integration_cycles} cycles"
+            )
+        self._check_integration_readback(
+            "SET_INTEGRATION integration_time_us", reply.integration_cycles, reply.integration_time_us
+        )
         self._integration_us = us
         self._integration_cycles = reply.integration_cycles
         return reply.integration_time_us
@@ -727,6 +797,7 @@ class Camera:
             PacketType.STATUS, StatusRequest(wait_us).pack(), StatusReply, wait_s=wait_us * 1e-6
         )
         self._check_boot(reply.boot_id)
+        self._check_temperature("STATUS temperature", reply.temperature_mc)
         return reply
 
     def _check_boot(self, boot_id: int) -> None:
@@ -765,7 +836,9 @@ class Camera:
                 f"the driver set {self._integration_cycles}"
             )
         exposure_us = reply.integration_cycles * 1e6 / self._info.reference_clock_hz
-        return _Shot(index, reply.frame_counter, reply.integration_cycles, exposure_us)
+        return _Shot(
+            index, reply.frame_counter, reply.integration_cycles, exposure_us, self._frequency_hz, reply.start_time_us
+        )
 
     def _wait_complete(self, shot: _Shot) -> None:
         limit = time.monotonic() + shot.exposure_us * 1e-6 + 4 * self._timeout_s + 1.0
@@ -828,7 +901,7 @@ class Camera:
             integration_time_us=header.integration_time_us,
             frame_counter=fc,
             timestamp_s=header.timestamp_us * 1e-6,
-            temperature_c=header.temperature_mc / 1000.0,
+            temperature_c=header.temperature_mc / 1000.0,  # checked with the header
         )
 
     def _check_header(self, shot: _Shot, header: FrameHeader) -> None:
@@ -848,6 +921,23 @@ class Camera:
                 f"{self.url}: frame header (counter, index, cycles, width, height, buckets, "
                 f"bytes/sample) = {got}, expected {expected}"
             )
+        # The values stored with the frame: each must be the one the board reported
+        # when the exposure was set up.
+        self._check_frequency("frame header frequency_hz", shot.index, header.frequency_hz)
+        if header.frequency_hz != shot.frequency_hz:
+            raise errors.ImplausibleReply(
+                f"{self.url}: frame {shot.frame_counter} header says frequency_hz = {header.frequency_hz!r} Hz, "
+                f"but the board set {shot.frequency_hz!r} Hz for it"
+            )
+        self._check_integration_readback(
+            "frame header integration_time_us", header.integration_cycles, header.integration_time_us
+        )
+        if header.timestamp_us != shot.start_time_us:
+            raise errors.ImplausibleReply(
+                f"{self.url}: frame {shot.frame_counter} header says it started at {header.timestamp_us} us, "
+                f"but the board started it at {shot.start_time_us} us"
+            )
+        self._check_temperature("frame header temperature", header.temperature_mc)
 
     def _read_chunk(self, shot: _Shot, index: int) -> ChunkReply:
         try:
@@ -887,7 +977,7 @@ class Camera:
                     inflight.append(self._shoot(queue[0]))
                     queue.popleft()
                 frame = self._read_frame(head)
-            except (errors.BoardError, errors.IncompatibleFirmware):
+            except (errors.BoardError, errors.IncompatibleFirmware, errors.ImplausibleReply):
                 raise
             except (errors.TransportError, errors.ProtocolError) as exc:
                 index = inflight[0].index if inflight else queue[0]
@@ -926,3 +1016,11 @@ def _check_number(name: str, value: Any, lo: float, hi: float, *, low_open: bool
 def _check_uint(name: str, value: Any, hi: int) -> None:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= hi:
         raise errors.SettingError(f"{name} must be an integer in 0..{hi}, got {value!r}")
+
+
+def _first_problem(exc: ValidationError) -> str:
+    """``field: what is wrong (got value)`` for the first error of a validation."""
+    err = exc.errors()[0]
+    field = ".".join(str(p) for p in err.get("loc", ())) or "(reply)"
+    msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+    return f"{field}: {msg} (got {printable(repr(err.get('input')))})"
