@@ -290,7 +290,9 @@ def _short_number(digits: str) -> str:
 
 
 def _short_text(text: str) -> str:
-    return repr(text) if len(text) <= 60 else repr(text[:57] + "...")
+    """``repr(text)``, cut to about 60 characters (control characters stay escaped)."""
+    shown = repr(text)
+    return shown if len(shown) <= 64 else shown[:60] + "..."
 
 
 def parse_frequencies(spec: str, max_index: int | None = None) -> list[int]:
@@ -357,7 +359,8 @@ def parse_frequencies(spec: str, max_index: int | None = None) -> list[int]:
                 n = _index(item, top, whose, text)
                 intervals.append((n, n))
             else:
-                raise ConfigError(f"frequencies: cannot read {_short_text(item)} in {_short_text(text)}; {_GRAMMAR}")
+                where = "" if item == text else f" in {_short_text(text)}"
+                raise ConfigError(f"frequencies: cannot read {_short_text(item)}{where}; {_GRAMMAR}")
     intervals.sort()
     for (_, prev_hi), (lo, _) in zip(intervals, intervals[1:]):
         if lo <= prev_hi:
@@ -518,6 +521,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
             f"{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
             "a config file is TOML, saved as UTF-8"
         ) from None
+    except ValueError as exc:  # tomllib refuses e.g. an integer of thousands of digits
+        raise ConfigError(f"{path}: cannot read the TOML: {str(exc).split(';')[0]}") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
 

@@ -184,3 +184,43 @@ def test_socket_mode_and_group(daemon):
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     probe.connect(str(daemon.socket))
     probe.close()
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        b'{"frequencies":"30000000"}',
+        b'{"frequencies":"1:20000,1:20000"}',
+        b'{"frequencies":"1:99999999999999999999999999"}',
+        b'{"frequencies":"' + b"9" * 1990 + b'"}',
+    ],
+    ids=["count", "overlapping-ranges", "huge-integer", "long-number"],
+)
+def test_frequency_specs_that_would_expand_are_refused_as_bad_plans(daemon, body):
+    with daemon.http() as http:
+        response = http.post("/v1/sweeps", content=body, headers={"content-type": "application/json"})
+        status, code, message = error_of(response)
+        assert (status, code) == (400, "invalid_plan"), message
+        assert "above the board's highest index 77" in message or "given twice" in message
+        assert http.get("/v1/ping").status_code == 200  # and it carries on
+
+
+@pytest.mark.parametrize("value", [10**30, 10**4000, 3.5, True])
+def test_frequency_numbers_that_are_no_spec_are_refused(daemon, value):
+    with daemon.http() as http:
+        body = b'{"frequencies": ' + (json.dumps(value) if not isinstance(value, int) or isinstance(value, bool) else _digits(value)).encode() + b"}"
+        response = http.post("/v1/sweeps", content=body, headers={"content-type": "application/json"})
+        status, code, message = error_of(response)
+        assert 400 <= status < 500 and code in ("invalid_plan", "invalid_request", "malformed_json"), (status, code)
+        assert "frequencies" in message or code == "malformed_json"
+
+
+def _digits(value: int) -> str:
+    import sys
+
+    old = sys.get_int_max_str_digits()
+    sys.set_int_max_str_digits(0)
+    try:
+        return str(value)
+    finally:
+        sys.set_int_max_str_digits(old)
