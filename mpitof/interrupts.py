@@ -53,14 +53,57 @@ def critical_section() -> Iterator[None]:
 
 def raise_interrupt(signum: int, _frame: object = None) -> None:
     """Signal handler: raise :class:`KeyboardInterrupt` now, or when the running
-    critical section ends."""
-    global _pending, last_signal
+    critical section ends.
+
+    Python may run a handler inside a weakref callback or a ``__del__``, where an
+    exception is printed as "ignored" and lost.  So until :func:`acknowledge` is
+    called (by whoever handles the interrupt), the signal is delivered again every
+    :data:`REDELIVERY_S` seconds.
+    """
+    global _pending, last_signal, _unacknowledged
     last_signal = signum
     with _lock:
+        _unacknowledged = signum
+        _start_redelivery()
         if _depth > 0:
             _pending = signum
             return
     raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+#: Seconds between deliveries of a signal whose interrupt nobody acknowledged.
+REDELIVERY_S = 0.5
+_unacknowledged: int | None = None
+_redelivery: threading.Thread | None = None
+
+
+def acknowledge() -> None:
+    """Say the interrupt was handled: stop delivering the signal again."""
+    global _unacknowledged
+    with _lock:
+        _unacknowledged = None
+
+
+def _start_redelivery() -> None:  # with _lock held
+    global _redelivery
+    if _redelivery is None or not _redelivery.is_alive():
+        _redelivery = threading.Thread(target=_redeliver, name="mpitof-interrupt", daemon=True)
+        _redelivery.start()
+
+
+def _redeliver() -> None:
+    import os
+    import time
+
+    while True:
+        time.sleep(REDELIVERY_S)
+        with _lock:
+            signum = _unacknowledged
+            held = _depth > 0
+        if signum is None:
+            return
+        if not held:  # a held signal is raised when its section ends
+            os.kill(os.getpid(), signum)
 
 
 def signal_name() -> str:

@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from mpitof import interrupts
 from mpitof.cli.common import (
@@ -97,10 +98,6 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    import mpitof
-    from mpitof.capture.output import resolve_output
-    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
-
     config = config_from_args(args)
     daemon = None if args.no_daemon else _daemon_client(config)
     if daemon is not None:
@@ -110,10 +107,35 @@ def run(args: argparse.Namespace) -> int:
     solving = config.solver.enabled and not args.no_solve
     calibration = None
     if solving and config.solver.calibration is not None:
-        from mpitof.calibration import check_plan, load_calibration
+        from mpitof.calibration import load_calibration
 
         calibration = load_calibration(config.solver.calibration)
     announce_device(config)
+    # Where the command is, for the one line an interrupt prints: "capture" until
+    # the sweep is complete on disk (its path is then set), then "solve".
+    where: dict[str, Any] = {"phase": "capture", "path": None}
+    try:
+        return _capture_and_solve(args, config, solving, calibration, where)
+    except KeyboardInterrupt:
+        path = where["path"]
+        if path is None:
+            raise
+        interrupts.acknowledge()
+        if solving and _has_decomposition(path):  # the signal came while it was written: finished
+            state = "complete and decomposed (the decomposition was written in full)"
+        elif solving:
+            state = f"complete (every frame kept) but not decomposed; decompose it with: mpitof solve {path}"
+        else:
+            state = "complete (every frame kept)"
+        phase = "while decomposing" if where["phase"] == "solve" else "after the capture"
+        raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) {phase}: {path} is {state}") from None
+
+
+def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str, Any]) -> int:
+    import mpitof
+    from mpitof.capture.output import resolve_output
+    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
+
     k = config.solver.max_components
     with mpitof.open_camera(
         config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
@@ -132,12 +154,15 @@ def run(args: argparse.Namespace) -> int:
                     sweep = resume_sweep(cam, path, progress=progress, stop=stop)
             finally:
                 progress.close()
+            where.update(path=path, phase="solve" if solving else "capture")
             captured_now = len(missing)
         else:
             indices = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
             if solving:
                 k = _components(config, args, len(indices))
             if calibration is not None:  # refuse a calibration that cannot apply before capturing
+                from mpitof.calibration import check_plan
+
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
             progress = _Progress(len(indices), quiet=args.quiet, desc="capture")
@@ -155,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
                     )
             finally:
                 progress.close()
+            where.update(path=path, phase="solve" if solving else "capture")
             sweep = load_sweep(path)
             captured_now = len(indices)
         elapsed = time.perf_counter() - start
@@ -178,25 +204,16 @@ def _components(config, args: argparse.Namespace, n_frequencies: int) -> int:
 
 
 def _decompose(path: Path, config, k: int, calibration) -> None:
-    """Decompose the complete sweep in ``path``; an interrupt says what the file holds."""
+    """Decompose the complete sweep in ``path`` and print the summary."""
     from mpitof.capture.decompose import decompose_file
 
-    try:
-        summary = decompose_file(
-            path,
-            max_components=k,
-            method=config.solver.method,
-            noise_sigma=config.solver.noise_sigma,
-            calibration=calibration,
-        )
-    except KeyboardInterrupt:
-        if _has_decomposition(path):  # the signal came while it was written: it was finished
-            state = "complete and decomposed (the decomposition was written in full)"
-        else:
-            state = f"complete (every frame kept) but not decomposed; decompose it with: mpitof solve {path}"
-        raise CaptureInterrupted(
-            f"interrupted ({interrupts.signal_name()}) while decomposing: {path} is {state}"
-        ) from None
+    summary = decompose_file(
+        path,
+        max_components=k,
+        method=config.solver.method,
+        noise_sigma=config.solver.noise_sigma,
+        calibration=calibration,
+    )
     if calibration is not None:
         print(f"calibration: {config.solver.calibration}")
     for line in summary.lines():

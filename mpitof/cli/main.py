@@ -134,10 +134,19 @@ def main(argv: list[str] | None = None) -> int:
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = {sig: signal.signal(sig, interrupts.raise_interrupt) for sig in _SIGNALS} if in_main_thread else {}
     try:
-        return _main(argv)
+        code = _main(argv)
     finally:
+        interrupts.acknowledge()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if code == exitcodes.INTERRUPTED and argv is None:
+        # CPython may have noted the KeyboardInterrupt as unhandled (in a C-level
+        # call that saw it pass) and would then end the process by SIGINT instead
+        # of exit status 130.  Every file is closed by now: leave with the status.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -148,6 +157,7 @@ def _main(argv: list[str] | None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
     except KeyboardInterrupt:
+        interrupts.acknowledge()
         print(f"mpitof: interrupted ({interrupts.signal_name()})", file=sys.stderr)
         return exitcodes.INTERRUPTED
     if not getattr(args, "func", None):
@@ -170,6 +180,7 @@ def _main(argv: list[str] | None) -> int:
             os._exit(exit_code_for(exc))
         return exit_code_for(exc)
     except KeyboardInterrupt:
+        interrupts.acknowledge()
         print(f"mpitof {args.command}: interrupted ({interrupts.signal_name()})", file=sys.stderr)
         return exitcodes.INTERRUPTED
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
