@@ -86,7 +86,7 @@ class OutputConfig(_Model):
     directory: Path = Path("captures")
     """Directory for new sweep files (created if missing)."""
     filename_template: str = "sweep-{date}-{n:04d}.h5"
-    """File name; ``{n}`` auto-increments to the first free number (a plain spec such as ``04d``, width at most 12), ``{date}`` is YYYYMMDD; no other fields."""
+    """File name: ``{n}`` (the first free number; a spec such as ``04d``, width <= 12) and ``{date}`` (YYYYMMDD)."""
 
     @field_validator("filename_template")
     @classmethod

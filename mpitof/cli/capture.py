@@ -188,10 +188,10 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
 
     print_summary(path, sweep, captured_now, elapsed, stats)
     if stop.is_set():  # the signal came during the last frame: the capture is whole
-        raise CaptureInterrupted(
-            f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is complete "
-            + (f"(every frame kept) but not decomposed; decompose it with: mpitof solve {path}" if solving else "(every frame kept)")
-        )
+        state = "complete (every frame kept)"
+        if solving:
+            state += f" but not decomposed; decompose it with: mpitof solve {path}"
+        raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is {state}")
     if solving:
         _decompose(path, config, k, calibration)
     return 0

@@ -41,7 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--scene", default="paper", help="scene name in configs/scenes (default: paper)")
-    p.add_argument("--seed", type=int, default=None, help="noise seed, for reproducible frames (default: drawn at random, and printed)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="noise seed, for reproducible frames (default: drawn at random, and printed)"
+    )
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (default)")
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on this TCP port (0: a free one)")
