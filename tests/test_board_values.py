@@ -222,6 +222,7 @@ def test_printable_escapes_controls_and_keeps_text():
     assert printable("\x9b") == "\\x9b"  # the C1 control sequence introducer
 
 
+@pytest.mark.slow
 def test_a_serial_number_with_escape_sequences_never_reaches_the_terminal(tmp_path):
     # The emulator accepts any ASCII serial number, so the real IDENTIFY carries it.
     serial = "%1B%5D0%3Bpwned%07X"  # ESC ] 0 ; pwned BEL X

@@ -29,6 +29,9 @@ from test_cli_interrupt import wait_for_frames
 
 SEED_URL = "emulator://paper?seed=3"
 
+# Real processes, each a full start-up and some of them a capture: seconds each.
+pytestmark = pytest.mark.slow
+
 PROBE = '''
 import importlib.abc, importlib.util, os, sys, time
 
@@ -165,7 +168,6 @@ def test_a_signal_during_the_last_frame_keeps_the_sweep_complete_and_skips_the_s
     assert sweep.complete and len(sweep) == 7 and sweep.decomposition is None
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_during_the_solve_is_130_and_the_sweep_stays_complete(tmp_path, sig):
     # The grid OMP takes minutes here: the signal lands inside it.

@@ -10,10 +10,34 @@ import pytest
 
 from clihelp import REPO, mpitof, one_line_error
 from mpitof.capture.sweep import load_sweep
+from mpitof.cli.main import main
+from mpitof.errors import DeviceError
 
 URL = "emulator://paper?seed=4"
 
 
+def run_main(capsys, monkeypatch, tmp_path, *argv: str, **env: str) -> tuple[int, str, str]:
+    """Run the command in this process (fast); return (code, stdout, the one stderr line)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "no-config"))
+    for name in ("MPITOF_DEVICE", "MPITOF_CONFIG", "MPITOF_FREQUENCIES", "MPITOF_INTEGRATION_TIME",
+                 "MPITOF_OUTPUT_DIR", "MPITOF_CALIBRATION"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse refuses a flag: usage line, then one error line
+        code = exc.code
+    out, err = capsys.readouterr()
+    lines = [line for line in err.splitlines() if line.startswith("mpitof")]  # not the usage text
+    lines = [line for line in lines if not line.startswith("mpitof: no device")]
+    assert "Traceback" not in err
+    assert len(lines) <= 1, err
+    return code, out, lines[0] if lines else ""
+
+
+@pytest.mark.slow
 def test_the_readme_example_with_four_frequencies_lowers_k_and_says_so(tmp_path):
     assert "mpitof capture -f 1,2,5,9" in (REPO / "README.md").read_text()
     proc = mpitof("capture", "--no-daemon", "-f", "1,2,5,9", "-q", "-o", "r.h5", cwd=tmp_path)
@@ -29,6 +53,7 @@ def test_the_readme_example_with_four_frequencies_lowers_k_and_says_so(tmp_path)
     assert "K<=1" in proc.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -44,11 +69,13 @@ def test_a_k_the_frequencies_cannot_carry_is_refused_before_capturing(tmp_path, 
     assert not (tmp_path / "r.h5").exists()  # nothing was captured
 
 
+@pytest.mark.slow
 def test_without_solving_any_number_of_frequencies_is_fine(tmp_path):
     proc = mpitof("capture", "--no-daemon", "--device", URL, "-f", "2", "--no-solve", "-q", "-o", "r.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
 
 
+@pytest.mark.slow
 def test_solve_lowers_or_refuses_k_the_same_way(tmp_path):
     proc = mpitof("capture", "--no-daemon", "--device", URL, "-f", "1,2,5,9", "--no-solve", "-q", "-o", "r.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -62,6 +89,7 @@ def test_solve_lowers_or_refuses_k_the_same_way(tmp_path):
     assert load_sweep(tmp_path / "r.h5").decomposition["depth"].shape[0] == 1
 
 
+@pytest.mark.slow
 def test_resume_checks_k_before_capturing(tmp_path):
     proc = mpitof("capture", "--no-daemon", "--device", URL, "-f", "1,2,5,9", "--no-solve", "-q", "-o", "r.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -80,33 +108,34 @@ def test_resume_checks_k_before_capturing(tmp_path):
     ],
     ids=["config-first", "config-after", "solve-config-first", "solve-config-after"],
 )
-def test_config_is_accepted_before_and_after_the_command(tmp_path, argv):
+def test_config_is_accepted_before_and_after_the_command(capsys, monkeypatch, tmp_path, argv):
     (tmp_path / "c.toml").write_text('[device]\nurl = "emulator://paper?seed=9"\n[sweep]\nfrequencies = "1:3"\n')
-    proc = mpitof(*argv, cwd=tmp_path)
-    if argv[-1] == "info" or argv[1] == "info" or argv[0] == "info":
-        assert proc.returncode == 0, proc.stderr
-        assert "device: emulator://paper?seed=9" in proc.stdout  # the file's device was used
+    code, out, err = run_main(capsys, monkeypatch, tmp_path, *argv)
+    if "info" in argv:
+        assert code == 0, err
+        assert "device: emulator://paper?seed=9" in out  # the file's device was used
     else:
-        assert proc.returncode == 4 and "missing.h5" in one_line_error(proc)
+        assert code == 4 and "missing.h5" in err
 
 
-def test_an_explicit_config_given_twice_takes_the_one_after_the_command(tmp_path):
+def test_an_explicit_config_given_twice_takes_the_one_after_the_command(capsys, monkeypatch, tmp_path):
     (tmp_path / "a.toml").write_text('[device]\nurl = "emulator://paper?seed=1"\n')
     (tmp_path / "b.toml").write_text('[device]\nurl = "emulator://paper?seed=2"\n')
-    proc = mpitof("--config", "a.toml", "info", "--config", "b.toml", cwd=tmp_path)
-    assert proc.returncode == 0 and "seed=2" in proc.stdout
+    code, out, _ = run_main(capsys, monkeypatch, tmp_path, "--config", "a.toml", "info", "--config", "b.toml")
+    assert code == 0 and "seed=2" in out
 
 
 @pytest.mark.parametrize("where", ["before", "after"])
-def test_debug_is_accepted_before_and_after_the_command(tmp_path, where):
+def test_debug_is_accepted_before_and_after_the_command(capsys, monkeypatch, tmp_path, where):
     args = ["info", "--device", "/dev/ttyMPITOF-none"]
     argv = ["--debug", *args] if where == "before" else [*args, "--debug"]
-    proc = mpitof(*argv, cwd=tmp_path)
-    assert proc.returncode != 0 and "Traceback" in proc.stderr
-    proc = mpitof(*args, cwd=tmp_path)
-    assert proc.returncode == 3 and "Traceback" not in proc.stderr
+    with pytest.raises(DeviceError, match="ttyMPITOF-none"):  # --debug: the exception itself
+        run_main(capsys, monkeypatch, tmp_path, *argv)
+    code, _, err = run_main(capsys, monkeypatch, tmp_path, *args)
+    assert code == 3 and "ttyMPITOF-none" in err
 
 
+@pytest.mark.slow
 def test_a_bare_integration_time_is_microseconds_and_the_docs_say_so(tmp_path):
     proc = mpitof("capture", "--help", cwd=tmp_path)
     assert "-t 47 is 47 us, not 47 ms" in " ".join(proc.stdout.split())
@@ -132,10 +161,10 @@ def test_a_bare_integration_time_is_microseconds_and_the_docs_say_so(tmp_path):
     ],
     ids=["f", "f-blank", "env-f", "env-t", "env-device", "env-config", "t", "device", "config", "calibration"],
 )
-def test_empty_values_are_refused_never_the_default(tmp_path, args, env, message):
-    proc = mpitof("capture", "--no-daemon", *args, "-o", "r.h5", cwd=tmp_path, **env)
-    assert proc.returncode == 2
-    assert message in one_line_error(proc)
+def test_empty_values_are_refused_never_the_default(capsys, monkeypatch, tmp_path, args, env, message):
+    code, _, err = run_main(capsys, monkeypatch, tmp_path, "capture", "--no-daemon", *args, "-o", "r.h5", **env)
+    assert code == 2
+    assert message in err
     assert not (tmp_path / "r.h5").exists()
 
 
@@ -153,18 +182,20 @@ def test_empty_values_are_refused_never_the_default(tmp_path, args, env, message
     ],
     ids=["f", "f-range", "t", "t-underscore", "k", "env-t", "seed", "seed-underscore"],
 )
-def test_only_ascii_digits_are_numbers(tmp_path, args, env, message):
-    proc = mpitof("capture", "--no-daemon", *args, "-o", "r.h5", cwd=tmp_path, **env)
-    assert proc.returncode == 2
-    assert message in proc.stderr and "Traceback" not in proc.stderr
+def test_only_ascii_digits_are_numbers(capsys, monkeypatch, tmp_path, args, env, message):
+    code, _, err = run_main(capsys, monkeypatch, tmp_path, "capture", "--no-daemon", *args, "-o", "r.h5", **env)
+    assert code == 2
+    assert message in err
     assert not (tmp_path / "r.h5").exists()
 
 
+@pytest.mark.slow
 def test_solve_noise_sigma_takes_ascii_only(tmp_path):
     proc = mpitof("solve", "x.h5", "--noise-sigma", "١.٥", cwd=tmp_path)
     assert proc.returncode == 2 and "ASCII digits" in proc.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "content",
     [b'[sweep]\nfrequencies = "\xff\xfe"\n', b"\xef\xbb\xbf\x80[device]\n", "[sweep]\nfrequencies = 'ü'\n".encode("latin-1")],
@@ -196,14 +227,16 @@ def test_a_config_that_is_not_utf8_is_one_line(tmp_path, content):
         ("x" * 250 + "{n}.h5", "longer than 255 bytes"),
     ],
 )
-def test_filename_template_takes_only_the_documented_fields(tmp_path, template, message):
+def test_filename_template_takes_only_the_documented_fields(capsys, monkeypatch, tmp_path, template, message):
     (tmp_path / "c.toml").write_text(f"[output]\nfilename_template = {template!r}\n".replace("'", '"'))
-    proc = mpitof("capture", "--no-daemon", "--config", "c.toml", "--device", URL, "-f", "3", "--no-solve", cwd=tmp_path)
-    assert proc.returncode == 2
-    line = one_line_error(proc)
-    assert "output.filename_template" in line and message in line
+    code, _, err = run_main(
+        capsys, monkeypatch, tmp_path, "capture", "--no-daemon", "--config", "c.toml", "--device", URL, "-f", "3", "--no-solve"
+    )
+    assert code == 2
+    assert "output.filename_template" in err and message in err
 
 
+@pytest.mark.slow
 def test_documented_templates_still_work(tmp_path):
     (tmp_path / "c.toml").write_text('[output]\nfilename_template = "run-{date}-{n:03d}-{{raw}}.h5"\ndirectory = "out"\n')
     for _ in range(2):
@@ -213,6 +246,7 @@ def test_documented_templates_still_work(tmp_path):
     assert [re.sub(r"\d{8}", "DATE", n) for n in names] == ["run-DATE-001-{raw}.h5", "run-DATE-002-{raw}.h5"]
 
 
+@pytest.mark.slow
 def test_the_emulator_draws_a_seed_per_run_and_records_it(tmp_path):
     for name in ("a.h5", "b.h5"):
         proc = mpitof("capture", "--no-daemon", "--device", "emulator://paper", "-f", "3", "--no-solve", "-q", "-o", name, cwd=tmp_path)

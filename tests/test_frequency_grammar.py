@@ -129,6 +129,7 @@ def test_sweep_config_checks_the_grammar():
         SweepConfig(frequencies="30000000")
 
 
+@pytest.mark.slow
 def test_config_file_with_a_hostile_spec_is_one_line(tmp_path):
     for spec, message in [
         ("30000000", "above the protocol's highest index 65535"),
@@ -145,6 +146,7 @@ def test_config_file_with_a_hostile_spec_is_one_line(tmp_path):
     assert "big.toml: cannot read the TOML" in one_line_error(proc)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec", ["30000000", "1:20000,1:20000", "1:99999999999999999999999999"])
 def test_cli_refuses_hostile_specs_with_one_line(tmp_path, spec):
     proc = mpitof("capture", "--no-daemon", "-f", spec, "--device", "emulator://paper?seed=1", "-o", "x.h5", cwd=tmp_path)
