@@ -26,8 +26,12 @@ examples:
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
   mpitof capture --resume captures/sweep-20261213-0003.h5
 
+K paths per pixel need 2K+1 frequencies: with fewer, K is lowered (and said so);
+an explicit --max-components they cannot carry is refused before capturing.
+
 exit codes: 0 done, 2 bad flags/config/settings, 3 device error, 4 file error,
-5 solver error, 130 interrupted (the file is kept and marked aborted).
+5 solver error, 130 interrupted (the file keeps every frame and is marked aborted;
+a complete sweep interrupted while it is decomposed stays complete, undecomposed).
 """
 
 

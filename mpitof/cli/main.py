@@ -5,6 +5,11 @@ Each subcommand lives in its own module ``mpitof.cli.<name>`` that provides
 parsed arguments and returning an exit code.  Errors from the :mod:`mpitof.errors`
 tree are printed as one line on stderr and mapped to the exit codes of
 :mod:`mpitof.cli.exitcodes`; ``--debug`` shows the traceback instead.
+
+From its first line :func:`main` turns SIGTERM, like SIGINT, into
+:class:`KeyboardInterrupt` (honouring :mod:`mpitof.interrupts` critical sections),
+so that every phase ends with one line and exit code 130.  ``--debug`` and
+``--config`` are accepted before and after the subcommand.
 """
 
 from __future__ import annotations

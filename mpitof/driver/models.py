@@ -14,7 +14,7 @@ class CameraInfo(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     serial_number: str
-    """Serial number of the board (emulators start with ``EMU``)."""
+    """Serial number of the board (emulators start with ``EMU``), control characters escaped."""
     firmware_version: str
     """Firmware version, ``MAJOR.MINOR.PATCH``."""
     protocol_version: str
