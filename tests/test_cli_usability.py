@@ -158,14 +158,21 @@ def test_a_bare_integration_time_is_microseconds_and_the_docs_say_so(tmp_path):
         (["--device", ""], {}, "device.url: empty device URL"),
         (["--config", ""], {}, "--config is empty"),
         (["--calibration", ""], {}, "--calibration is empty"),
+        (["--resume", ""], {}, "--resume is empty"),
     ],
-    ids=["f", "f-blank", "env-f", "env-t", "env-device", "env-config", "t", "device", "config", "calibration"],
+    ids=["f", "f-blank", "env-f", "env-t", "env-device", "env-config", "t", "device", "config", "calibration", "resume"],
 )
 def test_empty_values_are_refused_never_the_default(capsys, monkeypatch, tmp_path, args, env, message):
     code, _, err = run_main(capsys, monkeypatch, tmp_path, "capture", "--no-daemon", *args, "-o", "r.h5", **env)
     assert code == 2
     assert message in err
     assert not (tmp_path / "r.h5").exists()
+
+
+def test_an_empty_output_is_refused(capsys, monkeypatch, tmp_path):
+    code, _, err = run_main(capsys, monkeypatch, tmp_path, "capture", "--no-daemon", "--device", URL, "-o", "")
+    assert code == 2 and "--output is empty" in err
+    assert not (tmp_path / "captures").exists()
 
 
 @pytest.mark.parametrize(

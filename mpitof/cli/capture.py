@@ -17,7 +17,7 @@ from mpitof.cli.common import (
     stop_on_signals,
 )
 from mpitof.config import parse_frequencies
-from mpitof.errors import CaptureInterrupted, MpitofError
+from mpitof.errors import CaptureInterrupted, ConfigError, MpitofError
 
 EPILOG = """\
 examples:
@@ -102,6 +102,9 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
+    for flag, value in (("--output", args.output), ("--resume", args.resume)):
+        if value is not None and not value.strip():  # never a silent fall-back
+            raise ConfigError(f"{flag} is empty; give a file name")
     config = config_from_args(args)
     daemon = None if args.no_daemon else _daemon_client(config)
     if daemon is not None:

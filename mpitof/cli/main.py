@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         interrupts.acknowledge()
         for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            if handler is not None:  # None: installed outside Python, cannot be restored
+                signal.signal(sig, handler)
     if code == exitcodes.INTERRUPTED and argv is None:
         # CPython may have noted the KeyboardInterrupt as unhandled (in a C-level
         # call that saw it pass) and would then end the process by SIGINT instead
