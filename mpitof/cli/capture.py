@@ -6,9 +6,18 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
-from mpitof.cli.common import add_config_flags, announce_device, config_from_args, stop_on_signals
+from mpitof import interrupts
+from mpitof.cli.common import (
+    add_config_flags,
+    announce_device,
+    components_for,
+    config_from_args,
+    stop_on_signals,
+)
 from mpitof.config import parse_frequencies
+from mpitof.errors import CaptureInterrupted, ConfigError, MpitofError, SettingError
 
 EPILOG = """\
 examples:
@@ -17,8 +26,12 @@ examples:
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
   mpitof capture --resume captures/sweep-20261213-0003.h5
 
+K paths per pixel need 2K+1 frequencies: with fewer, K is lowered (and said so);
+an explicit --max-components they cannot carry is refused before capturing.
+
 exit codes: 0 done, 2 bad flags/config/settings, 3 device error, 4 file error,
-5 solver error, 130 interrupted (the file is kept and marked aborted).
+5 solver error, 130 interrupted (the file keeps every frame and is marked aborted;
+a complete sweep interrupted while it is decomposed stays complete, undecomposed).
 """
 
 
@@ -95,12 +108,9 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    import mpitof
-    from mpitof.capture.decompose import decompose_file
-    from mpitof.errors import SettingError
-    from mpitof.capture.output import resolve_output
-    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
-
+    for flag, value in (("--output", args.output), ("--resume", args.resume)):
+        if value is not None and not value.strip():  # never a silent fall-back
+            raise ConfigError(f"{flag} is empty; give a file name")
     config = config_from_args(args)
     if args.force_other_board and not args.resume:
         raise SettingError("--force-other-board goes with --resume FILE")
@@ -114,12 +124,39 @@ def run(args: argparse.Namespace) -> int:
         from mpitof.daemon.follow import capture_through_daemon
 
         return capture_through_daemon(args, config, daemon)
+    solving = config.solver.enabled and not args.no_solve
     calibration = None
-    if config.solver.enabled and not args.no_solve and config.solver.calibration is not None:
-        from mpitof.calibration import check_plan, load_calibration
+    if solving and config.solver.calibration is not None:
+        from mpitof.calibration import load_calibration
 
         calibration = load_calibration(config.solver.calibration)
     announce_device(config)
+    # Where the command is, for the one line an interrupt prints: "capture" until
+    # the sweep is complete on disk (its path is then set), then "solve".
+    where: dict[str, Any] = {"phase": "capture", "path": None}
+    try:
+        return _capture_and_solve(args, config, solving, calibration, where)
+    except KeyboardInterrupt:
+        path = where["path"]
+        if path is None:
+            raise
+        interrupts.acknowledge()
+        if solving and _has_decomposition(path):  # the signal came while it was written: finished
+            state = "complete and decomposed (the decomposition was written in full)"
+        elif solving:
+            state = f"complete (every frame kept) but not decomposed; decompose it with: mpitof solve {path}"
+        else:
+            state = "complete (every frame kept)"
+        phase = "while decomposing" if where["phase"] == "solve" else "after the capture"
+        raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) {phase}: {path} is {state}") from None
+
+
+def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str, Any]) -> int:
+    import mpitof
+    from mpitof.capture.output import resolve_output
+    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
+
+    k = config.solver.max_components
     with mpitof.open_camera(
         config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
     ) as cam:
@@ -128,6 +165,8 @@ def run(args: argparse.Namespace) -> int:
             path = Path(args.resume)
             before = load_sweep(path)
             missing = before.metadata["missing_indices"]
+            if solving:  # checked before capturing, as for a new sweep
+                k = _components(config, args, len(before) + len(missing))
             progress = _Progress(len(missing), quiet=args.quiet, desc="resume")
             start = time.perf_counter()
             try:
@@ -137,10 +176,15 @@ def run(args: argparse.Namespace) -> int:
                     )
             finally:
                 progress.close()
+            where.update(path=path, phase="solve" if solving else "capture")
             captured_now = len(missing)
         else:
             indices = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
+            if solving:
+                k = _components(config, args, len(indices))
             if calibration is not None:  # refuse a calibration that cannot apply before capturing
+                from mpitof.calibration import check_plan
+
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
             progress = _Progress(len(indices), quiet=args.quiet, desc="capture")
@@ -158,25 +202,54 @@ def run(args: argparse.Namespace) -> int:
                     )
             finally:
                 progress.close()
+            where.update(path=path, phase="solve" if solving else "capture")
             sweep = load_sweep(path)
             captured_now = len(indices)
         elapsed = time.perf_counter() - start
         stats = getattr(cam, "stats", None)
 
     print_summary(path, sweep, captured_now, elapsed, stats)
-    if config.solver.enabled and not args.no_solve:
-        summary = decompose_file(
-            path,
-            max_components=config.solver.max_components,
-            method=config.solver.method,
-            noise_sigma=config.solver.noise_sigma,
-            calibration=calibration,
-        )
-        if calibration is not None:
-            print(f"calibration: {config.solver.calibration}")
-        for line in summary.lines():
-            print(line)
+    if stop.is_set():  # the signal came during the last frame: the capture is whole
+        state = "complete (every frame kept)"
+        if solving:
+            state += f" but not decomposed; decompose it with: mpitof solve {path}"
+        raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is {state}")
+    if solving:
+        _decompose(path, config, k, calibration)
     return 0
+
+
+def _components(config, args: argparse.Namespace, n_frequencies: int) -> int:
+    return components_for(
+        config, n_frequencies, explicit=args.max_components is not None, no_solve="pass --no-solve"
+    )
+
+
+def _decompose(path: Path, config, k: int, calibration) -> None:
+    """Decompose the complete sweep in ``path`` and print the summary."""
+    from mpitof.capture.decompose import decompose_file
+
+    summary = decompose_file(
+        path,
+        max_components=k,
+        method=config.solver.method,
+        noise_sigma=config.solver.noise_sigma,
+        calibration=calibration,
+    )
+    if calibration is not None:
+        print(f"calibration: {config.solver.calibration}")
+    for line in summary.lines():
+        print(line)
+
+
+def _has_decomposition(path: Path) -> bool:
+    from mpitof.capture.store import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            return "decomposition" in h5["entry"]
+    except (MpitofError, OSError, KeyError):
+        return False
 
 
 def _daemon_client(config):

@@ -10,7 +10,9 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
+from mpitof import interrupts
 from mpitof.config import Config, load_config, parse_duration_us
+from mpitof.errors import ConfigError, SettingError
 
 
 def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) -> None:
@@ -38,18 +40,20 @@ def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) ->
             "--integration-time",
             "-t",
             metavar="TIME",
-            help="integration time per frame, e.g. 47ms, 47000us, 0.047s (bare number: us)",
+            help="integration time per frame, e.g. 47ms, 47000us, 0.047s; a bare number is "
+            "microseconds (-t 47 is 47 us, not 47 ms)",
         )
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
     """Load the effective config, with flags taking precedence over everything."""
     overrides: dict[str, dict[str, Any]] = {}
-    if getattr(args, "device", None):
+    # ``is not None``: an empty flag (``-f ''``) is refused, never the default.
+    if getattr(args, "device", None) is not None:
         overrides.setdefault("device", {})["url"] = args.device
-    if getattr(args, "frequencies", None):
+    if getattr(args, "frequencies", None) is not None:
         overrides.setdefault("sweep", {})["frequencies"] = args.frequencies
-    if getattr(args, "integration_time", None):
+    if getattr(args, "integration_time", None) is not None:
         overrides.setdefault("sweep", {})["integration_time_us"] = parse_duration_us(args.integration_time)
     if getattr(args, "max_components", None) is not None:
         overrides.setdefault("solver", {})["max_components"] = args.max_components
@@ -57,9 +61,52 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("solver", {})["noise_sigma"] = args.noise_sigma
     if getattr(args, "method", None):
         overrides.setdefault("solver", {})["method"] = args.method
-    if getattr(args, "calibration", None):
+    if getattr(args, "calibration", None) is not None:
+        if not args.calibration.strip():
+            raise ConfigError("--calibration is empty; give a calibration file")
         overrides.setdefault("solver", {})["calibration"] = args.calibration
     return load_config(getattr(args, "config", None), overrides=overrides)
+
+
+def components_for(config: Config, n_frequencies: int, *, explicit: bool, no_solve: str) -> int:
+    """The most paths per pixel to decompose ``n_frequencies`` into.
+
+    K paths need 2K+1 frequencies.  A K that came from a flag (``explicit``) and
+    cannot be met is refused; the configured or default K is lowered to what the
+    frequencies allow, with a one-line notice on stderr.
+
+    Parameters
+    ----------
+    no_solve : str
+        How to go without decomposing, for the message (e.g. ``"pass --no-solve"``).
+
+    Raises
+    ------
+    SettingError
+        If K was given explicitly and needs more frequencies, or if there are fewer
+        than 3 frequencies (not even one path can be fitted).
+    """
+    k = int(config.solver.max_components)
+    n = int(n_frequencies)
+    if n >= 2 * k + 1:
+        return k
+    most = (n - 1) // 2
+    if most < 1:
+        raise SettingError(
+            f"{n} frequencies cannot be decomposed: one path needs 3 (2K+1); "
+            f"add frequencies or {no_solve}"
+        )
+    if explicit:
+        raise SettingError(
+            f"--max-components {k} needs at least {2 * k + 1} frequencies (2K+1), the sweep has {n}; "
+            f"use --max-components {most} or add frequencies"
+        )
+    print(
+        f"mpitof: {n} frequencies allow at most {most} path{'s' if most > 1 else ''} per pixel "
+        f"(K paths need 2K+1 frequencies); decomposing with K={most} instead of {k}",
+        file=sys.stderr,
+    )
+    return most
 
 
 def announce_device(config: Config, *, quiet: bool = False) -> None:
@@ -83,6 +130,7 @@ def stop_on_signals() -> Iterator[threading.Event]:
     previous: dict[int, Any] = {}
 
     def handler(signum: int, _frame: Any) -> None:
+        interrupts.last_signal = signum
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()
