@@ -212,5 +212,5 @@ def test_a_signal_while_the_decomposition_is_written_waits_for_the_write(tmp_pat
     assert "complete and decomposed (the decomposition was written in full)" in line
     sweep = load_sweep(tmp_path / "run.h5")
     assert sweep.complete and sweep.decomposition is not None
-    assert sweep.decomposition["depth"].shape[1:] == (120, 160)
+    assert sweep.decomposition["depth"].shape[:2] == (120, 160)
     assert not list(tmp_path.glob("*.tmp*"))

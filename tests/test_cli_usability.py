@@ -49,7 +49,7 @@ def test_the_readme_example_with_four_frequencies_lowers_k_and_says_so(tmp_path)
     ]
     sweep = load_sweep(tmp_path / "r.h5")
     assert sweep.complete and sweep.decomposition is not None
-    assert sweep.decomposition["depth"].shape[0] == 1
+    assert sweep.decomposition["depth"].shape[-1] == 1
     assert "K<=1" in proc.stdout
 
 
@@ -86,7 +86,7 @@ def test_solve_lowers_or_refuses_k_the_same_way(tmp_path):
     proc = mpitof("solve", "r.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "decomposing with K=1 instead of 3" in proc.stderr
-    assert load_sweep(tmp_path / "r.h5").decomposition["depth"].shape[0] == 1
+    assert load_sweep(tmp_path / "r.h5").decomposition["depth"].shape[-1] == 1
 
 
 @pytest.mark.slow
