@@ -29,8 +29,35 @@ def test_grid_of_a_subset_in_sweep_order() -> None:
     g = FrequencyGrid.from_frequencies(idx * BASE_FREQUENCY_HZ * (1 + 3e-5))
     assert (g.step, g.first_index, g.span) == (6, 4, 7)
     np.testing.assert_array_equal(g.positions, [6, 1, 2, 0, 3])
-    assert g.depth_range_m == pytest.approx(RANGE_M / 6)
-    assert g.rayleigh_m == pytest.approx(RANGE_M / 6 / 7)
+    # A common scale error is an exact alias: the range is c / (2 g f0 (1 + 3e-5)).
+    assert g.depth_range_m == pytest.approx(RANGE_M / 6 / (1 + 3e-5), rel=1e-12)
+    assert g.rayleigh_m == pytest.approx(g.depth_range_m / 7, rel=1e-12)
+    assert g.exact_aliases
+
+
+def test_period_of_read_back_frequencies_is_fitted() -> None:
+    """The PLL's frequencies are not multiples of one frequency: the period is the
+    least-squares shift that maps the model onto itself."""
+    f = pll_frequencies()
+    g = FrequencyGrid.from_frequencies(f)
+    nominal = FrequencyGrid.from_frequencies(nominal_frequencies())
+    assert nominal.theta_period == 2 * np.pi and nominal.exact_aliases
+    assert nominal.depth_range_m == pytest.approx(RANGE_M, rel=1e-15)
+    assert g.depth_range_m == pytest.approx(188.868, abs=1e-3)
+    assert not g.exact_aliases and 0.01 < g.alias_mismatch < 0.05
+    # No other shift maps the model closer onto itself.
+    nu = g.nu
+    def misfit(period: float) -> float:
+        r = period * nu - 2 * np.pi * g.index
+        return float(np.sum((r - r.mean()) ** 2))
+    for eps in (1e-6, -1e-6):
+        assert misfit(g.theta_period) < misfit(g.theta_period * (1 + eps))
+    # Moving a path one period up keeps its model to the mismatch, with the
+    # amplitude turned back by alias_phase.
+    theta = 0.3
+    e0 = np.exp(1j * theta * nu)
+    e1 = np.exp(1j * (theta + g.theta_period) * nu) * np.exp(-1j * g.alias_phase)
+    assert np.max(np.abs(np.angle(e1 / e0))) <= g.alias_mismatch + 1e-12
 
 
 def test_depth_theta_round_trip_wraps() -> None:

@@ -255,9 +255,10 @@ class _Output:
         kmax = res.theta.shape[0]
         present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
         theta = np.where(present, res.theta, 0.0)
-        period = grid.theta_period
-        turns = np.floor(theta / period)
-        a = res.a * np.exp(2j * math.pi * turns * grid.first_index / grid.step)
+        # Report every path in [0, P): a path moved by whole periods keeps its
+        # model (exactly on an exact grid, to alias_mismatch otherwise).
+        turns = np.floor(theta / grid.theta_period)
+        a = res.a * np.exp(1j * grid.alias_phase * turns)
         depth = grid.depth_from_theta(theta)
         var = inverse_diagonal(res.hessian)  # (K, A), of theta
         std = np.sqrt(0.5 * res.sigma2[None, :] * var) * grid.metres_per_radian

@@ -6,6 +6,17 @@ the spacing ``g * f0`` of the grid (``g`` the gcd of the index differences, so a
 subset of indices works: gaps, not starting at 1), the unambiguous depth range and
 the Rayleigh resolution.  The nominal grid serves the FFT stages; the actual
 frequencies serve the model fits.
+
+Read-back frequencies are not exact multiples of one frequency, so a phase
+``theta`` and its shift by the nominal period ``2 pi / g`` are two slightly
+different models.  The *period* of the grid is the shift that maps the model
+onto itself best: ``P`` minimising ``sum_n (P nu_n - 2 pi n / g - c)^2`` over
+``P`` and a constant ``c`` (which the complex amplitude absorbs).  On an exact
+grid ``nu_n = n`` it is ``2 pi / g``; on the emulated board's PLL frequencies it
+makes the range 188.868 m instead of the nominal 188.858 m.  What is left,
+``alias_mismatch``, is the largest phase error of a path moved by one period:
+where it is not negligible the solver tells the aliases apart by their residual
+under the exact model (:mod:`mpitof.solver.refine`).
 """
 
 from __future__ import annotations
@@ -50,6 +61,15 @@ class FrequencyGrid:
         ``(n - n_min) / g``: each frequency's place on the grid ``0 .. span - 1``.
     span : int
         Number of grid places from the smallest to the largest index.
+    theta_period : float
+        ``P``, the period of ``theta`` fitted to the actual frequencies, radians
+        (``2 pi / g`` on an exact grid).
+    alias_phase : float
+        Moving a path by one period down (``theta - P``) multiplies its amplitude
+        by ``exp(1j * alias_phase)`` (``2 pi n_min / g`` on an exact grid).
+    alias_mismatch : float
+        ``max_n |P nu_n - 2 pi n / g - c|``, radians: how far a path moved by one
+        period is from an exact alias (0 on an exact grid).
     """
 
     frequency_hz: np.ndarray
@@ -60,6 +80,9 @@ class FrequencyGrid:
     first_index: int
     positions: np.ndarray
     span: int
+    theta_period: float
+    alias_phase: float
+    alias_mismatch: float
 
     @classmethod
     def from_frequencies(
@@ -123,6 +146,7 @@ class FrequencyGrid:
         step = reduce(math.gcd, (int(v) for v in (n - n_min)), 0)
         positions = (n - n_min) // step
         span = int(positions.max()) + 1
+        period, phase, mismatch = _fit_period(nu, n, int(step))
         f.setflags(write=False)
         for arr in (n, nu, positions):
             arr.setflags(write=False)
@@ -135,6 +159,9 @@ class FrequencyGrid:
             first_index=n_min,
             positions=positions,
             span=span,
+            theta_period=period,
+            alias_phase=phase,
+            alias_mismatch=mismatch,
         )
 
     @property
@@ -144,18 +171,27 @@ class FrequencyGrid:
 
     @property
     def depth_range_m(self) -> float:
-        """Unambiguous depth range ``c / (2 g f0)``, metres: depths live in [0, this)."""
-        return SPEED_OF_LIGHT_M_S / (2.0 * self.step * self.base_frequency_hz)
+        """Unambiguous depth range, metres: depths live in [0, this).
+
+        ``theta_period * c / (4 pi f0)``: ``c / (2 g f0)`` on an exact grid, and
+        ``c / (2 g f0')`` with ``f0'`` the spacing fitted to the actual frequencies.
+        """
+        return self.theta_period * self.metres_per_radian
+
+    @property
+    def nominal_theta_period(self) -> float:
+        """Period of ``theta`` on the nominal grid, ``2 pi / g`` (the FFT's)."""
+        return 2.0 * math.pi / self.step
+
+    @property
+    def exact_aliases(self) -> bool:
+        """True when a path and its shift by one period are the same model (to 1e-9 rad)."""
+        return self.alias_mismatch <= 1e-9
 
     @property
     def rayleigh_m(self) -> float:
         """Rayleigh resolution ``c / (2 g f0 span)``, metres (2.45 m for n = 1..77)."""
         return self.depth_range_m / self.span
-
-    @property
-    def theta_period(self) -> float:
-        """Period of ``theta`` on the nominal grid, ``2 pi / g``, radians."""
-        return 2.0 * math.pi / self.step
 
     @property
     def metres_per_radian(self) -> float:
@@ -177,6 +213,29 @@ class FrequencyGrid:
         depth = wrapped * self.metres_per_radian
         # mod can return the period itself for tiny negative inputs.
         return np.where(depth >= self.depth_range_m, 0.0, depth)
+
+
+def _fit_period(nu: np.ndarray, n: np.ndarray, step: int) -> tuple[float, float, float]:
+    """``(P, alias_phase, alias_mismatch)``: the least-squares period of the model.
+
+    Fits ``P nu_n ~ 2 pi n / g + c``; exact (no rounding) when ``nu == n``.
+    """
+    nominal = 2.0 * math.pi / step
+    n_min = int(n.min())
+    if np.array_equal(nu, n):
+        return nominal, _wrap_phase(nominal * n_min), 0.0
+    target = nominal * (n - n_min).astype(np.float64)
+    x = nu - nu.mean()
+    period = float(np.dot(x, target - target.mean()) / np.dot(x, x))
+    c = float(np.mean(target - period * nu))
+    mismatch = float(np.max(np.abs(period * nu + c - target)))
+    # exp(1j (theta - P) nu_n) = exp(1j theta nu_n) exp(-1j P nu_n), and
+    # P nu_n ~ 2 pi (n - n_min) / g - c: the amplitude takes exp(-1j c).
+    return period, _wrap_phase(-c), mismatch
+
+
+def _wrap_phase(x: float) -> float:
+    return float(math.remainder(x, 2.0 * math.pi))
 
 
 def _positive_float(name: str, value: float) -> float:

@@ -7,6 +7,15 @@ Kaufman's (1975) Jacobian, damped Levenberg-Marquardt style so that a step is on
 taken when it lowers the residual energy.  A pixel leaves the active set as soon
 as its step falls below a small fraction of its own Cramer-Rao standard deviation,
 so later iterations only work on the pixels that still move.
+
+The actual frequencies are not exact multiples of one frequency, so a phase and
+its shift by the grid's period (:attr:`FrequencyGrid.theta_period`) are two
+slightly different models, and a fit started from the FFT can settle on the
+wrong one: a path at 0.3 m refined to the alias one period up fits 10 mm off
+with a residual far above the noise.  After the iterations every path that lies
+outside ``[0, P)`` or within ``ALIAS_MARGIN_RAYLEIGH`` of its ends is moved by one
+period towards the other end and refined again; the fit with the lower residual
+under the exact model is kept.
 """
 
 from __future__ import annotations
@@ -27,6 +36,8 @@ STEP_ABS_TOL = 1e-10
 #: A pixel leaves early only if the predicted reduction is below this fraction of
 #: its residual (see ``exit_above``).
 EXIT_PREDICTED_FRACTION = 0.25
+#: Paths this close to the ends of [0, P) (in Rayleigh widths) get their alias tried.
+ALIAS_MARGIN_RAYLEIGH = 0.05
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN = 1e-9
 _LAMBDA_GIVE_UP = 1e8
@@ -99,6 +110,7 @@ def refine(
     exit_above: np.ndarray | None = None,
     min_iter_before_exit: int = 0,
     record_history: bool = False,
+    aliases: bool = True,
 ) -> Refined:
     """Refine K components jointly for every pixel of a block.
 
@@ -122,6 +134,9 @@ def refine(
         residual: it needs more components, not more steps.
     record_history : bool, optional
         Keep the residual energy of every pixel after every iteration.
+    aliases : bool, optional
+        Try the alias one period away of every path near the ends of ``[0, P)``
+        and keep the better fit (default True; a no-op on an exact grid).
 
     Returns
     -------
@@ -133,7 +148,8 @@ def refine(
     :meth:`SweepModel.normal_equations`, caps the step at half a Rayleigh width,
     and accepts it only if the residual energy does not grow; ``lambda`` shrinks
     five-fold after an accepted step and grows ten-fold after a rejected one.  The
-    residual energy is therefore non-increasing from one iteration to the next.
+    residual energy is therefore non-increasing from one iteration to the next,
+    and the alias check only replaces a fit by one with a lower residual.
     """
     k, total = theta0.shape
     max_step = MAX_STEP_RAYLEIGH * model.grid.theta_period / model.grid.span
@@ -224,7 +240,7 @@ def refine(
     else:
         # Iteration cap: the pixels still active end unconverged.
         finish(np.ones(idx.size, dtype=bool), np.zeros(idx.size, dtype=bool), max_iter)
-    return Refined(
+    result = Refined(
         theta=out_theta,
         a=out_a,
         residual=out_res,
@@ -233,6 +249,52 @@ def refine(
         iterations=out_iter,
         converged=out_conv,
         history=history,
+    )
+    if aliases and not model.grid.exact_aliases:
+        result = _settle_aliases(model, block, result, noise, max_iter)
+    return result
+
+
+def _settle_aliases(
+    model: SweepModel, block: Block, ref: Refined, sigma2: np.ndarray | None, max_iter: int
+) -> Refined:
+    """Per path near the ends of [0, P): refine its alias one period away, keep the
+    lower residual."""
+    grid = model.grid
+    period = grid.theta_period
+    margin = ALIAS_MARGIN_RAYLEIGH * period / grid.span
+    best = ref
+    for i in range(ref.theta.shape[0]):
+        th = best.theta[i]
+        up = th < margin
+        down = th >= period - margin
+        sel = np.flatnonzero(up | down)
+        if sel.size == 0:
+            continue
+        theta0 = best.theta[:, sel].copy()
+        theta0[i] += np.where(up[sel], period, -period)
+        trial = refine(
+            model,
+            block.take(sel),
+            theta0,
+            sigma2=None if sigma2 is None else sigma2[sel],
+            max_iter=max_iter,
+            aliases=False,
+        )
+        gain = np.flatnonzero(trial.residual < best.residual[sel])
+        if gain.size:
+            best = best.put(sel[gain], trial.take(gain))
+    if best is ref:
+        return ref
+    return Refined(
+        theta=best.theta,
+        a=best.a,
+        residual=best.residual,
+        hessian=best.hessian,
+        gram=best.gram,
+        iterations=best.iterations,
+        converged=best.converged,
+        history=ref.history,
     )
 
 
