@@ -89,6 +89,10 @@ def test_estimated_noise_level_gives_the_same_counts(method: str) -> None:
     else:  # OMP's own leakage adds residual: it may keep an extra atom.
         assert np.mean(res.count >= counts) >= 0.99
     ok = res.count == counts
+    if method == "omp":
+        # At K atoms OMP's leakage stays in the residual (2x sigma for three paths
+        # at 25 dB); below K the estimate comes from the fit with one atom more.
+        ok &= res.count < 3
     np.testing.assert_allclose(np.median(res.noise_sigma[ok]), sigma, rtol=0.05)
 
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from mpitof.solver.detect import strongest_peak
 from mpitof.solver.model import Block, SweepModel
-from mpitof.solver.order import choose_order, threshold_factor
+from mpitof.solver.order import sigma2_from_residual, threshold_factor, within_noise_ahead
 from mpitof.solver.refine import Refined, concat_refined, refine
 from mpitof.solver.result import BlockResult
 
@@ -82,8 +82,10 @@ def solve_block(
     max_components : int
         K.
     sigma2 : (A,) float64 ndarray or None
-        Noise power ``E|n|^2`` per sample; None estimates it per pixel from the
-        residual of the largest fit (every pixel then goes up to K paths).
+        Noise power ``E|n|^2`` per sample; None estimates it per pixel, one stage
+        ahead: a pixel with k paths is judged against the noise left by its
+        (k+1)-path fit (:func:`mpitof.solver.order.within_noise_ahead`), so it
+        fits at most one path more than it reports.
     false_alarm : float
         False-alarm probability of the stopping rule.
     max_iter : int
@@ -97,6 +99,8 @@ def solve_block(
     Returns
     -------
     BlockResult
+        ``merged`` is set exactly where the returned fit is the refit after a
+        collapsed path was dropped and the data asked for that path.
     """
     size = block.size
     kmax = max_components
@@ -112,18 +116,19 @@ def solve_block(
     else:
         thr = None
         active = (cap >= 1) & (block.energy > 0.0)
-        # Every stage's fit, for the choice of order once sigma is estimated.
-        stages: list[BlockResult] = [out]
+        out.sigma2[:] = sigma2_from_residual(block.energy, block.count, np.zeros(size))
     idx = np.flatnonzero(active)
     theta_prev = np.zeros((0, idx.size))
     a_prev = np.zeros((0, idx.size), dtype=np.complex128)
-    last_stage = np.zeros(size, dtype=np.int64)
     for k in range(1, kmax + 1):
         if idx.size == 0:
             break
         sub = block.take(idx)
         s2 = None if not known else sigma2[idx]
-        exit_above = EXIT_FACTOR * thr[k][idx] if known and k < kmax else None
+        exit_above = None
+        if known and k < kmax:
+            # A pixel at its cap cannot take another path: let it converge.
+            exit_above = np.where(cap[idx] > k, EXIT_FACTOR * thr[k][idx], np.inf)
 
         def task(part: slice, sub=sub, s2=s2, exit_above=exit_above, tp=theta_prev, ap=a_prev):
             return _detect_and_refine(
@@ -137,9 +142,6 @@ def solve_block(
             )
 
         ref = concat_refined(_map_chunks(task, idx.size, chunk_pixels, pool))
-        target = out if known else BlockResult.empty(kmax, size)
-        if not known:
-            stages.append(target)
         if known:
             # A residual a little above the noise may be a local optimum, not a
             # missing path: re-detect each path against the others (cyclic
@@ -154,8 +156,22 @@ def solve_block(
 
                 better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
                 ref = ref.put(sel, better)
-        degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) if k > 1 else None
-        if degenerate is not None and degenerate.any():
+        done = np.zeros(idx.size, dtype=bool)
+        if not known:
+            # Is the (k-1)-path answer already stored within the noise that the
+            # k-path fit leaves?  Then it stands, and this stage was a look-ahead.
+            enough, s2_ahead = within_noise_ahead(
+                out.residual[idx], ref.residual, sub.count, k, false_alarm
+            )
+            stay = np.flatnonzero(enough)
+            out.sigma2[idx[stay]] = sigma2_from_residual(
+                out.residual[idx[stay]], sub.count[stay], np.full(stay.size, k - 1)
+            )
+            done |= enough
+        degenerate = np.zeros(idx.size, dtype=bool)
+        if k > 1:
+            degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) & ~done
+        if degenerate.any():
             sel = np.flatnonzero(degenerate)
             fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
             fix_block = sub.take(sel)
@@ -169,26 +185,28 @@ def solve_block(
 
             ref2 = concat_refined(_map_chunks(refit, sel.size, chunk_pixels, pool))
             where = idx[sel]
-            previous = out if known else stages[k - 1]
-            previous.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
+            out.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
             out.merged[where] = True
-            last_stage[where] = k - 1
-        ok = np.ones(idx.size, dtype=bool) if degenerate is None else ~degenerate
-        target.store(
-            idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],
-            ref.converged[ok],
+            if not known:
+                out.sigma2[where] = s2_ahead[sel]
+            done |= degenerate
+        fits = np.flatnonzero(~done)
+        out.store(
+            idx[fits], ref.theta[:, fits], ref.a[:, fits], ref.residual[fits],
+            ref.hessian[:, :, fits], ref.converged[fits],
         )
-        last_stage[idx[ok]] = k
-        done = ~ok | (cap[idx] <= k)
+        if not known:
+            out.sigma2[idx[fits]] = sigma2_from_residual(
+                ref.residual[fits], sub.count[fits], np.full(fits.size, k)
+            )
+        done |= cap[idx] <= k
         if known:
             done |= ref.residual <= thr[k][idx]
         keep = ~done
         idx = idx[keep]
         theta_prev = ref.theta[:, keep]
         a_prev = ref.a[:, keep]
-    if known:
-        return out
-    return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+    return out
 
 
 def _detect_and_refine(

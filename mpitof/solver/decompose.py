@@ -178,24 +178,36 @@ def decompose(
         zb = flat[start:stop]  # a view: never written to
         if zb.dtype != np.complex128:
             zb = zb.astype(np.complex128)
-        if h is not None:
-            zb = zb / h
         valid = np.isfinite(zb).all(axis=1)
         keep = None
         if excl is not None:
             ex = excl[start:stop]
             if ex.any():
                 keep = ~ex
-        rows = np.flatnonzero(valid)
+        # Each pixel is solved at unit scale (a power of two, so exactly), and
+        # its amplitudes, residual and noise are scaled back: the answer does not
+        # depend on the units of z, from 1e-300 to 1e300.
+        scale = _unit_scale(zb, keep, valid)
+        with np.errstate(invalid="ignore"):  # inf in invalid pixels
+            zb = zb / scale[:, None]
+            if h is not None:
+                zb = zb / h
+                second = _unit_scale(zb, keep, valid)
+                zb = zb / second[:, None]
+                scale = scale * second
         if keep is not None:
             valid &= keep.any(axis=1)
-            rows = np.flatnonzero(valid)
+        # Fewer than 3 samples (2K + 1 for one path) cannot be judged at all.
+        used = np.full(valid.shape, n_freq) if keep is None else keep.sum(axis=1)
+        valid &= used >= 3
+        rows = np.flatnonzero(valid)
+        if keep is not None:
             keep = keep[rows]
         out.invalid[start:stop] = ~valid
         if rows.size == 0:
             return
         blk = Block.build(model, zb if rows.size == zb.shape[0] else zb[rows], keep)
-        s2 = None if sigma is None else sigma[start:stop][rows] ** 2
+        s2 = None if sigma is None else (sigma[start:stop][rows] / scale[rows]) ** 2
         if method == "auto":
             res = auto.solve_block(
                 model, blk, kmax, sigma2=s2, false_alarm=fa, max_iter=iters, pool=pool
@@ -204,7 +216,7 @@ def decompose(
             res = omp.solve_block(
                 model, blk, kmax, sigma2=s2, false_alarm=fa, columns=columns, workers=1
             )
-        out.put(start + rows, res, grid, blk)
+        out.put(start + rows, res, grid, scale[rows])
 
     starts = range(0, n_pix, block)
     try:
@@ -251,7 +263,10 @@ class _Output:
         self.invalid = np.zeros(n_pix, dtype=bool)
         self.converged = np.ones(n_pix, dtype=bool)
 
-    def put(self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, blk: Block) -> None:
+    def put(
+        self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, scale: np.ndarray
+    ) -> None:
+        """Store a block's results for pixels ``where``, solved at ``z / scale``."""
         kmax = res.theta.shape[0]
         present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
         theta = np.where(present, res.theta, 0.0)
@@ -270,12 +285,14 @@ class _Output:
         phase = np.where(present, np.angle(a), np.nan)[order, cols]
         std = np.where(present, std, np.nan)[order, cols]
         self.depth[where] = depth.T
-        self.amplitude[where] = amp.T
         self.phase[where] = phase.T
         self.depth_std[where] = std.T
         self.count[where] = res.count
-        self.residual[where] = np.maximum(res.residual, 0.0)
-        self.sigma[where] = np.sqrt(res.sigma2)
+        # Squared units may leave the float range: inf or 0, as the arithmetic has it.
+        with np.errstate(over="ignore", under="ignore"):
+            self.amplitude[where] = amp.T * scale[:, None]
+            self.residual[where] = np.maximum(res.residual, 0.0) * scale**2
+            self.sigma[where] = np.sqrt(res.sigma2) * scale
         self.merged[where] = res.merged
         self.converged[where] = res.converged
         if kmax > 1:
@@ -291,7 +308,8 @@ class _Output:
         def shaped(x: np.ndarray, last: bool) -> np.ndarray:
             shape = pix_shape + ((kmax,) if last else ())
             if x.dtype.kind == "f":
-                x = x.astype(self.dtype, copy=False)
+                with np.errstate(over="ignore", under="ignore"):
+                    x = x.astype(self.dtype, copy=False)
             return x.reshape(shape)
 
         if self.dtype != np.float64:
@@ -318,6 +336,17 @@ class _Output:
             depth_range_m=grid.depth_range_m,
             rayleigh_m=grid.rayleigh_m,
         )
+
+
+def _unit_scale(z: np.ndarray, keep: np.ndarray | None, valid: np.ndarray) -> np.ndarray:
+    """Per pixel, the power of two ``s`` that brings the largest used ``|Re|, |Im|``
+    of ``z`` into [1, 2) (1 for all-zero or invalid pixels)."""
+    with np.errstate(invalid="ignore"):
+        mag = np.fmax(np.abs(z.real), np.abs(z.imag))
+    use = valid[:, None] if keep is None else valid[:, None] & keep
+    peak = np.where(use, mag, 0.0).max(axis=1, initial=0.0)
+    exponent = np.frexp(peak)[1]  # peak in [2^(e-1), 2^e)
+    return np.where(peak > 0.0, np.ldexp(1.0, exponent - 1), 1.0)
 
 
 # -- checks -------------------------------------------------------------------------

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.fft
 
 from mpitof.solver.model import Block, SweepModel
-from mpitof.solver.order import choose_order, threshold_factor
+from mpitof.solver.order import sigma2_from_residual, threshold_factor, within_noise_ahead
 from mpitof.solver.result import BlockResult
 from mpitof.solver.smallsolve import solve_hermitian
 
@@ -57,9 +57,9 @@ def solve_block(
     max_components : int
         K, the largest support.
     sigma2 : (A,) float64 ndarray or None
-        Noise power per sample; None runs K atoms for every pixel and picks the
-        order afterwards from the pixel's own residual (see
-        :func:`mpitof.solver.order.choose_order`).
+        Noise power per sample; None judges each pixel's k atoms against the
+        noise its (k+1)-atom fit leaves (see
+        :func:`mpitof.solver.order.within_noise_ahead`).
     false_alarm : float
         False-alarm probability of the stopping rule.
     columns : int, optional
@@ -93,11 +93,10 @@ def solve_block(
         active = (cap >= 1) & (block.energy > thr[0])
     else:
         active = (cap >= 1) & (block.energy > 0.0)
-        stages = [out]
+        out.sigma2[:] = sigma2_from_residual(block.energy, block.count, np.zeros(size))
     support = np.zeros((kmax, size), dtype=np.int64)
     resid = zw * root_w  # the FFT correlates sqrt(w2) * (whitened residual)
     idx = np.flatnonzero(active)
-    last_stage = np.zeros(size, dtype=np.int64)
     for k in range(1, kmax + 1):
         if idx.size == 0:
             break
@@ -117,20 +116,31 @@ def solve_block(
         # exp(1j m phi) = exp(-1j n_min theta) exp(1j n theta): amplitude of the model.
         a = coef * np.exp(-1j * grid.first_index * theta)
         sub = block.take(idx)
-        ev = model.evaluate(sub, theta)
-        hess, _ = model.normal_equations(ev)
-        target = out if known else BlockResult.empty(kmax, size)
+        done = np.zeros(idx.size, dtype=bool)
         if not known:
-            stages.append(target)
-        target.store(idx, theta, a, residual, hess, np.ones(idx.size, dtype=bool))
-        last_stage[idx] = k
-        done = cap[idx] <= k
+            enough, s2_ahead = within_noise_ahead(
+                out.residual[idx], residual, sub.count, k, false_alarm
+            )
+            # The on-grid fit leaks: its own residual holds more than the noise,
+            # the next atom's takes most of that leakage out.
+            out.sigma2[idx[enough]] = s2_ahead[enough]
+            done |= enough
+        fits = np.flatnonzero(~done)
+        ev = model.evaluate(sub.take(fits), theta[:, fits])
+        hess, _ = model.normal_equations(ev)
+        out.store(
+            idx[fits], theta[:, fits], a[:, fits], residual[fits], hess,
+            np.ones(fits.size, dtype=bool),
+        )
+        if not known:
+            out.sigma2[idx[fits]] = sigma2_from_residual(
+                residual[fits], sub.count[fits], np.full(fits.size, k)
+            )
+        done |= cap[idx] <= k
         if known:
             done |= residual <= thr[k][idx]
         idx = idx[~done]
-    if known:
-        return out
-    return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+    return out
 
 
 def _best_atoms(resid: np.ndarray, columns: int, workers: int) -> np.ndarray:

@@ -17,9 +17,10 @@ probability).  For N = 77 this is ``eps0 = 1.39 N sigma^2`` at k = 0 and
 asymptotic (local linearisation of the fit); the measured rates match it (see
 ``tests/test_solver_order.py``).
 
-When no noise level is given, each pixel's own residual after the largest fit
-stands in for it (:func:`sigma2_from_residual`), which turns the rule into a
-likelihood-ratio test against the largest model.
+When no noise level is given, each pixel's k-path fit is judged against the
+noise its own (k+1)-path fit leaves (:func:`within_noise_ahead`): a
+likelihood-ratio test one stage ahead, which costs one stage per pixel and does
+not depend on ``max_components``.
 
 Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB):
 
@@ -102,58 +103,44 @@ def sigma2_from_residual(residual: np.ndarray, samples: np.ndarray, paths: np.nd
     return np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
 
 
-def choose_order(
-    stages: list[BlockResult],
-    last_stage: np.ndarray,
+def within_noise_ahead(
+    previous: np.ndarray,
+    residual: np.ndarray,
     samples: np.ndarray,
-    energy: np.ndarray,
+    paths: int,
     false_alarm: float,
-    merged: np.ndarray,
-) -> BlockResult:
-    """Pick each pixel's order once sigma is estimated from its largest fit.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unknown noise: is the ``(paths - 1)``-path fit within the noise that the
+    ``paths``-path fit leaves?
 
     Parameters
     ----------
-    stages : list of BlockResult
-        ``stages[k]`` holds every pixel's k-path fit (k = 0 .. K).
-    last_stage : (A,) int ndarray
-        Largest k fitted per pixel.
+    previous : (A,) float64 ndarray
+        Residual energy of the ``paths - 1``-path fit (``||z||^2`` for 0 paths).
+    residual : (A,) float64 ndarray
+        Residual energy of the ``paths``-path fit.
     samples : (A,) int ndarray
         Samples used per pixel.
-    energy : (A,) float64 ndarray
-        ``||z||^2`` per pixel.
+    paths : int
+        k >= 1.
     false_alarm : float
-    merged : (A,) bool ndarray
 
     Returns
     -------
-    BlockResult
-        The smallest k whose residual is within ``eps0(k)``, with
-        ``sigma^2 = sigma2_from_residual`` of the largest fit.
+    enough : (A,) bool ndarray
+        ``previous <= sigma2 * eps0(k - 1) / sigma^2``.
+    sigma2 : (A,) float64 ndarray
+        ``sigma2_from_residual(residual, samples, paths)``.
+
+    Notes
+    -----
+    This is a likelihood-ratio test of k - 1 against k paths with the noise
+    judged from the larger fit, one stage ahead: a pixel never fits more than one
+    path beyond the order it reports, whatever ``max_components`` is.  Judging
+    the noise from a fit of many more paths than the scene holds would shrink it
+    (each extra path takes the largest noise peak), and the count would grow with
+    ``max_components``.
     """
-    size = energy.size
-    kmax = len(stages) - 1
-    res = np.stack([s.residual for s in stages])  # (K+1, A)
-    cols = np.arange(size)
-    sigma2 = sigma2_from_residual(res[last_stage, cols], samples, last_stage)
-    chosen = last_stage.copy()
-    for k in range(kmax, -1, -1):
-        ok = (k <= last_stage) & (res[k] <= sigma2 * threshold_factor(samples, k, false_alarm))
-        chosen = np.where(ok, k, chosen)
-    out = BlockResult.empty(stages[0].theta.shape[0], size)
-    out.residual[:] = energy
-    for k, stage in enumerate(stages):
-        where = np.flatnonzero(chosen == k)
-        if where.size == 0 or k == 0:
-            continue
-        out.store(
-            where,
-            stage.theta[:k, where],
-            stage.a[:k, where],
-            stage.residual[where],
-            stage.hessian[:k, :k, where],
-            stage.converged[where],
-        )
-    out.sigma2[:] = sigma2
-    out.merged[:] = merged
-    return out
+    sigma2 = sigma2_from_residual(residual, samples, np.full(np.shape(residual), paths))
+    limit = sigma2 * threshold_factor(samples, paths - 1, false_alarm)
+    return np.asarray(previous) <= limit, sigma2
