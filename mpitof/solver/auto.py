@@ -37,9 +37,9 @@ from concurrent.futures import Executor
 
 import numpy as np
 
-from mpitof.solver.detect import strongest_peak
+from mpitof.solver.detect import fft_length, peak_power, strongest_peak
 from mpitof.solver.model import Block, SweepModel
-from mpitof.solver.order import sigma2_from_residual, threshold_factor, within_noise_ahead
+from mpitof.solver.order import sigma2_from_residual, threshold_factor, whiteness_threshold
 from mpitof.solver.refine import Refined, concat_refined, refine
 from mpitof.solver.result import BlockResult
 
@@ -82,10 +82,10 @@ def solve_block(
     max_components : int
         K.
     sigma2 : (A,) float64 ndarray or None
-        Noise power ``E|n|^2`` per sample; None estimates it per pixel, one stage
-        ahead: a pixel with k paths is judged against the noise left by its
-        (k+1)-path fit (:func:`mpitof.solver.order.within_noise_ahead`), so it
-        fits at most one path more than it reports.
+        Noise power ``E|n|^2`` per sample; None stops a pixel at k paths once
+        its k-path residual is white (:func:`mpitof.solver.order.whiteness_threshold`)
+        and reports the noise that residual holds, so no pixel fits more paths
+        than it reports.
     false_alarm : float
         False-alarm probability of the stopping rule.
     max_iter : int
@@ -115,8 +115,12 @@ def solve_block(
         active = (cap >= 1) & (block.energy > thr[0])
     else:
         thr = None
-        active = (cap >= 1) & (block.energy > 0.0)
         out.sigma2[:] = sigma2_from_residual(block.energy, block.count, np.zeros(size))
+        active = (cap >= 1) & (block.energy > 0.0)
+        lit = np.flatnonzero(active)
+        # Dark: the sweep itself is white.
+        dark = _white(model, block.take(lit), None, None, block.energy[lit], false_alarm)
+        active[lit[dark]] = False
     idx = np.flatnonzero(active)
     theta_prev = np.zeros((0, idx.size))
     a_prev = np.zeros((0, idx.size), dtype=np.complex128)
@@ -157,20 +161,9 @@ def solve_block(
                 better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
                 ref = ref.put(sel, better)
         done = np.zeros(idx.size, dtype=bool)
-        if not known:
-            # Is the (k-1)-path answer already stored within the noise that the
-            # k-path fit leaves?  Then it stands, and this stage was a look-ahead.
-            enough, s2_ahead = within_noise_ahead(
-                out.residual[idx], ref.residual, sub.count, k, false_alarm
-            )
-            stay = np.flatnonzero(enough)
-            out.sigma2[idx[stay]] = sigma2_from_residual(
-                out.residual[idx[stay]], sub.count[stay], np.full(stay.size, k - 1)
-            )
-            done |= enough
         degenerate = np.zeros(idx.size, dtype=bool)
         if k > 1:
-            degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) & ~done
+            degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual)
         if degenerate.any():
             sel = np.flatnonzero(degenerate)
             fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
@@ -188,7 +181,9 @@ def solve_block(
             out.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
             out.merged[where] = True
             if not known:
-                out.sigma2[where] = s2_ahead[sel]
+                out.sigma2[where] = sigma2_from_residual(
+                    ref2.residual, fix_block.count, np.full(sel.size, k - 1)
+                )
             done |= degenerate
         fits = np.flatnonzero(~done)
         out.store(
@@ -202,6 +197,13 @@ def solve_block(
         done |= cap[idx] <= k
         if known:
             done |= ref.residual <= thr[k][idx]
+        else:
+            open_ = np.flatnonzero(~done)
+            white = _white(
+                model, sub.take(open_), ref.theta[:, open_], ref.a[:, open_],
+                ref.residual[open_], false_alarm,
+            )
+            done[open_[white]] = True
         keep = ~done
         idx = idx[keep]
         theta_prev = ref.theta[:, keep]
@@ -234,6 +236,29 @@ def _detect_and_refine(
         exit_above=exit_above,
         min_iter_before_exit=MIN_ITER_BEFORE_EXIT,
     )
+
+
+def _white(
+    model: SweepModel,
+    block: Block,
+    theta: np.ndarray | None,
+    a: np.ndarray | None,
+    residual: np.ndarray,
+    false_alarm: float,
+) -> np.ndarray:
+    """Pixels whose residual (of the exact model with ``theta``, ``a``; energy
+    ``residual``) is white noise."""
+    if block.size == 0:
+        return np.zeros(0, dtype=bool)
+    paths = 0 if theta is None else theta.shape[0]
+    resid = block.z if paths == 0 else model.residual_vectors(block, theta, a)
+    energy = np.maximum(residual, 0.0)
+    if model.weighted:
+        resid = resid * np.sqrt(model.w2)[:, None]
+    peak = peak_power(model, resid) / np.maximum(block.count, 1)
+    s2 = sigma2_from_residual(energy, block.count, np.full(block.size, paths))
+    u = whiteness_threshold(block.count, paths, fft_length(model.grid.span), false_alarm)
+    return peak <= u * s2
 
 
 def _polish(

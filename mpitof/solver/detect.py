@@ -60,3 +60,28 @@ def strongest_peak(
     offset = np.clip(offset, -0.5, 0.5)
     phi = (2.0 * math.pi / length) * (peak + offset)
     return np.mod(phi, 2.0 * math.pi) / model.grid.step
+
+
+def peak_power(model: SweepModel, residual: np.ndarray, *, oversampling: int = OVERSAMPLING) -> np.ndarray:
+    """Largest periodogram value ``max_phi |sum_m r_m exp(-1j m phi)|^2`` per pixel.
+
+    Parameters
+    ----------
+    model : SweepModel
+    residual : (width, A) complex128 ndarray
+        Whitened residual on the grid places (zero where unused).
+    oversampling : int, optional
+        FFT points per grid place.
+
+    Returns
+    -------
+    power : (A,) float64 ndarray
+        Over the :func:`fft_length` points of the zero-padded FFT; for white noise
+        of power sigma^2 on N samples each point has mean ``N sigma^2``.
+    """
+    span = model.grid.span
+    rows = np.ascontiguousarray(residual[:span].T)
+    spec = scipy.fft.fft(rows, n=fft_length(span, oversampling), axis=1)
+    power = spec.real**2
+    power += spec.imag**2
+    return power.max(axis=1, initial=0.0)

@@ -17,10 +17,15 @@ probability).  For N = 77 this is ``eps0 = 1.39 N sigma^2`` at k = 0 and
 asymptotic (local linearisation of the fit); the measured rates match it (see
 ``tests/test_solver_order.py``).
 
-When no noise level is given, each pixel's k-path fit is judged against the
-noise its own (k+1)-path fit leaves (:func:`within_noise_ahead`): a
-likelihood-ratio test one stage ahead, which costs one stage per pixel and does
-not depend on ``max_components``.
+When no noise level is given, a pixel stops at k paths when the residual of its
+k-path fit is white: no periodogram value stands out of the noise level that the
+residual itself gives (:func:`whiteness_threshold`, Fisher's g-test at the same
+false-alarm rate).  That costs no fit beyond the answer, and it does not depend
+on ``max_components``.  It tells paths from noise while the strongest path left
+holds more than about 1/6 of the residual energy (up to 5 paths of equal
+strength).  The OMP baseline, whose on-grid residual is never white at high SNR,
+judges k atoms against the noise its (k+1)-atom fit leaves instead
+(:func:`within_noise_ahead`).
 
 Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB):
 
@@ -101,6 +106,45 @@ def sigma2_from_residual(residual: np.ndarray, samples: np.ndarray, paths: np.nd
     """
     dof = np.maximum(np.asarray(samples) - 1.5 * np.asarray(paths), 0.5)
     return np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
+
+
+def whiteness_threshold(
+    samples: np.ndarray, paths: int, points: int, false_alarm: float
+) -> np.ndarray:
+    """Largest ``peak / sigma_hat^2`` of a white residual (unknown noise level).
+
+    ``peak`` is the largest of ``points`` periodogram values of a k-path
+    residual divided by the samples used, ``sigma_hat^2 = residual / (N - 1.5 k)``
+    with ``d = 2N - 3k`` degrees of freedom.  For white noise each value is
+    ``sigma^2 Exp(1)`` at most, so by the union bound over the points
+
+    .. math::
+
+        P(\\mathrm{peak} / \\hat\\sigma^2 > u) \\le L\\, E[e^{-u \\chi^2_d / d}]
+        = L (1 + 2u/d)^{-d/2},
+
+    and ``u = d/2 ((L / p_fa)^{2/d} - 1)`` keeps the probability of a spurious
+    path below ``p_fa`` (Fisher's g-test, with the estimated noise's own spread).
+
+    Parameters
+    ----------
+    samples : (A,) int ndarray
+        Samples N used per pixel.
+    paths : int
+        k, paths fitted.
+    points : int
+        L, periodogram points searched.
+    false_alarm : float
+
+    Returns
+    -------
+    u : (A,) float64 ndarray
+        inf where ``d < 2`` (nothing to judge the noise by).
+    """
+    d = 2.0 * np.asarray(samples, dtype=np.float64) - 3.0 * paths
+    safe = np.maximum(d, 2.0)
+    u = 0.5 * safe * np.expm1((2.0 / safe) * np.log(points / false_alarm))
+    return np.where(d >= 2.0, u, np.inf)
 
 
 def within_noise_ahead(
