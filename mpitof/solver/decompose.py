@@ -187,7 +187,7 @@ def decompose(
         # Each pixel is solved at unit scale (a power of two, so exactly), and
         # its amplitudes, residual and noise are scaled back: the answer does not
         # depend on the units of z, from 1e-300 to 1e300.
-        scale = _unit_scale(zb, keep, valid)
+        scale = _unit_scale(zb, keep, valid, None if sigma is None else sigma[start:stop])
         with np.errstate(invalid="ignore"):  # inf in invalid pixels
             zb = zb / scale[:, None]
             if h is not None:
@@ -291,7 +291,7 @@ class _Output:
         # Squared units may leave the float range: inf or 0, as the arithmetic has it.
         with np.errstate(over="ignore", under="ignore"):
             self.amplitude[where] = amp.T * scale[:, None]
-            self.residual[where] = np.maximum(res.residual, 0.0) * scale**2
+            self.residual[where] = np.maximum(res.residual, 0.0) * scale * scale
             self.sigma[where] = np.sqrt(res.sigma2) * scale
         self.merged[where] = res.merged
         self.converged[where] = res.converged
@@ -338,13 +338,17 @@ class _Output:
         )
 
 
-def _unit_scale(z: np.ndarray, keep: np.ndarray | None, valid: np.ndarray) -> np.ndarray:
+def _unit_scale(
+    z: np.ndarray, keep: np.ndarray | None, valid: np.ndarray, sigma: np.ndarray | None = None
+) -> np.ndarray:
     """Per pixel, the power of two ``s`` that brings the largest used ``|Re|, |Im|``
-    of ``z`` into [1, 2) (1 for all-zero or invalid pixels)."""
+    of ``z`` (or the noise level, if larger) into [1, 2); 1 where both are 0."""
     with np.errstate(invalid="ignore"):
         mag = np.fmax(np.abs(z.real), np.abs(z.imag))
     use = valid[:, None] if keep is None else valid[:, None] & keep
     peak = np.where(use, mag, 0.0).max(axis=1, initial=0.0)
+    if sigma is not None:
+        peak = np.where(valid, np.maximum(peak, sigma), 0.0)
     exponent = np.frexp(peak)[1]  # peak in [2^(e-1), 2^e)
     return np.where(peak > 0.0, np.ldexp(1.0, exponent - 1), 1.0)
 
