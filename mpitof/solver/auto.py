@@ -6,14 +6,17 @@ For each block of pixels, stage k (k = 1 .. K):
 1. the strongest path left in the residual of the (k-1)-path fit is found by a
    zero-padded FFT on the nominal grid (:mod:`mpitof.solver.detect`);
 2. all k paths are refined jointly, off the grid and with the actual
-   frequencies, by variable projection (:mod:`mpitof.solver.refine`).  A pixel
+   frequencies, by variable projection (:mod:`mpitof.solver.refine`; a path near
+   either end of the range is also fitted at its alias, and the lower residual
+   wins).  A pixel
    whose residual the Gauss-Newton model predicts to stay well above the noise
    leaves the stage at once (it needs another path, not more steps);
 3. a pixel whose residual is slightly above the noise may sit in a local optimum:
    each of its paths is re-detected against the others (cyclic re-detection) and
    the best fit kept;
-4. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`) stops
-   with k paths and leaves the active set; the others go on to stage k + 1,
+4. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`; with
+   the noise level unknown, whose residual is white) stops with k paths and
+   leaves the active set; the others go on to stage k + 1,
    regrouped into full chunks so that later stages work on dense batches.
 
 This is Newtonized orthogonal matching pursuit (Mamandipoor, Ramasamy & Madhow,
@@ -27,7 +30,7 @@ Trans. ASSP 37(5), 1989), which the on-grid OMP of the paper cannot.
 Two paths that the fit drives onto each other (closer than
 ``MERGE_RAYLEIGH`` Rayleigh widths, or cancelling each other) are not resolvable
 from the data: the weaker is dropped, the pixel is refitted with one path fewer and
-flagged ``merged``.
+flagged ``merged`` (the data asked for the path: it was not within the noise).
 """
 
 from __future__ import annotations

@@ -65,9 +65,10 @@ def decompose(
         ``sqrt(E|n|^2)``, the RMS of the complex noise per sample, in the units of
         ``z`` (sqrt(2) times the standard deviation of its real part), >= 0;
         scalar or per pixel.  From raw counts use :func:`estimate_noise_sigma`.
-        None (default) estimates it per pixel from the residual of the K-path fit,
-        which costs every pixel the full K paths.  0 means "no noise": paths are
-        added up to K.
+        None (default): a pixel stops once the residual of its fit is white
+        noise (Fisher's g-test at ``false_alarm``), and the noise level is
+        estimated from that residual; no pixel fits more paths than it reports.
+        0 means "no noise": paths are added up to K.
     calibration : (F,) array_like of complex, optional
         System response ``h(f)``; ``z`` is divided by it.  Finite and nonzero.
         ``noise_sigma`` stays the noise of ``z`` before the division: the fit
@@ -113,26 +114,38 @@ def decompose(
         z(f_n) = \\sum_{k=1}^{K} a_k \\exp(+j 4 \\pi f_n d_k / c) + n_n,
 
     with complex white noise ``n`` of power ``sigma^2 = E|n_n|^2``.  Depths live on
-    ``[0, c / (2 g f0))``, g the gcd of the index differences.  A pixel stops at k
-    paths when its residual energy is within ``eps0(k)``, the ``1 - false_alarm``
-    quantile of the noise-only residual (:mod:`mpitof.solver.order`); a pixel with
-    ``||z||^2 <= eps0(0)`` is dark (count 0).  ``depth_std`` is
+    ``[0, depth_range_m)``: ``c / (2 g f0)`` on an exact grid (g the gcd of the
+    index differences), and on read-back frequencies the range of the period
+    fitted to them (:class:`FrequencyGrid`); the model is always the exact one
+    of the actual frequencies, and a path near either end of the range is fitted
+    at both of its aliases and kept at the one with the lower residual.  A pixel
+    stops at k paths when its residual energy is within ``eps0(k)``, the
+    ``1 - false_alarm`` quantile of the noise-only residual
+    (:mod:`mpitof.solver.order`); a pixel with ``||z||^2 <= eps0(0)`` is dark
+    (count 0).  ``depth_std`` is
     ``sqrt(sigma^2 / 2 [Re D^H (I - P) D]^-1_kk)``, the Cramer-Rao standard deviation
     with the amplitudes as nuisance parameters, evaluated at the estimate.
 
     dtype policy: complex128 is the default; complex64 input is solved in float64
     and returned as float32; real or integer input is an error (use
-    :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel marks the
-    pixel ``invalid`` (count 0); the other pixels are solved.  Results are
+    :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel, or fewer
+    than 3 usable samples, marks the pixel ``invalid`` (count 0); the other
+    pixels are solved.  Each pixel is solved at unit scale (divided by a power of
+    two near its largest sample) and scaled back, so the answer does not depend
+    on the units of ``z``: from 1e-300 to 1e300 in float64, over the whole
+    complex64 range, counts, depths, phases and flags are the same and the
+    amplitudes and noise levels scale with ``z``.  The residual, in squared
+    units, saturates to inf (or 0) where its value leaves the float range
+    (``|z|`` beyond about 1e154 in float64, 1e19 in float32).  Results are
     deterministic: bit-identical for any ``workers``, and equal to rounding
     (~1e-12) for other ``block_pixels``.
 
     Cost follows the scene: dark pixels stop before any fit, and a pixel leaves the
     working set as soon as its residual is within the noise, so a frame of mostly
-    single-path pixels costs a fraction of an all-three-path frame.  With
-    ``noise_sigma=None`` every pixel goes to K paths (the noise is judged from the
-    K-path residual), and the order is chosen afterwards: pass
-    ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
+    single-path pixels costs a fraction of an all-three-path frame, with the
+    noise level given or not.  A given noise level is still cheaper (a pixel
+    far from its last path leaves a refinement early) and more sensitive to weak
+    paths: pass ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
     """
     z = _check_z(z)
     grid = FrequencyGrid.from_frequencies(

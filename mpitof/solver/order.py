@@ -27,17 +27,21 @@ strength).  The OMP baseline, whose on-grid residual is never white at high SNR,
 judges k atoms against the noise its (k+1)-atom fit leaves instead
 (:func:`within_noise_ahead`).
 
-Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB):
+Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB, PLL
+frequencies, paths 1.5 Rayleigh widths apart):
 
-=============================  ==================  =================
+=============================  ==================  ==================
                                sigma given         sigma estimated
-=============================  ==================  =================
-spurious path (0, 1, 2 paths)  0.08, 0.07, 0.13 %  0 of 60,000
-weak 2nd path found, -6 dB     17 %                26 %
-weak 2nd path found, -3 dB     74 %                95 %
+=============================  ==================  ==================
+spurious path (0, 1, 2 paths)  0.11, 0.08, 0.11 %  0.005, 0, 0.02 %
+weak 2nd path found, -6 dB     16 %                70 %
+weak 2nd path found, -3 dB     75 %                100 %
 weak 2nd path found, 0 dB      100 %               100 %
-=============================  ==================  =================
+=============================  ==================  ==================
 
+The g-test is the more sensitive of the two for one weak path: it looks for the
+path's peak, where the energy test waits for its energy to stand out of the sum
+of all the noise.
 (dB: per-sample SNR ``|a|^2 / sigma^2`` of the weak path beside one at 20 dB.)
 """
 

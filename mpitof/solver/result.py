@@ -32,28 +32,36 @@ class Decomposition:
         Residual energy ``sum_f |z - model|^2`` over the samples used (with a
         calibration h: ``sum_f |z - h model|^2``, in the units of the raw ``z``);
         the energy ``||z||^2`` for pixels without paths; NaN for invalid pixels.
+        inf (or 0) where the value leaves the float range (``|z|`` past about
+        1e154 in float64, 1e19 in float32); everything else is scale-free.
     depth_std : (..., K) float ndarray
         One-sigma depth uncertainty, metres, from the Fisher information at the
         estimate (all paths and amplitudes jointly); NaN where absent.
     noise_sigma : (...) float ndarray
         The noise level used: ``sqrt(E|n|^2)`` per sample, in the units of ``z``
-        (given, or estimated from the pixel's residual).
+        (given, or estimated from the residual of the pixel's reported fit).
     merged : (...) bool ndarray
-        Two fitted paths collapsed onto each other (closer than a tenth of the
-        Rayleigh width, or cancelling); the weaker was dropped.
+        The reported fit is one path short of what the data asked for: the fit
+        with one path more collapsed (two paths closer than a tenth of the
+        Rayleigh width, or cancelling), and the weaker was dropped.  Never set
+        on a pixel whose reported fit is within the noise.
     unresolved : (...) bool ndarray
         Two reported paths are closer than the Rayleigh width (``rayleigh_m``):
         their depths are the best fit but strongly correlated (see ``depth_std``).
     invalid : (...) bool ndarray
-        The pixel held NaN or inf (or every sample was excluded): nothing fitted.
+        The pixel held NaN or inf, or fewer than 3 samples were left after the
+        mask (too few to fit one path and judge it): nothing fitted.
     converged : (...) bool ndarray
-        The refinement met its tolerance (always True for ``method="omp"``).
+        The refinement of the reported fit met its tolerance (always True for
+        ``method="omp"`` and for pixels without paths).
     method : str
         ``"auto"`` or ``"omp"``.
     max_components : int
         K.
     depth_range_m : float
-        Unambiguous range ``c / (2 g f0)``, metres.
+        Unambiguous range, metres: ``c / (2 g f0)`` on an exact grid, the range
+        of the period fitted to the read-back frequencies otherwise
+        (:attr:`FrequencyGrid.depth_range_m`).
     rayleigh_m : float
         Rayleigh resolution of the grid, metres.
     """
