@@ -24,7 +24,7 @@ def two_paths(rng: np.random.Generator, pixels: int, ratio: float, strong_db: fl
 
 @pytest.mark.parametrize("ratio", [100.0, 1000.0])
 @pytest.mark.parametrize("sigma", [1.0, None])
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_no_merged_flag_without_a_merge(ratio: float, sigma: float | None, seed: int) -> None:
     rng = np.random.default_rng(seed)
     depth, amp = two_paths(rng, 500, ratio)

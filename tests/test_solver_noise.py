@@ -25,7 +25,9 @@ def three_paths(rng: np.random.Generator, pixels: int, snr_db: float = 20.0):
     return depth, amp
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize(
+    "seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)]
+)
 def test_count_does_not_grow_with_max_components(seed: int) -> None:
     rng = np.random.default_rng(seed)
     depth, amp = three_paths(rng, 300)
@@ -42,7 +44,7 @@ def test_count_does_not_grow_with_max_components(seed: int) -> None:
         assert np.all(rmse <= 1.25 * crb), k
 
 
-@pytest.mark.parametrize("seed", [3, 4])
+@pytest.mark.parametrize("seed", [3, pytest.param(4, marks=pytest.mark.slow)])
 def test_unknown_noise_false_alarms_stay_at_the_rate(seed: int) -> None:
     rng = np.random.default_rng(seed)
     n = 3000

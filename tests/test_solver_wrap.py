@@ -78,7 +78,7 @@ def run_case(name: str, f: np.ndarray, snr_db: float, seed: int, pixels: int, **
 
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("freq", ["pll", "exact"])
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_paths_at_the_wrap_are_at_the_bound_without_spurious_paths(
     name: str, freq: str, seed: int
 ) -> None:
@@ -107,6 +107,7 @@ def test_the_wrap_with_unknown_noise_and_complex64(name: str, kwargs: dict) -> N
     assert np.all(ratio <= 1.15), ratio
 
 
+@pytest.mark.slow
 def test_wrap_cases_at_20_db_stay_at_the_bound() -> None:
     for seed, name in enumerate(["0.3 m + 186 m", "at the range end", "five paths"]):
         res, ok, ratio = run_case(name, F_PLL, 20.0, 10 + seed, 400)
