@@ -119,3 +119,18 @@ def test_cost_follows_the_scene_with_the_noise_unknown(monkeypatch: pytest.Monke
         assert totals["mostly-one", sigma] < 0.5 * totals["three", sigma]
     # Unknown noise costs about what a known one does.
     assert totals["mostly-one", None] < 1.5 * totals["mostly-one", 1.0]
+
+
+@pytest.mark.parametrize("k", [25, 38])
+def test_fits_up_to_every_path_the_frequencies_allow_stay_finite(k: int) -> None:
+    """``noise_sigma=0`` fits up to K paths: even 38 paths on 77 samples (an
+    interpolation) give finite answers and no floating-point warnings."""
+    from test_solver_stress import check_promises
+
+    rng = np.random.default_rng(8)
+    depth, amp = three_paths(rng, 40)
+    z = synth(F, depth, amp, 1.0, rng)
+    for sigma in (0.0, 1e-9):
+        res = decompose(z, F, k, noise_sigma=sigma)  # warnings are errors here
+        check_promises(res, k)
+        assert np.all((res.count == k) | res.merged | (res.count >= (F.size - 1) // 2 - 1))

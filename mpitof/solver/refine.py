@@ -36,6 +36,8 @@ STEP_ABS_TOL = 1e-10
 #: A pixel leaves early only if the predicted reduction is below this fraction of
 #: its residual (see ``exit_above``).
 EXIT_PREDICTED_FRACTION = 0.25
+#: A pixel stops refining once N sum |a|^2 exceeds this times its energy.
+WILD_AMPLITUDE = 1e12
 #: Paths this close to the ends of [0, P) (in Rayleigh widths) get their alias tried.
 ALIAS_MARGIN_RAYLEIGH = 0.05
 _LAMBDA_START = 1e-3
@@ -191,7 +193,12 @@ def refine(
         damped = hess.copy()
         for i in range(k):
             damped[i, i] += lam * np.maximum(np.abs(diag[i]), floor)
-        step = solve_hermitian(damped, grad)
+        # With as many paths as the samples allow the system can be so
+        # ill-posed that the solve overflows: such a pixel stops (see ``wild``).
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            step = solve_hermitian(damped, grad)
+        lost = ~np.all(np.isfinite(step), axis=0)
+        step[:, lost] = 0.0
         big = np.max(np.abs(step), axis=0)
         scale = np.minimum(1.0, max_step / np.maximum(big, np.finfo(np.float64).tiny))
         step *= scale
@@ -205,6 +212,15 @@ def refine(
         tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
         conv = np.all(np.abs(step) <= tol, axis=0) | (lam > _LAMBDA_GIVE_UP)
         leave = conv.copy()
+        # Paths that cancel each other with amplitudes far beyond the data (an
+        # over-fit with more paths than the pixel holds) only grow from here: stop
+        # them before their normal equations leave the float range; the caller
+        # sees the cancellation and drops a path.
+        wild = lost | ~np.all(np.isfinite(diag), axis=0) | (
+            np.sum(np.abs(ev.a) ** 2, axis=0) * np.maximum(sub.count, 1)
+            > WILD_AMPLITUDE * np.maximum(sub.energy, np.finfo(np.float64).tiny)
+        )
+        leave |= wild
         if exit_lim is not None and it - 1 >= min_iter_before_exit:
             # Reduction the Gauss-Newton model predicts for this step; if even
             # that leaves the residual above the limit, more paths are needed.

@@ -27,7 +27,9 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
         A pivot below ``pivot_rtol * max_i |a[i, i]|`` (per pixel; 1 if that
         diagonal is all zero) is raised to that floor, so a singular, nearly
         singular or slightly indefinite matrix gives a finite, regularised factor
-        instead of NaN.
+        instead of NaN; past such a pivot the factors are held to
+        ``|l_ij| <= sqrt(a_ii)`` (which a positive semi-definite matrix always
+        meets), so they stay finite.
 
     Returns
     -------
@@ -41,6 +43,7 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
     # (rounding in a near-singular Schur complement) gives finite factors; an
     # all-zero diagonal gets the unit floor.
     floor = np.where(scale > 0.0, np.maximum(scale * pivot_rtol, 1e-290), 1.0)
+    root_diag = [np.sqrt(np.maximum(np.abs(a[i, i].real), floor)) for i in range(k)]
     for j in range(k):
         s = a[j, j].real.copy()
         for m in range(j):
@@ -52,7 +55,16 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
             t = a[i, j].copy()
             for m in range(j):
                 t -= low[i, m] * np.conj(low[j, m])
-            low[i, j] = t * inv
+            t *= inv
+            # A positive semi-definite matrix has |l_ij|^2 <= a_ii.  Past a
+            # floored pivot of an indefinite one the factors would grow without
+            # bound (and overflow): hold them to that bound.
+            mag = np.abs(t)
+            cap = root_diag[i]
+            over = mag > cap
+            if np.any(over):
+                t = np.where(over, t * (cap / np.where(over, mag, 1.0)), t)
+            low[i, j] = t
     return low
 
 
@@ -118,12 +130,15 @@ def inverse_diagonal(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.nda
     Returns
     -------
     d : (K, P) float64 ndarray
-        ``(a^-1)[i, i]``, >= 0.
+        ``(a^-1)[i, i]``, >= 0 and finite: a nearly singular matrix (as many
+        paths as the samples allow) gives at most the float range's largest value.
     """
     k = a.shape[0]
     low = cholesky(a, pivot_rtol=pivot_rtol)
     eye = np.zeros((k, k, a.shape[2]), dtype=a.dtype)
     for i in range(k):
         eye[i, i] = 1.0
-    inv = cho_solve(low, eye)
-    return np.stack([inv[i, i].real for i in range(k)])
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        inv = cho_solve(low, eye)
+    big = np.finfo(np.float64).max
+    return np.stack([np.nan_to_num(np.abs(inv[i, i].real), nan=big, posinf=big) for i in range(k)])
