@@ -6,14 +6,17 @@ For each block of pixels, stage k (k = 1 .. K):
 1. the strongest path left in the residual of the (k-1)-path fit is found by a
    zero-padded FFT on the nominal grid (:mod:`mpitof.solver.detect`);
 2. all k paths are refined jointly, off the grid and with the actual
-   frequencies, by variable projection (:mod:`mpitof.solver.refine`).  A pixel
+   frequencies, by variable projection (:mod:`mpitof.solver.refine`; a path near
+   either end of the range is also fitted at its alias, and the lower residual
+   wins).  A pixel
    whose residual the Gauss-Newton model predicts to stay well above the noise
    leaves the stage at once (it needs another path, not more steps);
 3. a pixel whose residual is slightly above the noise may sit in a local optimum:
    each of its paths is re-detected against the others (cyclic re-detection) and
    the best fit kept;
-4. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`) stops
-   with k paths and leaves the active set; the others go on to stage k + 1,
+4. a pixel whose residual is within the noise (:mod:`mpitof.solver.order`; with
+   the noise level unknown, whose residual is white) stops with k paths and
+   leaves the active set; the others go on to stage k + 1,
    regrouped into full chunks so that later stages work on dense batches.
 
 This is Newtonized orthogonal matching pursuit (Mamandipoor, Ramasamy & Madhow,
@@ -27,7 +30,7 @@ Trans. ASSP 37(5), 1989), which the on-grid OMP of the paper cannot.
 Two paths that the fit drives onto each other (closer than
 ``MERGE_RAYLEIGH`` Rayleigh widths, or cancelling each other) are not resolvable
 from the data: the weaker is dropped, the pixel is refitted with one path fewer and
-flagged ``merged``.
+flagged ``merged`` (the data asked for the path: it was not within the noise).
 """
 
 from __future__ import annotations
@@ -37,9 +40,9 @@ from concurrent.futures import Executor
 
 import numpy as np
 
-from mpitof.solver.detect import strongest_peak
+from mpitof.solver.detect import fft_length, peak_power, strongest_peak
 from mpitof.solver.model import Block, SweepModel
-from mpitof.solver.order import choose_order, threshold_factor
+from mpitof.solver.order import sigma2_from_residual, threshold_factor, whiteness_threshold
 from mpitof.solver.refine import Refined, concat_refined, refine
 from mpitof.solver.result import BlockResult
 
@@ -82,8 +85,10 @@ def solve_block(
     max_components : int
         K.
     sigma2 : (A,) float64 ndarray or None
-        Noise power ``E|n|^2`` per sample; None estimates it per pixel from the
-        residual of the largest fit (every pixel then goes up to K paths).
+        Noise power ``E|n|^2`` per sample; None stops a pixel at k paths once
+        its k-path residual is white (:func:`mpitof.solver.order.whiteness_threshold`)
+        and reports the noise that residual holds, so no pixel fits more paths
+        than it reports.
     false_alarm : float
         False-alarm probability of the stopping rule.
     max_iter : int
@@ -97,6 +102,8 @@ def solve_block(
     Returns
     -------
     BlockResult
+        ``merged`` is set exactly where the returned fit is the refit after a
+        collapsed path was dropped and the data asked for that path.
     """
     size = block.size
     kmax = max_components
@@ -111,19 +118,24 @@ def solve_block(
         active = (cap >= 1) & (block.energy > thr[0])
     else:
         thr = None
+        out.sigma2[:] = sigma2_from_residual(block.energy, block.count, np.zeros(size))
         active = (cap >= 1) & (block.energy > 0.0)
-        # Every stage's fit, for the choice of order once sigma is estimated.
-        stages: list[BlockResult] = [out]
+        lit = np.flatnonzero(active)
+        # Dark: the sweep itself is white.
+        dark = _white(model, block.take(lit), None, None, block.energy[lit], false_alarm)
+        active[lit[dark]] = False
     idx = np.flatnonzero(active)
     theta_prev = np.zeros((0, idx.size))
     a_prev = np.zeros((0, idx.size), dtype=np.complex128)
-    last_stage = np.zeros(size, dtype=np.int64)
     for k in range(1, kmax + 1):
         if idx.size == 0:
             break
         sub = block.take(idx)
         s2 = None if not known else sigma2[idx]
-        exit_above = EXIT_FACTOR * thr[k][idx] if known and k < kmax else None
+        exit_above = None
+        if known and k < kmax:
+            # A pixel at its cap cannot take another path: let it converge.
+            exit_above = np.where(cap[idx] > k, EXIT_FACTOR * thr[k][idx], np.inf)
 
         def task(part: slice, sub=sub, s2=s2, exit_above=exit_above, tp=theta_prev, ap=a_prev):
             return _detect_and_refine(
@@ -137,9 +149,6 @@ def solve_block(
             )
 
         ref = concat_refined(_map_chunks(task, idx.size, chunk_pixels, pool))
-        target = out if known else BlockResult.empty(kmax, size)
-        if not known:
-            stages.append(target)
         if known:
             # A residual a little above the noise may be a local optimum, not a
             # missing path: re-detect each path against the others (cyclic
@@ -154,8 +163,11 @@ def solve_block(
 
                 better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
                 ref = ref.put(sel, better)
-        degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual) if k > 1 else None
-        if degenerate is not None and degenerate.any():
+        done = np.zeros(idx.size, dtype=bool)
+        degenerate = np.zeros(idx.size, dtype=bool)
+        if k > 1:
+            degenerate = _degenerate(model, ref.theta, ref.a, sub, ref.residual)
+        if degenerate.any():
             sel = np.flatnonzero(degenerate)
             fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
             fix_block = sub.take(sel)
@@ -169,26 +181,37 @@ def solve_block(
 
             ref2 = concat_refined(_map_chunks(refit, sel.size, chunk_pixels, pool))
             where = idx[sel]
-            previous = out if known else stages[k - 1]
-            previous.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
+            out.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
             out.merged[where] = True
-            last_stage[where] = k - 1
-        ok = np.ones(idx.size, dtype=bool) if degenerate is None else ~degenerate
-        target.store(
-            idx[ok], ref.theta[:, ok], ref.a[:, ok], ref.residual[ok], ref.hessian[:, :, ok],
-            ref.converged[ok],
+            if not known:
+                out.sigma2[where] = sigma2_from_residual(
+                    ref2.residual, fix_block.count, np.full(sel.size, k - 1)
+                )
+            done |= degenerate
+        fits = np.flatnonzero(~done)
+        out.store(
+            idx[fits], ref.theta[:, fits], ref.a[:, fits], ref.residual[fits],
+            ref.hessian[:, :, fits], ref.converged[fits],
         )
-        last_stage[idx[ok]] = k
-        done = ~ok | (cap[idx] <= k)
+        if not known:
+            out.sigma2[idx[fits]] = sigma2_from_residual(
+                ref.residual[fits], sub.count[fits], np.full(fits.size, k)
+            )
+        done |= cap[idx] <= k
         if known:
             done |= ref.residual <= thr[k][idx]
+        else:
+            open_ = np.flatnonzero(~done)
+            white = _white(
+                model, sub.take(open_), ref.theta[:, open_], ref.a[:, open_],
+                ref.residual[open_], false_alarm,
+            )
+            done[open_[white]] = True
         keep = ~done
         idx = idx[keep]
         theta_prev = ref.theta[:, keep]
         a_prev = ref.a[:, keep]
-    if known:
-        return out
-    return choose_order(stages, last_stage, block.count, block.energy, false_alarm, out.merged)
+    return out
 
 
 def _detect_and_refine(
@@ -216,6 +239,29 @@ def _detect_and_refine(
         exit_above=exit_above,
         min_iter_before_exit=MIN_ITER_BEFORE_EXIT,
     )
+
+
+def _white(
+    model: SweepModel,
+    block: Block,
+    theta: np.ndarray | None,
+    a: np.ndarray | None,
+    residual: np.ndarray,
+    false_alarm: float,
+) -> np.ndarray:
+    """Pixels whose residual (of the exact model with ``theta``, ``a``; energy
+    ``residual``) is white noise."""
+    if block.size == 0:
+        return np.zeros(0, dtype=bool)
+    paths = 0 if theta is None else theta.shape[0]
+    resid = block.z if paths == 0 else model.residual_vectors(block, theta, a)
+    energy = np.maximum(residual, 0.0)
+    if model.weighted:
+        resid = resid * np.sqrt(model.w2)[:, None]
+    peak = peak_power(model, resid) / np.maximum(block.count, 1)
+    s2 = sigma2_from_residual(energy, block.count, np.full(block.size, paths))
+    u = whiteness_threshold(block.count, paths, fft_length(model.grid.span), false_alarm)
+    return peak <= u * s2
 
 
 def _polish(

@@ -65,9 +65,10 @@ def decompose(
         ``sqrt(E|n|^2)``, the RMS of the complex noise per sample, in the units of
         ``z`` (sqrt(2) times the standard deviation of its real part), >= 0;
         scalar or per pixel.  From raw counts use :func:`estimate_noise_sigma`.
-        None (default) estimates it per pixel from the residual of the K-path fit,
-        which costs every pixel the full K paths.  0 means "no noise": paths are
-        added up to K.
+        None (default): a pixel stops once the residual of its fit is white
+        noise (Fisher's g-test at ``false_alarm``), and the noise level is
+        estimated from that residual; no pixel fits more paths than it reports.
+        0 means "no noise": paths are added up to K.
     calibration : (F,) array_like of complex, optional
         System response ``h(f)``; ``z`` is divided by it.  Finite and nonzero.
         ``noise_sigma`` stays the noise of ``z`` before the division: the fit
@@ -113,26 +114,38 @@ def decompose(
         z(f_n) = \\sum_{k=1}^{K} a_k \\exp(+j 4 \\pi f_n d_k / c) + n_n,
 
     with complex white noise ``n`` of power ``sigma^2 = E|n_n|^2``.  Depths live on
-    ``[0, c / (2 g f0))``, g the gcd of the index differences.  A pixel stops at k
-    paths when its residual energy is within ``eps0(k)``, the ``1 - false_alarm``
-    quantile of the noise-only residual (:mod:`mpitof.solver.order`); a pixel with
-    ``||z||^2 <= eps0(0)`` is dark (count 0).  ``depth_std`` is
+    ``[0, depth_range_m)``: ``c / (2 g f0)`` on an exact grid (g the gcd of the
+    index differences), and on read-back frequencies the range of the period
+    fitted to them (:class:`FrequencyGrid`); the model is always the exact one
+    of the actual frequencies, and a path near either end of the range is fitted
+    at both of its aliases and kept at the one with the lower residual.  A pixel
+    stops at k paths when its residual energy is within ``eps0(k)``, the
+    ``1 - false_alarm`` quantile of the noise-only residual
+    (:mod:`mpitof.solver.order`); a pixel with ``||z||^2 <= eps0(0)`` is dark
+    (count 0).  ``depth_std`` is
     ``sqrt(sigma^2 / 2 [Re D^H (I - P) D]^-1_kk)``, the Cramer-Rao standard deviation
     with the amplitudes as nuisance parameters, evaluated at the estimate.
 
     dtype policy: complex128 is the default; complex64 input is solved in float64
     and returned as float32; real or integer input is an error (use
-    :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel marks the
-    pixel ``invalid`` (count 0); the other pixels are solved.  Results are
+    :func:`phasors` on raw counts).  NaN or inf anywhere in a pixel, or fewer
+    than 3 usable samples, marks the pixel ``invalid`` (count 0); the other
+    pixels are solved.  Each pixel is solved at unit scale (divided by a power of
+    two near its largest sample) and scaled back, so the answer does not depend
+    on the units of ``z``: from 1e-300 to 1e300 in float64, over the whole
+    complex64 range, counts, depths, phases and flags are the same and the
+    amplitudes and noise levels scale with ``z``.  The residual, in squared
+    units, saturates to inf (or 0) where its value leaves the float range
+    (``|z|`` beyond about 1e154 in float64, 1e19 in float32).  Results are
     deterministic: bit-identical for any ``workers``, and equal to rounding
     (~1e-12) for other ``block_pixels``.
 
     Cost follows the scene: dark pixels stop before any fit, and a pixel leaves the
     working set as soon as its residual is within the noise, so a frame of mostly
-    single-path pixels costs a fraction of an all-three-path frame.  With
-    ``noise_sigma=None`` every pixel goes to K paths (the noise is judged from the
-    K-path residual), and the order is chosen afterwards: pass
-    ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
+    single-path pixels costs a fraction of an all-three-path frame, with the
+    noise level given or not.  A given noise level is still cheaper (a pixel
+    far from its last path leaves a refinement early) and more sensitive to weak
+    paths: pass ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
     """
     z = _check_z(z)
     grid = FrequencyGrid.from_frequencies(
@@ -178,24 +191,36 @@ def decompose(
         zb = flat[start:stop]  # a view: never written to
         if zb.dtype != np.complex128:
             zb = zb.astype(np.complex128)
-        if h is not None:
-            zb = zb / h
         valid = np.isfinite(zb).all(axis=1)
         keep = None
         if excl is not None:
             ex = excl[start:stop]
             if ex.any():
                 keep = ~ex
-        rows = np.flatnonzero(valid)
+        # Each pixel is solved at unit scale (a power of two, so exactly), and
+        # its amplitudes, residual and noise are scaled back: the answer does not
+        # depend on the units of z, from 1e-300 to 1e300.
+        scale = _unit_scale(zb, keep, valid, None if sigma is None else sigma[start:stop])
+        with np.errstate(invalid="ignore"):  # inf in invalid pixels
+            zb = zb / scale[:, None]
+            if h is not None:
+                zb = zb / h
+                second = _unit_scale(zb, keep, valid)
+                zb = zb / second[:, None]
+                scale = scale * second
         if keep is not None:
             valid &= keep.any(axis=1)
-            rows = np.flatnonzero(valid)
+        # Fewer than 3 samples (2K + 1 for one path) cannot be judged at all.
+        used = np.full(valid.shape, n_freq) if keep is None else keep.sum(axis=1)
+        valid &= used >= 3
+        rows = np.flatnonzero(valid)
+        if keep is not None:
             keep = keep[rows]
         out.invalid[start:stop] = ~valid
         if rows.size == 0:
             return
         blk = Block.build(model, zb if rows.size == zb.shape[0] else zb[rows], keep)
-        s2 = None if sigma is None else sigma[start:stop][rows] ** 2
+        s2 = None if sigma is None else (sigma[start:stop][rows] / scale[rows]) ** 2
         if method == "auto":
             res = auto.solve_block(
                 model, blk, kmax, sigma2=s2, false_alarm=fa, max_iter=iters, pool=pool
@@ -204,7 +229,7 @@ def decompose(
             res = omp.solve_block(
                 model, blk, kmax, sigma2=s2, false_alarm=fa, columns=columns, workers=1
             )
-        out.put(start + rows, res, grid, blk)
+        out.put(start + rows, res, grid, scale[rows])
 
     starts = range(0, n_pix, block)
     try:
@@ -251,13 +276,17 @@ class _Output:
         self.invalid = np.zeros(n_pix, dtype=bool)
         self.converged = np.ones(n_pix, dtype=bool)
 
-    def put(self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, blk: Block) -> None:
+    def put(
+        self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, scale: np.ndarray
+    ) -> None:
+        """Store a block's results for pixels ``where``, solved at ``z / scale``."""
         kmax = res.theta.shape[0]
         present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
         theta = np.where(present, res.theta, 0.0)
-        period = grid.theta_period
-        turns = np.floor(theta / period)
-        a = res.a * np.exp(2j * math.pi * turns * grid.first_index / grid.step)
+        # Report every path in [0, P): a path moved by whole periods keeps its
+        # model (exactly on an exact grid, to alias_mismatch otherwise).
+        turns = np.floor(theta / grid.theta_period)
+        a = res.a * np.exp(1j * grid.alias_phase * turns)
         depth = grid.depth_from_theta(theta)
         var = inverse_diagonal(res.hessian)  # (K, A), of theta
         std = np.sqrt(0.5 * res.sigma2[None, :] * var) * grid.metres_per_radian
@@ -269,12 +298,14 @@ class _Output:
         phase = np.where(present, np.angle(a), np.nan)[order, cols]
         std = np.where(present, std, np.nan)[order, cols]
         self.depth[where] = depth.T
-        self.amplitude[where] = amp.T
         self.phase[where] = phase.T
         self.depth_std[where] = std.T
         self.count[where] = res.count
-        self.residual[where] = np.maximum(res.residual, 0.0)
-        self.sigma[where] = np.sqrt(res.sigma2)
+        # Squared units may leave the float range: inf or 0, as the arithmetic has it.
+        with np.errstate(over="ignore", under="ignore"):
+            self.amplitude[where] = amp.T * scale[:, None]
+            self.residual[where] = np.maximum(res.residual, 0.0) * scale * scale
+            self.sigma[where] = np.sqrt(res.sigma2) * scale
         self.merged[where] = res.merged
         self.converged[where] = res.converged
         if kmax > 1:
@@ -290,7 +321,8 @@ class _Output:
         def shaped(x: np.ndarray, last: bool) -> np.ndarray:
             shape = pix_shape + ((kmax,) if last else ())
             if x.dtype.kind == "f":
-                x = x.astype(self.dtype, copy=False)
+                with np.errstate(over="ignore", under="ignore"):
+                    x = x.astype(self.dtype, copy=False)
             return x.reshape(shape)
 
         if self.dtype != np.float64:
@@ -317,6 +349,21 @@ class _Output:
             depth_range_m=grid.depth_range_m,
             rayleigh_m=grid.rayleigh_m,
         )
+
+
+def _unit_scale(
+    z: np.ndarray, keep: np.ndarray | None, valid: np.ndarray, sigma: np.ndarray | None = None
+) -> np.ndarray:
+    """Per pixel, the power of two ``s`` that brings the largest used ``|Re|, |Im|``
+    of ``z`` (or the noise level, if larger) into [1, 2); 1 where both are 0."""
+    with np.errstate(invalid="ignore"):
+        mag = np.fmax(np.abs(z.real), np.abs(z.imag))
+    use = valid[:, None] if keep is None else valid[:, None] & keep
+    peak = np.where(use, mag, 0.0).max(axis=1, initial=0.0)
+    if sigma is not None:
+        peak = np.where(valid, np.maximum(peak, sigma), 0.0)
+    exponent = np.frexp(peak)[1]  # peak in [2^(e-1), 2^e)
+    return np.where(peak > 0.0, np.ldexp(1.0, exponent - 1), 1.0)
 
 
 # -- checks -------------------------------------------------------------------------

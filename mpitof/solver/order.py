@@ -17,21 +17,31 @@ probability).  For N = 77 this is ``eps0 = 1.39 N sigma^2`` at k = 0 and
 asymptotic (local linearisation of the fit); the measured rates match it (see
 ``tests/test_solver_order.py``).
 
-When no noise level is given, each pixel's own residual after the largest fit
-stands in for it (:func:`sigma2_from_residual`), which turns the rule into a
-likelihood-ratio test against the largest model.
+When no noise level is given, a pixel stops at k paths when the residual of its
+k-path fit is white: no periodogram value stands out of the noise level that the
+residual itself gives (:func:`whiteness_threshold`, Fisher's g-test at the same
+false-alarm rate).  That costs no fit beyond the answer, and it does not depend
+on ``max_components``.  It tells paths from noise while the strongest path left
+holds more than about 1/6 of the residual energy (up to 5 paths of equal
+strength).  The OMP baseline, whose on-grid residual is never white at high SNR,
+judges k atoms against the noise its (k+1)-atom fit leaves instead
+(:func:`within_noise_ahead`).
 
-Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB):
+Measured on 20,000-pixel synthetic frames (N = 77, K = 3, paths at 20 dB, PLL
+frequencies, paths 1.5 Rayleigh widths apart):
 
-=============================  ==================  =================
+=============================  ==================  ==================
                                sigma given         sigma estimated
-=============================  ==================  =================
-spurious path (0, 1, 2 paths)  0.08, 0.07, 0.13 %  0 of 60,000
-weak 2nd path found, -6 dB     17 %                26 %
-weak 2nd path found, -3 dB     74 %                95 %
+=============================  ==================  ==================
+spurious path (0, 1, 2 paths)  0.11, 0.08, 0.11 %  0.005, 0, 0.02 %
+weak 2nd path found, -6 dB     16 %                70 %
+weak 2nd path found, -3 dB     75 %                100 %
 weak 2nd path found, 0 dB      100 %               100 %
-=============================  ==================  =================
+=============================  ==================  ==================
 
+The g-test is the more sensitive of the two for one weak path: it looks for the
+path's peak, where the energy test waits for its energy to stand out of the sum
+of all the noise.
 (dB: per-sample SNR ``|a|^2 / sigma^2`` of the weak path beside one at 20 dB.)
 """
 
@@ -102,58 +112,83 @@ def sigma2_from_residual(residual: np.ndarray, samples: np.ndarray, paths: np.nd
     return np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
 
 
-def choose_order(
-    stages: list[BlockResult],
-    last_stage: np.ndarray,
-    samples: np.ndarray,
-    energy: np.ndarray,
-    false_alarm: float,
-    merged: np.ndarray,
-) -> BlockResult:
-    """Pick each pixel's order once sigma is estimated from its largest fit.
+def whiteness_threshold(
+    samples: np.ndarray, paths: int, points: int, false_alarm: float
+) -> np.ndarray:
+    """Largest ``peak / sigma_hat^2`` of a white residual (unknown noise level).
+
+    ``peak`` is the largest of ``points`` periodogram values of a k-path
+    residual divided by the samples used, ``sigma_hat^2 = residual / (N - 1.5 k)``
+    with ``d = 2N - 3k`` degrees of freedom.  For white noise each value is
+    ``sigma^2 Exp(1)`` at most, so by the union bound over the points
+
+    .. math::
+
+        P(\\mathrm{peak} / \\hat\\sigma^2 > u) \\le L\\, E[e^{-u \\chi^2_d / d}]
+        = L (1 + 2u/d)^{-d/2},
+
+    and ``u = d/2 ((L / p_fa)^{2/d} - 1)`` keeps the probability of a spurious
+    path below ``p_fa`` (Fisher's g-test, with the estimated noise's own spread).
 
     Parameters
     ----------
-    stages : list of BlockResult
-        ``stages[k]`` holds every pixel's k-path fit (k = 0 .. K).
-    last_stage : (A,) int ndarray
-        Largest k fitted per pixel.
     samples : (A,) int ndarray
-        Samples used per pixel.
-    energy : (A,) float64 ndarray
-        ``||z||^2`` per pixel.
+        Samples N used per pixel.
+    paths : int
+        k, paths fitted.
+    points : int
+        L, periodogram points searched.
     false_alarm : float
-    merged : (A,) bool ndarray
 
     Returns
     -------
-    BlockResult
-        The smallest k whose residual is within ``eps0(k)``, with
-        ``sigma^2 = sigma2_from_residual`` of the largest fit.
+    u : (A,) float64 ndarray
+        inf where ``d < 2`` (nothing to judge the noise by).
     """
-    size = energy.size
-    kmax = len(stages) - 1
-    res = np.stack([s.residual for s in stages])  # (K+1, A)
-    cols = np.arange(size)
-    sigma2 = sigma2_from_residual(res[last_stage, cols], samples, last_stage)
-    chosen = last_stage.copy()
-    for k in range(kmax, -1, -1):
-        ok = (k <= last_stage) & (res[k] <= sigma2 * threshold_factor(samples, k, false_alarm))
-        chosen = np.where(ok, k, chosen)
-    out = BlockResult.empty(stages[0].theta.shape[0], size)
-    out.residual[:] = energy
-    for k, stage in enumerate(stages):
-        where = np.flatnonzero(chosen == k)
-        if where.size == 0 or k == 0:
-            continue
-        out.store(
-            where,
-            stage.theta[:k, where],
-            stage.a[:k, where],
-            stage.residual[where],
-            stage.hessian[:k, :k, where],
-            stage.converged[where],
-        )
-    out.sigma2[:] = sigma2
-    out.merged[:] = merged
-    return out
+    d = 2.0 * np.asarray(samples, dtype=np.float64) - 3.0 * paths
+    safe = np.maximum(d, 2.0)
+    u = 0.5 * safe * np.expm1((2.0 / safe) * np.log(points / false_alarm))
+    return np.where(d >= 2.0, u, np.inf)
+
+
+def within_noise_ahead(
+    previous: np.ndarray,
+    residual: np.ndarray,
+    samples: np.ndarray,
+    paths: int,
+    false_alarm: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unknown noise: is the ``(paths - 1)``-path fit within the noise that the
+    ``paths``-path fit leaves?
+
+    Parameters
+    ----------
+    previous : (A,) float64 ndarray
+        Residual energy of the ``paths - 1``-path fit (``||z||^2`` for 0 paths).
+    residual : (A,) float64 ndarray
+        Residual energy of the ``paths``-path fit.
+    samples : (A,) int ndarray
+        Samples used per pixel.
+    paths : int
+        k >= 1.
+    false_alarm : float
+
+    Returns
+    -------
+    enough : (A,) bool ndarray
+        ``previous <= sigma2 * eps0(k - 1) / sigma^2``.
+    sigma2 : (A,) float64 ndarray
+        ``sigma2_from_residual(residual, samples, paths)``.
+
+    Notes
+    -----
+    This is a likelihood-ratio test of k - 1 against k paths with the noise
+    judged from the larger fit, one stage ahead: a pixel never fits more than one
+    path beyond the order it reports, whatever ``max_components`` is.  Judging
+    the noise from a fit of many more paths than the scene holds would shrink it
+    (each extra path takes the largest noise peak), and the count would grow with
+    ``max_components``.
+    """
+    sigma2 = sigma2_from_residual(residual, samples, np.full(np.shape(residual), paths))
+    limit = sigma2 * threshold_factor(samples, paths - 1, false_alarm)
+    return np.asarray(previous) <= limit, sigma2

@@ -7,6 +7,15 @@ Kaufman's (1975) Jacobian, damped Levenberg-Marquardt style so that a step is on
 taken when it lowers the residual energy.  A pixel leaves the active set as soon
 as its step falls below a small fraction of its own Cramer-Rao standard deviation,
 so later iterations only work on the pixels that still move.
+
+The actual frequencies are not exact multiples of one frequency, so a phase and
+its shift by the grid's period (:attr:`FrequencyGrid.theta_period`) are two
+slightly different models, and a fit started from the FFT can settle on the
+wrong one: a path at 0.3 m refined to the alias one period up fits 10 mm off
+with a residual far above the noise.  After the iterations every path that lies
+outside ``[0, P)`` or within ``ALIAS_MARGIN_RAYLEIGH`` of its ends is moved by one
+period towards the other end and refined again; the fit with the lower residual
+under the exact model is kept.
 """
 
 from __future__ import annotations
@@ -27,6 +36,10 @@ STEP_ABS_TOL = 1e-10
 #: A pixel leaves early only if the predicted reduction is below this fraction of
 #: its residual (see ``exit_above``).
 EXIT_PREDICTED_FRACTION = 0.25
+#: A pixel stops refining once N sum |a|^2 exceeds this times its energy.
+WILD_AMPLITUDE = 1e12
+#: Paths this close to the ends of [0, P) (in Rayleigh widths) get their alias tried.
+ALIAS_MARGIN_RAYLEIGH = 0.05
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN = 1e-9
 _LAMBDA_GIVE_UP = 1e8
@@ -99,6 +112,7 @@ def refine(
     exit_above: np.ndarray | None = None,
     min_iter_before_exit: int = 0,
     record_history: bool = False,
+    aliases: bool = True,
 ) -> Refined:
     """Refine K components jointly for every pixel of a block.
 
@@ -122,6 +136,9 @@ def refine(
         residual: it needs more components, not more steps.
     record_history : bool, optional
         Keep the residual energy of every pixel after every iteration.
+    aliases : bool, optional
+        Try the alias one period away of every path near the ends of ``[0, P)``
+        and keep the better fit (default True; a no-op on an exact grid).
 
     Returns
     -------
@@ -133,7 +150,8 @@ def refine(
     :meth:`SweepModel.normal_equations`, caps the step at half a Rayleigh width,
     and accepts it only if the residual energy does not grow; ``lambda`` shrinks
     five-fold after an accepted step and grows ten-fold after a rejected one.  The
-    residual energy is therefore non-increasing from one iteration to the next.
+    residual energy is therefore non-increasing from one iteration to the next,
+    and the alias check only replaces a fit by one with a lower residual.
     """
     k, total = theta0.shape
     max_step = MAX_STEP_RAYLEIGH * model.grid.theta_period / model.grid.span
@@ -175,7 +193,12 @@ def refine(
         damped = hess.copy()
         for i in range(k):
             damped[i, i] += lam * np.maximum(np.abs(diag[i]), floor)
-        step = solve_hermitian(damped, grad)
+        # With as many paths as the samples allow the system can be so
+        # ill-posed that the solve overflows: such a pixel stops (see ``wild``).
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            step = solve_hermitian(damped, grad)
+        lost = ~np.all(np.isfinite(step), axis=0)
+        step[:, lost] = 0.0
         big = np.max(np.abs(step), axis=0)
         scale = np.minimum(1.0, max_step / np.maximum(big, np.finfo(np.float64).tiny))
         step *= scale
@@ -189,6 +212,15 @@ def refine(
         tol = np.maximum(STEP_STD_FRACTION * std, STEP_ABS_TOL)
         conv = np.all(np.abs(step) <= tol, axis=0) | (lam > _LAMBDA_GIVE_UP)
         leave = conv.copy()
+        # Paths that cancel each other with amplitudes far beyond the data (an
+        # over-fit with more paths than the pixel holds) only grow from here: stop
+        # them before their normal equations leave the float range; the caller
+        # sees the cancellation and drops a path.
+        wild = lost | ~np.all(np.isfinite(diag), axis=0) | (
+            np.sum(np.abs(ev.a) ** 2, axis=0) * np.maximum(sub.count, 1)
+            > WILD_AMPLITUDE * np.maximum(sub.energy, np.finfo(np.float64).tiny)
+        )
+        leave |= wild
         if exit_lim is not None and it - 1 >= min_iter_before_exit:
             # Reduction the Gauss-Newton model predicts for this step; if even
             # that leaves the residual above the limit, more paths are needed.
@@ -224,7 +256,7 @@ def refine(
     else:
         # Iteration cap: the pixels still active end unconverged.
         finish(np.ones(idx.size, dtype=bool), np.zeros(idx.size, dtype=bool), max_iter)
-    return Refined(
+    result = Refined(
         theta=out_theta,
         a=out_a,
         residual=out_res,
@@ -233,6 +265,52 @@ def refine(
         iterations=out_iter,
         converged=out_conv,
         history=history,
+    )
+    if aliases and not model.grid.exact_aliases:
+        result = _settle_aliases(model, block, result, noise, max_iter)
+    return result
+
+
+def _settle_aliases(
+    model: SweepModel, block: Block, ref: Refined, sigma2: np.ndarray | None, max_iter: int
+) -> Refined:
+    """Per path near the ends of [0, P): refine its alias one period away, keep the
+    lower residual."""
+    grid = model.grid
+    period = grid.theta_period
+    margin = ALIAS_MARGIN_RAYLEIGH * period / grid.span
+    best = ref
+    for i in range(ref.theta.shape[0]):
+        th = best.theta[i]
+        up = th < margin
+        down = th >= period - margin
+        sel = np.flatnonzero(up | down)
+        if sel.size == 0:
+            continue
+        theta0 = best.theta[:, sel].copy()
+        theta0[i] += np.where(up[sel], period, -period)
+        trial = refine(
+            model,
+            block.take(sel),
+            theta0,
+            sigma2=None if sigma2 is None else sigma2[sel],
+            max_iter=max_iter,
+            aliases=False,
+        )
+        gain = np.flatnonzero(trial.residual < best.residual[sel])
+        if gain.size:
+            best = best.put(sel[gain], trial.take(gain))
+    if best is ref:
+        return ref
+    return Refined(
+        theta=best.theta,
+        a=best.a,
+        residual=best.residual,
+        hessian=best.hessian,
+        gram=best.gram,
+        iterations=best.iterations,
+        converged=best.converged,
+        history=ref.history,
     )
 
 
