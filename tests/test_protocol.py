@@ -181,7 +181,12 @@ def test_a_dropped_byte_loses_one_packet_only(first, second, data):
     raw = bytearray(first.encode())
     del raw[data.draw(st.integers(0, len(raw) - 1))]
     items, _ = decode_all(bytes(raw) + second.encode())
-    assert valid(items) == [second]
+    if bytes(raw) + second.encode()[:1] == first.encode():
+        # A byte of the trailing run was dropped and the next packet starts with the
+        # same value: the first packet is whole again, and the second lost a byte.
+        assert valid(items) == [first]
+    else:
+        assert valid(items) == [second]
 
 
 @FAST
