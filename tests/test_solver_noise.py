@@ -121,14 +121,15 @@ def test_cost_follows_the_scene_with_the_noise_unknown(monkeypatch: pytest.Monke
     assert totals["mostly-one", None] < 1.5 * totals["mostly-one", 1.0]
 
 
-@pytest.mark.parametrize("k", [25, 38])
-def test_fits_up_to_every_path_the_frequencies_allow_stay_finite(k: int) -> None:
+@pytest.mark.parametrize(("k", "pixels"), [(25, 16), (38, 6)])
+def test_fits_up_to_every_path_the_frequencies_allow_stay_finite(k: int, pixels: int) -> None:
     """``noise_sigma=0`` fits up to K paths: even 38 paths on 77 samples (an
-    interpolation) give finite answers and no floating-point warnings."""
+    interpolation) give finite answers and no floating-point warnings.  (A 38-path
+    fit costs about a second a pixel: a few pixels make the point.)"""
     from test_solver_stress import check_promises
 
     rng = np.random.default_rng(8)
-    depth, amp = three_paths(rng, 40)
+    depth, amp = three_paths(rng, pixels)
     z = synth(F, depth, amp, 1.0, rng)
     for sigma in (0.0, 1e-9):
         res = decompose(z, F, k, noise_sigma=sigma)  # warnings are errors here

@@ -90,7 +90,7 @@ def test_a_writer_in_another_process_is_named_and_its_death_frees_the_file(tmp_p
     )
     try:
         assert holder.stdout.readline().strip() == "ready"
-        proc = run_cli("capture", "--resume", "s.h5", "--no-daemon", "--device", "emulator://paper", cwd=tmp_path)
+        proc = run_cli("capture", "--resume", "s.h5", "--no-daemon", "--no-solve", "--device", "emulator://paper", cwd=tmp_path)
         assert proc.returncode == 4
         line = one_line_error(proc)
         assert f"s.h5 is being written by pid {holder.pid} on " in line and "wait until it finishes" in line
