@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from mpitof.errors import StorageError, SweepLockedError
+from mpitof.printable import printable
 
 #: How many times to retry when the lock file was removed under us.
 _ATTEMPTS = 10
@@ -47,7 +48,7 @@ def lock_path_for(path: str | os.PathLike) -> Path:
 
 
 def _printable(text: str, limit: int = 200) -> str:
-    text = "".join(ch if ch.isprintable() else f"\\x{ord(ch):02x}" for ch in text)
+    text = printable(text)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 

@@ -272,15 +272,9 @@ def _sweep_files(root: Path, skip: Path | None) -> Iterator[Path]:
 
 
 def _writer_alive(pid: int, host: str) -> bool:
-    if host != socket.gethostname() or pid <= 0 or pid == os.getpid():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    from mpitof.capture.lock import pid_alive
+
+    return host == socket.gethostname() and pid != os.getpid() and pid_alive(pid)
 
 
 def scan_incomplete(root: Path, *, skip: Path | None = None) -> list[tuple[Path, str, int]]:
