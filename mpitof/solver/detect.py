@@ -43,14 +43,10 @@ def strongest_peak(
     theta : (A,) float64 ndarray
         In ``[0, 2 pi / g)``.
     """
-    span = model.grid.span
-    length = fft_length(span, oversampling)
-    rows = np.ascontiguousarray(residual[:span].T)  # (A, span)
-    spec = scipy.fft.fft(rows, n=length, axis=1)
-    power = spec.real**2
-    power += spec.imag**2
+    power = _periodogram(model, residual, oversampling)  # (A, length)
+    length = power.shape[1]
     peak = np.argmax(power, axis=1)
-    rix = np.arange(rows.shape[0])
+    rix = np.arange(power.shape[0])
     left = np.sqrt(power[rix, (peak - 1) % length])
     mid = np.sqrt(power[rix, peak])
     right = np.sqrt(power[rix, (peak + 1) % length])
@@ -79,9 +75,15 @@ def peak_power(model: SweepModel, residual: np.ndarray, *, oversampling: int = O
         Over the :func:`fft_length` points of the zero-padded FFT; for white noise
         of power sigma^2 on N samples each point has mean ``N sigma^2``.
     """
+    return _periodogram(model, residual, oversampling).max(axis=1, initial=0.0)
+
+
+def _periodogram(model: SweepModel, residual: np.ndarray, oversampling: int) -> np.ndarray:
+    """``|FFT|^2`` of each pixel's residual over the grid places, zero-padded to
+    :func:`fft_length`: (A, length) float64."""
     span = model.grid.span
-    rows = np.ascontiguousarray(residual[:span].T)
+    rows = np.ascontiguousarray(residual[:span].T)  # (A, span)
     spec = scipy.fft.fft(rows, n=fft_length(span, oversampling), axis=1)
     power = spec.real**2
     power += spec.imag**2
-    return power.max(axis=1, initial=0.0)
+    return power
