@@ -281,3 +281,38 @@ def test_symlink_loops_are_refused(root):
             resolve_output_path(root, path)
     with pytest.raises(DaemonError, match="symlink loop"):
         resolve_output_path(root, "loop/", directory=True)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.3, 0.8])
+def test_a_worker_stopped_mid_solve_leaves_at_once_without_a_plain_text_line(tmp_path, capfd, delay_s):
+    """SIGTERM to the solver worker, at several points of a solve: status 143 (or the
+    default action during its start-up), no
+    "Exception ignored" or traceback on the daemon's JSON stderr, no temporary copy
+    left, and the sweep file as it was."""
+    import multiprocessing
+    import signal
+    import time
+
+    import mpitof
+    from mpitof.daemon.worker import _worker_main
+
+    path = tmp_path / "s.h5"
+    with mpitof.open_camera("emulator://paper?seed=3&width=80&height=60") as cam:
+        cam.sweep(frequencies=77, integration_time_us=47_000.0, path=path)
+    before = path.read_bytes()
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=True)
+    proc = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+    proc.start()
+    child.close()
+    job = {"path": str(path), "max_components": 3, "method": "auto", "noise_sigma": None, "calibration": None}
+    parent.send_bytes(json.dumps(job).encode())
+    time.sleep(delay_s)  # where in the solve the signal lands; nothing is asserted on time
+    os.kill(proc.pid, signal.SIGTERM)
+    proc.join(30)
+    assert proc.exitcode in (143, -signal.SIGTERM)  # -SIGTERM: stopped before its handler was installed
+    err = capfd.readouterr().err
+    assert "Exception ignored" not in err and "Traceback" not in err, err
+    assert not list(tmp_path.glob("*.tmp-*"))
+    if path.read_bytes() != before:  # the decomposition was written before the signal
+        assert mpitof.load_sweep(path).decomposition is not None

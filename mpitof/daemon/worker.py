@@ -48,9 +48,33 @@ def _worker_main(conn: Any) -> None:  # pragma: no cover - runs in the child pro
         sys.exit(1)
 
 
+#: The sweep file the worker is decomposing, if any (for :func:`_stop_now`).
+_current_path: str | None = None
+
+
+def _stop_now(_signum: int, _frame: Any) -> None:  # pragma: no cover - runs in the child process
+    """SIGTERM: remove this process's temporary copy of the file being rewritten,
+    then leave at once with status 143.
+
+    Raising SystemExit here instead could land inside a weakref callback or an
+    atexit hook, where Python prints "Exception ignored ..." in plain text on the
+    daemon's JSON stderr.  Leaving at once is as safe as a kill -9: the sweep file
+    is only ever replaced by an atomic rename, and its lock dies with the process.
+    """
+    path = _current_path
+    if path is not None:
+        tmp = f"{path}.tmp-{os.getpid()}"
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+    os._exit(143)
+
+
 def _serve(conn: Any) -> None:  # pragma: no cover - runs in the child process
+    global _current_path
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the daemon, which stops us
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # unwind: temporary files are removed
+    signal.signal(signal.SIGTERM, _stop_now)
     from mpitof.capture.decompose import decompose_file
     from mpitof.errors import MpitofError
 
@@ -67,6 +91,7 @@ def _serve(conn: Any) -> None:  # pragma: no cover - runs in the child process
         start = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
+            _current_path = str(job["path"])
             try:
                 summary = decompose_file(
                     job["path"],
@@ -88,6 +113,7 @@ def _serve(conn: Any) -> None:  # pragma: no cover - runs in the child process
                     "error": f"internal error: {type(exc).__name__}: {exc}",
                     "traceback": traceback.format_exc(),
                 }
+            _current_path = None
         reply["wall_time_s"] = time.perf_counter() - start
         reply["warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught})[:10]
         conn.send_bytes(json.dumps(reply).encode())
