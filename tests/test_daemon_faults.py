@@ -286,7 +286,8 @@ def test_write_error_pauses_the_queue_and_resume_finishes(short_dir, how):
 def test_a_dead_solver_fails_that_decomposition_only(short_dir):
     with running_daemon(short_dir, frequencies="1:30", solve=True, max_components=3) as daemon:
         with daemon.client() as client:
-            first = client.submit({"output": "one.h5"})
+            # The grid OMP takes minutes on this frame: the kill lands mid-solve.
+            first = client.submit({"output": "one.h5", "method": "omp"})
             second = client.submit({"output": "two.h5", "max_components": 1})
             status = wait_for(
                 lambda: (s := client.status())["solver"]["running"] == str(daemon.data / "one.h5") and s,

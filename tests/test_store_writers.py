@@ -324,7 +324,8 @@ REALTIME = "emulator://paper?seed=3&realtime=1"
 
 @pytest.mark.slow
 def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):  # noqa: F811 - fixture
-    with running_daemon(short_dir, device=REALTIME, frequencies="1:40", integration_time_us=20_000) as daemon:
+    # 77 frames of 50 ms: the capture outlasts the start-up of the second process.
+    with running_daemon(short_dir, device=REALTIME, frequencies="1:77", integration_time_us=50_000) as daemon:
         with daemon.client() as client:
             job = client.submit({"output": "live.h5"})
             wait_for(lambda: client.sweep(job["id"])["runs"] and client.sweep(job["id"])["runs"][-1]["frames_done"] >= 2, "2 frames")
@@ -334,7 +335,7 @@ def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):  # noqa:
             assert f"being written by pid {daemon.proc.pid} on " in line and "mpitof daemon" in line
             assert wait_sweep(client, job["id"])["state"] == "done"
     sweep = load_sweep(daemon.data / "live.h5")
-    assert sweep.complete and len(sweep) == 40 and np.isfinite(sweep.frequency_hz).all()
+    assert sweep.complete and len(sweep) == 77 and np.isfinite(sweep.frequency_hz).all()
 
 
 RESUMER = textwrap.dedent(
