@@ -29,6 +29,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -939,7 +940,6 @@ class CaptureService:
                         break
                     job, run = self._solve_queue.popleft()
                     run.solve.state = "running"
-                    self._solving = run
                     self._journal_job(job)
                 request = {
                     "path": str(run.path),
@@ -950,7 +950,7 @@ class CaptureService:
                 }
                 log_event("solve_started", job=job.id, run=run.number, path=str(run.path))
                 try:
-                    reply = self._worker.solve(request, self._stopping)
+                    reply = self._worker.solve(request, self._stopping, on_sent=partial(self._now_solving, run))
                 except WorkerInterrupted:
                     with self._lock:
                         run.solve.state = "interrupted"
@@ -965,6 +965,11 @@ class CaptureService:
             raise
         finally:
             self._worker.stop()
+
+    def _now_solving(self, run: Run) -> None:
+        """The worker has the run's file: the status names it (and the worker's pid)."""
+        with self._lock:
+            self._solving = run
 
     def _record_solve(self, job: Job, run: Run, reply: dict[str, Any]) -> None:
         wall = float(reply.get("wall_time_s") or 0.0)

@@ -21,6 +21,7 @@ import threading
 import time
 import traceback
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 #: Seconds a stopping worker gets before it is killed.
@@ -150,7 +151,9 @@ class SolverWorker:
         child.close()
         self._proc, self._conn = proc, parent
 
-    def solve(self, job: dict[str, Any], stop: threading.Event) -> dict[str, Any]:
+    def solve(
+        self, job: dict[str, Any], stop: threading.Event, on_sent: Callable[[], None] | None = None
+    ) -> dict[str, Any]:
         """Decompose one file and return the worker's reply.
 
         Parameters
@@ -160,6 +163,9 @@ class SolverWorker:
             (JSON-able values only).
         stop : threading.Event
             When set, the worker is stopped and :class:`WorkerInterrupted` raised.
+        on_sent : callable, optional
+            Called once the job is in the worker's pipe: from then on the job is
+            the worker's (:attr:`pid` is the process that has it).
 
         Returns
         -------
@@ -174,6 +180,8 @@ class SolverWorker:
         except OSError as exc:
             self._discard()
             return {"ok": False, "error": f"the solver worker is gone ({exc})", "wall_time_s": 0.0}
+        if on_sent is not None:
+            on_sent()
         start = time.perf_counter()
         while True:
             if stop.is_set():
