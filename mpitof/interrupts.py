@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Iterator
+from typing import Any
 
 _lock = threading.Lock()
 _depth = 0
@@ -56,7 +58,7 @@ def raise_interrupt(signum: int, _frame: object = None) -> None:
     critical section ends.
 
     Python may run a handler inside a weakref callback or a ``__del__``, where an
-    exception is printed as "ignored" and lost.  So until :func:`acknowledge` is
+    exception is lost (:func:`unraisable_hook` keeps it from being printed).  So until :func:`acknowledge` is
     called (by whoever handles the interrupt), the signal is delivered again every
     :data:`REDELIVERY_S` seconds.
     """
@@ -104,6 +106,16 @@ def _redeliver() -> None:
             return
         if not held:  # a held signal is raised when its section ends
             os.kill(os.getpid(), signum)
+
+
+def unraisable_hook(unraisable: Any) -> None:
+    """``sys.unraisablehook`` for the command: an interrupt raised where Python
+    cannot raise it (a weakref callback, a ``__del__``, an atexit hook) is dropped
+    silently, since it is delivered again (see :func:`raise_interrupt`); anything
+    else goes to Python's own hook."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and _unacknowledged is not None:
+        return
+    sys.__unraisablehook__(unraisable)
 
 
 def signal_name() -> str:

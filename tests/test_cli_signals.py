@@ -214,3 +214,38 @@ def test_a_signal_while_the_decomposition_is_written_waits_for_the_write(tmp_pat
     assert sweep.complete and sweep.decomposition is not None
     assert sweep.decomposition["depth"].shape[:2] == (120, 160)
     assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_an_interrupt_lost_in_a_weakref_callback_is_not_printed(capfd):
+    """Python prints an exception raised in a weakref callback as "Exception ignored"
+    with a traceback; the command's hook drops an interrupt there (it is delivered
+    again) and lets every other such exception through."""
+    import weakref
+
+    from mpitof import interrupts
+
+    class Thing:
+        pass
+
+    def lose(error: BaseException) -> None:
+        thing = Thing()
+
+        def callback(_ref: object) -> None:
+            raise error
+
+        ref = weakref.ref(thing, callback)  # noqa: F841 - the callback needs it alive
+        del thing
+
+    previous, sys.unraisablehook = sys.unraisablehook, interrupts.unraisable_hook
+    try:
+        interrupts._unacknowledged = signal.SIGTERM  # an interrupt not handled yet
+        lose(KeyboardInterrupt("SIGTERM"))
+        quiet = capfd.readouterr().err
+        interrupts.acknowledge()
+        lose(ValueError("a real bug"))
+        loud = capfd.readouterr().err
+    finally:
+        sys.unraisablehook = previous
+        interrupts.acknowledge()
+    assert quiet == ""
+    assert "Exception ignored" in loud and "ValueError: a real bug" in loud

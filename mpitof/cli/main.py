@@ -171,10 +171,12 @@ def main(argv: list[str] | None = None) -> int:
     # solve) ends with one line and exit code 130, never the default action.
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous = {sig: signal.signal(sig, interrupts.raise_interrupt) for sig in _SIGNALS} if in_main_thread else {}
+    previous_hook, sys.unraisablehook = sys.unraisablehook, interrupts.unraisable_hook
     try:
         code = _main(argv)
     finally:
         interrupts.acknowledge()
+        sys.unraisablehook = previous_hook
         for sig, handler in previous.items():
             if handler is not None:  # None: installed outside Python, cannot be restored
                 signal.signal(sig, handler)
