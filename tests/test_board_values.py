@@ -15,8 +15,8 @@ import re
 import h5py
 import numpy as np
 import pytest
-
 from clihelp import mpitof
+
 from mpitof.capture.sweep import load_sweep, run_sweep
 from mpitof.driver import Camera
 from mpitof.driver.transports.inprocess import InProcessTransport

@@ -7,8 +7,8 @@ import json
 import h5py
 import numpy as np
 import pytest
-
 from clihelp import mpitof, one_line_error
+
 from mpitof.capture.sweep import load_sweep
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.emulator.response import SystemResponse

@@ -14,10 +14,10 @@ import time
 import h5py
 import numpy as np
 import pytest
-
-import mpitof
 from clihelp import mpitof as run_cli
 from clihelp import popen
+
+import mpitof
 from mpitof.capture.sweep import load_sweep
 from mpitof.errors import StorageError
 

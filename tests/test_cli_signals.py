@@ -22,10 +22,10 @@ from pathlib import Path
 
 import h5py
 import pytest
-
 from clihelp import cli_env
-from mpitof.capture.sweep import load_sweep
 from test_cli_interrupt import wait_for_frames
+
+from mpitof.capture.sweep import load_sweep
 
 SEED_URL = "emulator://paper?seed=3"
 

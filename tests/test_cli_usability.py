@@ -7,8 +7,8 @@ import re
 
 import numpy as np
 import pytest
-
 from clihelp import REPO, mpitof, one_line_error
+
 from mpitof.capture.sweep import load_sweep
 from mpitof.cli.main import main
 from mpitof.errors import DeviceError

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import EMULATED_URLS
 
 import mpitof
 from mpitof.errors import SettingError
 from mpitof.protocol import Register
-
-from conftest import EMULATED_URLS
 
 INDICES = (1, 2, 38, 77)
 

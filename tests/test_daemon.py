@@ -25,10 +25,10 @@ import h5py
 import httpx
 import numpy as np
 import pytest
-
-import mpitof
 from clihelp import cli_env
 from clihelp import mpitof as run_cli
+
+import mpitof
 from mpitof.capture.sweep import load_sweep
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.daemon.client import DaemonClient, probe_socket

@@ -13,7 +13,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from test_daemon import Daemon, running_daemon, wait_sweep
 
 

@@ -9,8 +9,8 @@ import os
 import resource
 import shutil
 import signal
-import subprocess
 import socket
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -18,10 +18,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
 from clihelp import mpitof as run_cli
 from clihelp import popen
-from mpitof.capture.sweep import load_sweep
 from test_daemon import (
     reference_raw,
     running_daemon,
@@ -31,6 +29,8 @@ from test_daemon import (
     wait_sweep,
     write_config,
 )
+
+from mpitof.capture.sweep import load_sweep
 
 REALTIME = "emulator://paper?seed=3&realtime=1"
 PLAN = list(range(1, 31))

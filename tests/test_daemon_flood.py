@@ -18,7 +18,6 @@ import tempfile
 from pathlib import Path
 
 import pytest
-
 from clihelp import cli_env
 from test_daemon import WAIT_S, reap_daemons, start_daemon, wait_for
 

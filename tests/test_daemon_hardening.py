@@ -15,9 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
 from clihelp import mpitof as run_cli
-from mpitof.daemon.models import ErrorDetail
 from test_daemon import (
     Daemon,
     running_daemon,
@@ -26,6 +24,8 @@ from test_daemon import (
     wait_for,
     wait_sweep,
 )
+
+from mpitof.daemon.models import ErrorDetail
 
 #: The error codes ``docs/daemon.md`` and the model document.
 DOCUMENTED = {

@@ -6,10 +6,10 @@ from __future__ import annotations
 import tracemalloc
 
 import pytest
+from clihelp import mpitof, one_line_error
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from clihelp import mpitof, one_line_error
 from mpitof.config import (
     MAX_PROTOCOL_INDEX,
     MAX_SPEC_CHARS,

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_solver_synthetic import RAYLEIGH_M, pll_frequencies, synth
 
 from mpitof.solver import decompose

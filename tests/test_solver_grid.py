@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_solver_synthetic import RANGE_M, RAYLEIGH_M, nominal_frequencies, pll_frequencies, synth
 
 from mpitof.constants import BASE_FREQUENCY_HZ

@@ -8,7 +8,6 @@ import warnings
 
 import numpy as np
 import pytest
-
 from test_solver_order import mixed_scene
 from test_solver_synthetic import RAYLEIGH_M, pll_frequencies, random_paths, synth
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_solver_synthetic import (
     RANGE_M,
     TINY_SIGMA,

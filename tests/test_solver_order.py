@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_solver_synthetic import RAYLEIGH_M, pll_frequencies, random_paths, synth
 
 from mpitof.solver import decompose, estimate_noise_sigma, phasors, saturation_mask

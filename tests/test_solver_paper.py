@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_solver_synthetic import pll_frequencies
 
 from mpitof.emulator.response import SystemResponse

@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from test_solver_synthetic import RAYLEIGH_M, pll_frequencies, synth
 
 from mpitof.solver import decompose

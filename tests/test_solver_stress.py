@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from test_solver_synthetic import (
     RANGE_M,
     RAYLEIGH_M,

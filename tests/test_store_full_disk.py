@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_cli
+from test_daemon import running_daemon, short_dir, wait_for, wait_sweep  # noqa: F401 - fixture
+
 from mpitof.capture.lock import lock_path_for
 from mpitof.capture.store import SweepWriter
 from mpitof.capture.sweep import load_sweep
 from mpitof.errors import StorageError
-from test_daemon import running_daemon, short_dir, wait_for, wait_sweep  # noqa: F401 - fixture
 
 URL = "emulator://paper?seed=2"
 

@@ -21,16 +21,16 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
-import mpitof
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_cli
+from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
+from test_store import create, frame
+
+import mpitof
 from mpitof.capture.lock import SweepLock, lock_holder, lock_path_for
 from mpitof.capture.store import SweepWriter, rewrite_sweep_file, write_decomposition
 from mpitof.capture.sweep import load_sweep, reopen_sweep_writer, run_sweep
 from mpitof.errors import CaptureInterrupted, OtherBoardError, StorageError, SweepLockedError
-from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
-from test_store import create, frame
 
 HERE = Path(__file__).resolve().parent
 

@@ -22,15 +22,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from clihelp import cli_env, one_line_error
+from clihelp import mpitof as run_mpitof
+from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
 
 import mpitof
-from clihelp import cli_env, mpitof as run_mpitof, one_line_error
 from mpitof.capture.decompose import decompose_file
 from mpitof.capture.layout import open_sweep_file
 from mpitof.cli.main import main
 from mpitof.errors import StorageError
 from mpitof.solver import decompose, phasors
-from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
 
 #: Seconds a command may take on a damaged file before the test calls it a hang.
 HANG_S = 60

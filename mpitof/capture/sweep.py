@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from mpitof.capture.layout import DECOMPOSITION_ARRAYS, hdf5_reason, open_sweep_file
 from mpitof.capture.store import (
     STATUS_ABORTED,
     STATUS_COMPLETE,
     STATUS_IN_PROGRESS,
     SweepWriter,
 )
-from mpitof.capture.layout import DECOMPOSITION_ARRAYS, hdf5_reason, open_sweep_file
 from mpitof.errors import CaptureInterrupted, DamagedSweepFile, MpitofError, SettingError, StorageError
 
 

@@ -7,6 +7,7 @@ import json
 
 from mpitof.cli.common import add_config_flags, announce_device, config_from_args
 
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "info",

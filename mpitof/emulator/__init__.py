@@ -41,10 +41,10 @@ from __future__ import annotations
 
 import secrets
 
+from mpitof.config import ascii_int
 from mpitof.emulator.board import Board
 from mpitof.emulator.clock import RealTimeClock, SimulatedClock
 from mpitof.emulator.faults import FaultPlan, FaultyLink
-from mpitof.config import ascii_int
 from mpitof.errors import ConfigError, SettingError
 
 __all__ = [

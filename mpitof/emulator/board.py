@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import zlib
-from collections import OrderedDict, Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Protocol
 

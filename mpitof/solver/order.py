@@ -52,8 +52,6 @@ import functools
 import numpy as np
 import scipy.stats
 
-from mpitof.solver.result import BlockResult
-
 #: Default false-alarm probability of the stopping rule, per pixel and order.
 DEFAULT_FALSE_ALARM = 1e-3
 
