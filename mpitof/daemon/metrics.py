@@ -31,6 +31,11 @@ DRIVER_HELP = {
 }
 
 
+#: Upper bounds (seconds) of the solve-time histogram's buckets: a 1-frequency
+#: frame solves in well under a second, a full-sensor 77-frequency K=3 sweep in minutes.
+SOLVE_BUCKETS_S = (0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0)
+
+
 @dataclasses.dataclass
 class Counters:
     """Everything the daemon counts; mutated under the service's lock."""
@@ -51,12 +56,22 @@ class Counters:
     """Wall time of the finished decompositions in the worker, seconds."""
     solve_seconds_count: int = 0
     """Decompositions timed in solve_seconds_sum."""
+    solve_seconds_buckets: list[int] = dataclasses.field(default_factory=lambda: [0] * len(SOLVE_BUCKETS_S))
+    """Decompositions that took at most ``SOLVE_BUCKETS_S[i]`` seconds (cumulative, as Prometheus wants)."""
     device_errors: int = 0
     """Device errors that ended a capture attempt."""
     device_reopens: int = 0
     """Times the daemon re-opened the device after it was lost."""
     storage_errors: int = 0
     """Write errors (full disk...) that paused the queue."""
+
+    def observe_solve(self, seconds: float) -> None:
+        """Count one finished decomposition that took ``seconds`` of wall time."""
+        self.solve_seconds_sum += seconds
+        self.solve_seconds_count += 1
+        for i, bound in enumerate(SOLVE_BUCKETS_S):
+            if seconds <= bound:
+                self.solve_seconds_buckets[i] += 1
 
     def bump(self, table: str, key: str) -> None:
         """Add one to ``sweeps`` or ``solves`` under ``key``."""

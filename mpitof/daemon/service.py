@@ -473,7 +473,10 @@ class CaptureService:
         """The Prometheus text exposition."""
         with self._lock:
             counters = dataclasses.replace(
-                self.counters, sweeps=dict(self.counters.sweeps), solves=dict(self.counters.solves)
+                self.counters,
+                sweeps=dict(self.counters.sweeps),
+                solves=dict(self.counters.solves),
+                solve_seconds_buckets=list(self.counters.solve_seconds_buckets),
             )
             return metrics.render(
                 counters,
@@ -987,8 +990,7 @@ class CaptureService:
                 run.solve.state = "failed"
                 run.solve.error = str(reply.get("error", "unknown error"))
                 self.counters.bump("solves", "failed")
-            self.counters.solve_seconds_sum += wall
-            self.counters.solve_seconds_count += 1
+            self.counters.observe_solve(wall)
             self._journal_job(job)
         fields: dict[str, Any] = {"job": job.id, "run": run.number, "path": str(run.path), "wall_time_s": round(wall, 3)}
         if reply.get("warnings"):
