@@ -8,8 +8,9 @@ in this package import ``serial`` or ``usb``.
 from __future__ import annotations
 
 import abc
-import time
 from collections.abc import Callable
+
+from mpitof.retry import Backoff, retry
 
 
 class Transport(abc.ABC):
@@ -76,18 +77,16 @@ class Transport(abc.ABC):
 #: Seconds between attempts while a vanished device is waited for.
 RECONNECT_POLL_S = 0.05
 
+#: How a transport waits for a device that vanished (a board that reset, a cable
+#: pulled and plugged again) to come back: a fixed 50 ms poll, since re-enumeration
+#: takes a fraction of a second and nothing is gained by waiting longer; the
+#: deadline is the caller's ``timeout_s``.
+DEVICE_REAPPEAR = Backoff(first_s=RECONNECT_POLL_S, factor=1.0)
+
 
 def retry_while_missing(connect: Callable[[], None], timeout_s: float) -> None:
     """Call ``connect`` until it stops raising :class:`~mpitof.errors.DeviceNotFound`,
     for at most ``timeout_s`` seconds (at least once); then let the error through."""
     from mpitof.errors import DeviceNotFound
 
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            connect()
-            return
-        except DeviceNotFound:
-            if time.monotonic() >= deadline:
-                raise
-            time.sleep(RECONNECT_POLL_S)
+    retry(connect, DEVICE_REAPPEAR.with_timeout(timeout_s), retry_on=DeviceNotFound)
