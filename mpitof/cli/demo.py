@@ -182,7 +182,7 @@ def _report(truth, calibrated: dict, uncalibrated: dict, scene) -> bool:  # noqa
     print()
     print("layer        scene    paper (2014)   recovered: median    spread   pixels   error")
     ok = len(layers) == len(truth)
-    for (true_m, name), paper_m, found in zip(truth, PAPER_RECOVERED_M, layers):
+    for (true_m, name), paper_m, found in zip(truth, PAPER_RECOVERED_M, layers, strict=False):
         error = found.median_m - true_m
         tolerance = max(TOLERANCE_RELATIVE * true_m, TOLERANCE_ABSOLUTE_M)
         within = abs(error) <= tolerance
@@ -209,7 +209,7 @@ def _report(truth, calibrated: dict, uncalibrated: dict, scene) -> bool:  # noqa
     raw_layers = find_layers(raw_depth, len(truth))
     half = raw_count.shape[1] // 2
     spurious_right = float(np.mean(raw_count[:, half:] > expected[:, half:]))
-    offsets = "/".join(f"{layer.median_m - t:+.2f}" for layer, (t, _) in zip(raw_layers, truth))
+    offsets = "/".join(f"{layer.median_m - t:+.2f}" for layer, (t, _) in zip(raw_layers, truth, strict=False))
     print(
         "uncalibrated, for comparison: layers at "
         + ", ".join(f"{layer.median_m:.2f} m" for layer in raw_layers)

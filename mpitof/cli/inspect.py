@@ -61,7 +61,7 @@ def summary(path: str) -> dict:
                 if k != "NX_class"
             },
             "components": [c.__dict__ for c in summarise(dec["depth"], dec["amplitude"], dec["count"])],
-            "count_histogram": {int(k): int(v) for k, v in zip(*np.unique(dec["count"], return_counts=True))},
+            "count_histogram": {int(k): int(v) for k, v in zip(*np.unique(dec["count"], return_counts=True), strict=True)},
         }
     return out
 
