@@ -253,7 +253,7 @@ def test_the_boards_own_range_check_is_reported_as_a_board_error(rig):
     camera, board, _ = rig
     # Bypass the camera's own check to see what the board says.
     with pytest.raises(BoardError, match=r"OUT_OF_RANGE \(0x04\) to SET_FREQUENCY: frequency index 78 outside 1\.\.77"):
-        camera._transact(PacketType.SET_FREQUENCY, SetFrequencyRequest(78).pack())
+        camera._session.transact(PacketType.SET_FREQUENCY, SetFrequencyRequest(78).pack())
 
 
 def test_stats_is_a_frozen_snapshot(rig):
