@@ -15,6 +15,7 @@ from __future__ import annotations
 import re
 import urllib.parse
 from collections.abc import Callable
+from typing import Any
 
 from mpitof.driver.transports.base import Transport
 from mpitof.errors import ConfigError, DeviceNotFound
@@ -147,7 +148,8 @@ def open_transport(url: str) -> Transport:
 def _open_serial(url: str, port: str, options: dict[str, str]) -> Transport:
     from mpitof.driver.transports.serial_port import SerialTransport
 
-    kwargs: dict[str, object] = {}
+    # Each value has its parser's type (baudrate: int, rtscts/xonxoff: bool).
+    kwargs: dict[str, Any] = {}
     for key, text in options.items():
         parse = _SERIAL_OPTIONS.get(key)
         if parse is None:

@@ -10,7 +10,8 @@ runs out), with a real-time clock it sleeps in small steps up to the timeout.
 from __future__ import annotations
 
 import time
-from typing import Protocol
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 from mpitof.driver.transports.base import Transport
 from mpitof.errors import DeviceNotFound, TransportError, TransportTimeout
@@ -30,6 +31,23 @@ class _Clock(Protocol):
     def now(self) -> float: ...
 
     def advance_to(self, t: float) -> None: ...
+
+
+class BoardLike(Protocol):
+    """What the transport talks to: a :class:`~mpitof.emulator.board.Board` or a wrapper."""
+
+    def write(self, data: bytes, /) -> None: ...
+
+    def read(self, max_bytes: int, /) -> bytes: ...
+
+    def reset(self) -> None: ...
+
+
+@runtime_checkable
+class _Unpluggable(Protocol):
+    """A board-like object that can take the link down (disconnect faults)."""
+
+    on_disconnect: Callable[[float], None] | None
 
 
 class _WallClock:
@@ -64,7 +82,7 @@ class InProcessTransport(Transport):
         The URL the board was named by, for messages and metadata.
     """
 
-    def __init__(self, board, url: str = "emulator://"):  # noqa: ANN001 - board-like
+    def __init__(self, board: BoardLike, url: str = "emulator://") -> None:
         self.url = url
         self._board = board
         clock = getattr(board, "clock", None)
@@ -74,11 +92,11 @@ class InProcessTransport(Transport):
         self._down_until: float | None = None
         #: Times the link went down (disconnect faults).
         self.disconnects = 0
-        if hasattr(board, "on_disconnect"):
+        if isinstance(board, _Unpluggable):
             board.on_disconnect = self._unplug
 
     @property
-    def board(self):  # noqa: ANN201 - board-like
+    def board(self) -> BoardLike:
         """The board-like object this transport talks to."""
         return self._board
 
