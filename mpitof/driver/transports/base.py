@@ -1,8 +1,9 @@
 """The transport interface: a byte stream between the host and one board.
 
-A transport moves bytes and nothing else: framing, CRCs and retries live in
-:mod:`mpitof.protocol` and :class:`mpitof.driver.camera.Camera`.  Only the modules
-in this package import ``serial`` or ``usb``.
+A transport moves bytes and nothing else: framing and CRCs live in
+:mod:`mpitof.protocol`, retries in :mod:`mpitof.driver.session` and
+:mod:`mpitof.driver.recovery`.  Only the modules in this package import ``serial``
+or ``usb``.
 """
 
 from __future__ import annotations
