@@ -4,7 +4,8 @@ Every place that waits for something to come back calls :func:`retry` with a
 :class:`Backoff` that says how long to wait between attempts and when to stop:
 
 - the driver re-opening a link that failed inside a sweep
-  (:data:`mpitof.driver.recovery` uses ``Backoff(backoff_s, 2, 2 s, reconnect_timeout_s)``);
+  (:func:`mpitof.driver.recovery.link_reopen_policy`: from ``backoff_s``, doubling,
+  at most 1 s, until ``reconnect_timeout_s``);
 - a transport waiting for a device that vanished to re-enumerate
   (:data:`mpitof.driver.transports.base.DEVICE_REAPPEAR`: every 50 ms until a deadline);
 - the daemon re-opening its device, forever until it stops
