@@ -348,7 +348,8 @@ def test_metrics_in_prometheus_text(daemon):
         assert name in samples, name
     assert samples["mpitof_frames_total"] == status["frames_total"]
     assert samples["mpitof_driver_frames_total"] == status["driver"]["frames"]
-    assert "# TYPE mpitof_solve_seconds summary" in text
+    assert "# TYPE mpitof_solve_seconds histogram" in text
+    assert samples['mpitof_solve_seconds_bucket{le="+Inf"}'] == samples["mpitof_solve_seconds_count"]
 
 
 def test_repeat_with_interval_writes_one_file_per_sweep(daemon):

@@ -10,7 +10,7 @@ Routes (``docs/daemon.md`` has examples with ``curl --unix-socket``)::
     POST /v1/sweeps/{id}/cancel    cancel it
     POST /v1/queue/pause           start no new sweep
     POST /v1/queue/resume          start sweeps again
-    GET  /metrics                  Prometheus text
+    GET  /metrics                  Prometheus text (OpenMetrics on request)
     GET  /openapi.json             the OpenAPI document
 
 Every error is ``{"error": {"code": ..., "message": ...}}`` with a fitting HTTP
@@ -32,7 +32,7 @@ from typing import Any
 
 from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mpitof import __version__
@@ -435,11 +435,20 @@ def create_app(
         """Start sweeps again, also after a storage error paused the queue."""
         return service.resume()
 
-    @app.get("/metrics", response_class=PlainTextResponse, responses=_responses(), tags=["daemon"])
-    async def metrics_text() -> PlainTextResponse:
-        """Prometheus text format: frames, sweeps, retries, CRC errors, reconnects,
-        queue depth, solver time."""
-        return PlainTextResponse(service.metrics_text(), media_type=metrics.CONTENT_TYPE)
+    @app.get(
+        "/metrics",
+        response_class=PlainTextResponse,
+        responses={**_responses(), 200: {"content": {"application/openmetrics-text": {}}}},
+        tags=["daemon"],
+    )
+    async def metrics_text(request: Request) -> Response:
+        """Prometheus text format, or OpenMetrics when ``Accept`` names
+        ``application/openmetrics-text``: frames, sweeps, retries, CRC errors,
+        reconnects, queue depth, the solve-time histogram, the process's CPU and memory."""
+        accept = request.headers.get("accept")
+        return Response(
+            service.metrics_text(accept=accept), media_type=metrics.content_type(accept), headers={"Vary": "Accept"}
+        )
 
     _document_security(app)
     guard = GuardMiddleware(

@@ -1,17 +1,30 @@
-"""The daemon's counters and their Prometheus text exposition (``GET /metrics``).
+"""The daemon's counters and their exposition on ``GET /metrics``, by prometheus_client.
 
 Counters only go up for the life of the process; gauges say how things are now.
 The driver's counters (:class:`~mpitof.driver.models.Stats`) are summed over every
 camera session the daemon opened, so that a reconnect does not reset them.
+
+:func:`render` puts a :class:`DaemonCollector` (the daemon's own metrics, from a
+snapshot of its state) and prometheus_client's process, platform and garbage
+collector collectors in a registry of its own, and lets the library write the
+Prometheus text format or, for a scraper that asks for it in ``Accept``, OpenMetrics.
+No metric is registered in prometheus_client's global default registry.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 
-#: Media type of the Prometheus text format.
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.exposition import choose_encoder
+from prometheus_client.gc_collector import GCCollector
+from prometheus_client.platform_collector import PlatformCollector
+from prometheus_client.process_collector import ProcessCollector
+from prometheus_client.registry import Collector, CollectorRegistry
+from prometheus_client.utils import floatToGoString
+
+#: Media type of the Prometheus text format (the answer unless OpenMetrics is asked for).
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 #: Help text of each driver counter exported as ``mpitof_driver_<name>_total``.
@@ -79,26 +92,132 @@ class Counters:
         counts[key] = counts.get(key, 0) + 1
 
 
-def _lines(name: str, kind: str, help_text: str, samples: Iterable[tuple[str, float]]) -> list[str]:
-    out = [f"# HELP {name} {help_text}", f"# TYPE {name} {kind}"]
-    for labels, value in samples:
-        out.append(f"{name}{labels} {_number(value)}")
-    return out
+#: Results always exported (as 0 until they happen), by labelled counter.
+SWEEP_RESULTS = ("complete", "aborted", "failed", "incomplete")
+SOLVE_RESULTS = ("done", "failed", "interrupted")
+LISTENERS = ("unix", "tcp")
 
 
-def _number(value: float) -> str:
-    if isinstance(value, bool):
-        return "1" if value else "0"
-    if isinstance(value, int):
-        return str(value)
-    if math.isnan(value):
-        return "NaN"
-    return repr(float(value))
-
-
-def _labelled(label: str, counts: Mapping[str, int], known: Iterable[str]) -> list[tuple[str, float]]:
+def _labelled(counts: Mapping[str, int], known: Iterable[str]) -> list[tuple[str, int]]:
+    """``(key, count)`` for every known key (0 when absent), then any other key, sorted."""
     keys = list(dict.fromkeys([*known, *sorted(counts)]))
-    return [(f'{{{label}="{key}"}}', counts.get(key, 0)) for key in keys]
+    return [(key, counts.get(key, 0)) for key in keys]
+
+
+def _counter(name: str, help_text: str, value: float) -> CounterMetricFamily:
+    # CounterMetricFamily drops a trailing ``_total`` from the family's name, and the
+    # sample is written as ``<family>_total``: the exposed name is ``name``.
+    return CounterMetricFamily(name, help_text, value=value)
+
+
+def _counters(name: str, help_text: str, label: str, samples: Iterable[tuple[str, float]]) -> CounterMetricFamily:
+    family = CounterMetricFamily(name, help_text, labels=[label])
+    for key, value in samples:
+        family.add_metric([key], value)
+    return family
+
+
+def _gauges(name: str, help_text: str, label: str, samples: Iterable[tuple[str, float]]) -> GaugeMetricFamily:
+    family = GaugeMetricFamily(name, help_text, labels=[label])
+    for key, value in samples:
+        family.add_metric([key], value)
+    return family
+
+
+class DaemonCollector(Collector):
+    """The daemon's own metrics (``mpitof_*``), from one consistent snapshot.
+
+    The parameters are those of :func:`render`; the collector only reads them.
+    """
+
+    def __init__(
+        self,
+        counters: Counters,
+        *,
+        driver: Mapping[str, int],
+        queue_depth: int,
+        queue_capacity: int,
+        paused: bool,
+        device_connected: bool,
+        solve_backlog: int,
+        start_time_s: float,
+        connections: Mapping[str, Mapping[str, int]] | None = None,
+    ):
+        self.counters = counters
+        self.driver = driver
+        self.queue_depth = queue_depth
+        self.queue_capacity = queue_capacity
+        self.paused = paused
+        self.device_connected = device_connected
+        self.solve_backlog = solve_backlog
+        self.start_time_s = start_time_s
+        self.connections = connections
+
+    def collect(self) -> Iterator[Metric]:
+        c = self.counters
+        yield _counter("mpitof_frames_total", "Frames captured and written to sweep files.", c.frames)
+        yield _counters(
+            "mpitof_sweeps_total", "Sweeps finished, by result.", "result", _labelled(c.sweeps, SWEEP_RESULTS)
+        )
+        yield _counter("mpitof_sweeps_submitted_total", "Sweep plans accepted.", c.submitted)
+        yield _counters(
+            "mpitof_sweeps_refused_total", "Sweep plans refused, by reason.", "reason",
+            [("queue_full", c.refused_queue_full), ("storage", c.refused_storage)],
+        )
+        for name, help_text in DRIVER_HELP.items():
+            yield _counter(f"mpitof_driver_{name}_total", help_text, int(self.driver.get(name, 0)))
+        yield _counter("mpitof_device_errors_total", "Device errors that ended a capture attempt.", c.device_errors)
+        yield _counter("mpitof_device_reopens_total", "Times the daemon re-opened a lost device.", c.device_reopens)
+        yield GaugeMetricFamily("mpitof_device_connected", "1 while the device is open.", int(self.device_connected))
+        yield _counter("mpitof_storage_errors_total", "Write errors that paused the queue.", c.storage_errors)
+        yield GaugeMetricFamily("mpitof_queue_depth", "Sweep plans waiting in the queue.", self.queue_depth)
+        yield GaugeMetricFamily("mpitof_queue_capacity", "Most sweep plans that may wait.", self.queue_capacity)
+        yield GaugeMetricFamily("mpitof_queue_paused", "1 while the queue is paused.", int(self.paused))
+        yield _counters(
+            "mpitof_solves_total", "Decompositions finished, by result.", "result", _labelled(c.solves, SOLVE_RESULTS)
+        )
+        buckets = [(floatToGoString(b), n) for b, n in zip(SOLVE_BUCKETS_S, c.solve_seconds_buckets, strict=True)]
+        yield HistogramMetricFamily(
+            "mpitof_solve_seconds", "Wall time of a decomposition in the solver worker.",
+            buckets=[*buckets, ("+Inf", c.solve_seconds_count)], sum_value=c.solve_seconds_sum,
+        )
+        yield GaugeMetricFamily(
+            "mpitof_solve_backlog", "Completed sweeps waiting for or in the solver.", self.solve_backlog
+        )
+        yield GaugeMetricFamily("mpitof_start_time_seconds", "Unix time the daemon started.", float(self.start_time_s))
+        if self.connections is not None:
+            yield _gauges(
+                "mpitof_connections_open", "HTTP connections open, by listener.", "listener",
+                _labelled(self.connections["open"], LISTENERS),
+            )
+            yield _counters(
+                "mpitof_connections_refused_total", "Connections closed at once: the listener was at its cap.",
+                "listener", _labelled(self.connections["refused"], LISTENERS),
+            )
+            yield _counter(
+                "mpitof_connections_timed_out_total",
+                "Connections closed because no request head arrived within header_timeout_s.",
+                int(self.connections["timed_out"].get("all", 0)),
+            )
+
+
+def registry(collector: DaemonCollector) -> CollectorRegistry:
+    """A registry of its own holding ``collector`` and the process's metrics:
+    ``process_*`` (CPU time, memory, open descriptors, start time; from ``/proc``),
+    ``python_info`` and ``python_gc_*``."""
+    reg = CollectorRegistry(auto_describe=False)
+    reg.register(collector)
+    ProcessCollector(registry=reg)
+    PlatformCollector(registry=reg)
+    GCCollector(registry=reg)
+    return reg
+
+
+def content_type(accept: str | None) -> str:
+    """The media type :func:`render` writes for an ``Accept`` header: OpenMetrics
+    (``application/openmetrics-text``) when the header names it, else the Prometheus
+    text format (prometheus_client's negotiation)."""
+    return choose_encoder(accept or "")[1]
 
 
 def render(
@@ -112,8 +231,9 @@ def render(
     solve_backlog: int,
     start_time_s: float,
     connections: Mapping[str, Mapping[str, int]] | None = None,
+    accept: str | None = None,
 ) -> str:
-    """The Prometheus text exposition of the daemon's metrics.
+    """The exposition of the daemon's metrics, with the process's.
 
     Parameters
     ----------
@@ -132,63 +252,14 @@ def render(
     connections : mapping, optional
         ``{"open": {listener: n}, "refused": {listener: n}, "timed_out": {"all": n}}``
         from the connection limits (absent outside a served daemon).
+    accept : str, optional
+        The request's ``Accept`` header: the format is the one :func:`content_type`
+        names for it (Prometheus text by default).
     """
-    out: list[str] = []
-    out += _lines("mpitof_frames_total", "counter", "Frames captured and written to sweep files.", [("", counters.frames)])
-    out += _lines(
-        "mpitof_sweeps_total",
-        "counter",
-        "Sweeps finished, by result.",
-        _labelled("result", counters.sweeps, ("complete", "aborted", "failed", "incomplete")),
+    collector = DaemonCollector(
+        counters, driver=driver, queue_depth=queue_depth, queue_capacity=queue_capacity, paused=paused,
+        device_connected=device_connected, solve_backlog=solve_backlog, start_time_s=start_time_s,
+        connections=connections,
     )
-    out += _lines("mpitof_sweeps_submitted_total", "counter", "Sweep plans accepted.", [("", counters.submitted)])
-    out += _lines(
-        "mpitof_sweeps_refused_total",
-        "counter",
-        "Sweep plans refused, by reason.",
-        [('{reason="queue_full"}', counters.refused_queue_full), ('{reason="storage"}', counters.refused_storage)],
-    )
-    for name, help_text in DRIVER_HELP.items():
-        out += _lines(f"mpitof_driver_{name}_total", "counter", help_text, [("", int(driver.get(name, 0)))])
-    out += _lines(
-        "mpitof_device_errors_total", "counter", "Device errors that ended a capture attempt.", [("", counters.device_errors)]
-    )
-    out += _lines(
-        "mpitof_device_reopens_total", "counter", "Times the daemon re-opened a lost device.", [("", counters.device_reopens)]
-    )
-    out += _lines("mpitof_device_connected", "gauge", "1 while the device is open.", [("", int(device_connected))])
-    out += _lines(
-        "mpitof_storage_errors_total", "counter", "Write errors that paused the queue.", [("", counters.storage_errors)]
-    )
-    out += _lines("mpitof_queue_depth", "gauge", "Sweep plans waiting in the queue.", [("", queue_depth)])
-    out += _lines("mpitof_queue_capacity", "gauge", "Most sweep plans that may wait.", [("", queue_capacity)])
-    out += _lines("mpitof_queue_paused", "gauge", "1 while the queue is paused.", [("", int(paused))])
-    out += _lines(
-        "mpitof_solves_total",
-        "counter",
-        "Decompositions finished, by result.",
-        _labelled("result", counters.solves, ("done", "failed", "interrupted")),
-    )
-    out += [
-        "# HELP mpitof_solve_seconds Wall time of a decomposition in the solver worker.",
-        "# TYPE mpitof_solve_seconds summary",
-        f"mpitof_solve_seconds_sum {_number(counters.solve_seconds_sum)}",
-        f"mpitof_solve_seconds_count {counters.solve_seconds_count}",
-    ]
-    out += _lines("mpitof_solve_backlog", "gauge", "Completed sweeps waiting for or in the solver.", [("", solve_backlog)])
-    out += _lines("mpitof_start_time_seconds", "gauge", "Unix time the daemon started.", [("", float(start_time_s))])
-    if connections is not None:
-        out += _lines(
-            "mpitof_connections_open", "gauge", "HTTP connections open, by listener.",
-            _labelled("listener", connections["open"], ("unix", "tcp")),
-        )
-        out += _lines(
-            "mpitof_connections_refused_total", "counter", "Connections closed at once: the listener was at its cap.",
-            _labelled("listener", connections["refused"], ("unix", "tcp")),
-        )
-        out += _lines(
-            "mpitof_connections_timed_out_total", "counter",
-            "Connections closed because no request head arrived within header_timeout_s.",
-            [("", int(connections["timed_out"].get("all", 0)))],
-        )
-    return "\n".join(out) + "\n"
+    encoder, _ = choose_encoder(accept or "")
+    return encoder(registry(collector)).decode("utf-8")

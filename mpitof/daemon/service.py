@@ -469,8 +469,8 @@ class CaptureService:
                 f"{self.counters.frames} frames captured"
             )
 
-    def metrics_text(self) -> str:
-        """The Prometheus text exposition."""
+    def metrics_text(self, *, accept: str | None = None) -> str:
+        """The metrics' exposition, in the format an ``Accept`` header asks for."""
         with self._lock:
             counters = dataclasses.replace(
                 self.counters,
@@ -492,6 +492,7 @@ class CaptureService:
                     "refused": dict(self.connections.refused),
                     "timed_out": {"all": self.connections.timed_out},
                 },
+                accept=accept,
             )
 
     # ------------------------------------------------------------------ lookups (lock held)
