@@ -47,6 +47,40 @@ def explicit_output(data_root: Path, plan: Plan, reserved: tuple[Path, ...] = ()
     return resolve_output_path(data_root, plan.output, reserved=reserved)
 
 
+def next_run_path(data_root: Path, plan: Plan, template: str, reserved: tuple[Path, ...] = ()) -> Path:
+    """Where the next sweep of ``plan`` goes, checked inside the data root again
+    (``template``: ``[output] filename_template`` for auto-numbered files).
+
+    Raises
+    ------
+    DaemonError
+        403 if the path is refused now, 409 (``exists``) if its file exists.
+    StorageError
+        If its directory cannot be made.
+    """
+    from mpitof.capture.output import next_sweep_path, prepare_directory
+
+    output = plan.output
+    if output is None:
+        return next_sweep_path(data_root, template)
+    if output.endswith("/"):
+        directory = resolve_output_path(data_root, output, directory=True, reserved=reserved)
+        return next_sweep_path(directory, template)
+    path = resolve_output_path(data_root, output, reserved=reserved)
+    prepare_directory(path.parent)
+    if os.path.lexists(path):
+        raise refuse(409, "exists", f"{output} already exists in the data root; sweeps are never overwritten")
+    return path
+
+
+def file_config(config: Config, plan: Plan) -> dict[str, Any]:
+    """The configuration a sweep file of ``plan`` records (the plan's sweep and solver)."""
+    data = config.model_dump(mode="json")
+    data["sweep"] = {"frequencies": plan.frequencies, "integration_time_us": plan.integration_time_us}
+    data["solver"].update(enabled=plan.solve, max_components=plan.max_components, method=plan.method)
+    return data
+
+
 def resolve_plan(
     request: SweepRequest,
     *,

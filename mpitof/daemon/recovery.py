@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from mpitof.daemon.jobs import Job, Run, Solve
+from mpitof.daemon.jobstate import finish as _finish
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.models import IncompleteFile
 from mpitof.daemon.plans import file_status
@@ -102,13 +103,6 @@ def recover(
                 )
             )
     return out
-
-
-def _finish(job: Job, state: str, error: str | None = None) -> None:
-    job.state = state
-    job.finished_time = time.time()
-    if error is not None:
-        job.error = error
 
 
 def _recover_job(job: Job, policy: str, out: Recovered) -> str:
