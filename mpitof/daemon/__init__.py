@@ -7,7 +7,9 @@ The parts, one module each:
 - :mod:`~mpitof.daemon.server`: start-up and shut-down (lock, socket, uvicorn,
   signals, systemd notifications); ``mpitof daemon`` calls :func:`run_daemon`;
 - :mod:`~mpitof.daemon.app`: the FastAPI application (HTTP + JSON control API);
-- :mod:`~mpitof.daemon.service`: the queue and the capture thread that owns the camera;
+- :mod:`~mpitof.daemon.service`: the facade over the queue (:mod:`~mpitof.daemon.jobqueue`,
+  :mod:`~mpitof.daemon.jobstate`), the device owner (:mod:`~mpitof.daemon.device`), the
+  capture thread (:mod:`~mpitof.daemon.runner`) and the solver hand-off (:mod:`~mpitof.daemon.solving`);
 - :mod:`~mpitof.daemon.worker`: the solver process;
 - :mod:`~mpitof.daemon.state`: the journal of sweep plans, for a restart;
 - :mod:`~mpitof.daemon.models`: request and response models;

@@ -281,13 +281,9 @@ class JobQueue:
             return None
 
     def arm(self, job: Job) -> threading.Event:
-        """The stop event of the attempt about to start on :attr:`current` (already set
-        if it is cancelled or the daemon stops).
-
-        :meth:`~mpitof.daemon.service.CaptureService.request_stop` sets the stopping
-        flag before it reads :attr:`current_stop`, and this publishes the event
-        before it reads the flag, so one of the two always sees the other.
-        """
+        """The stop event of the attempt about to start on :attr:`current`, already set
+        if it is cancelled or the daemon stops.  ``request_stop`` sets the flag, then
+        reads :attr:`current_stop`; this publishes it, then reads the flag."""
         with self._lock:
             stop = threading.Event()
             self.current_stop = stop
