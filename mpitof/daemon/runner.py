@@ -155,7 +155,8 @@ class CaptureRunner:
                 self.device.note_stats(camera)
 
         start = time.perf_counter()
-        outcome, error = "complete", None
+        outcome: str = "complete"
+        error: Exception | None = None
         try:
             if run.needs_resume:
                 writer, indices, t_us = reopen_sweep_writer(camera, run.path)

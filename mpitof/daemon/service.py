@@ -119,19 +119,21 @@ class CaptureService:
         self.incomplete: list[IncompleteFile] = []
         self.start_time = time.time()
         self._calibration: Any = None
-        parts = {"counters": self.counters, "stopping": self._stopping}
+        counters, stopping = self.counters, self._stopping
         self._jobs = JobQueue(
             self._lock, journal=journal, settings=self.settings, data_root=self.data_root,
-            reserved=self.reserved, **parts,
+            reserved=self.reserved, counters=counters, stopping=stopping,
         )
         self._device = DeviceOwner(
             self._lock, open_camera=camera_factory or self._default_camera_factory, url=self.device_url,
-            policy=reopen_policy(self.settings), **parts,
+            policy=reopen_policy(self.settings), counters=counters, stopping=stopping,
         )
-        self._solving = SolveHandoff(self._lock, solver=config.solver, journal_job=self._jobs.journal_job, **parts)
+        self._solving = SolveHandoff(
+            self._lock, solver=config.solver, journal_job=self._jobs.journal_job, counters=counters, stopping=stopping
+        )
         self._runner = CaptureRunner(
             self._lock, config=config, data_root=self.data_root, reserved=self.reserved,
-            jobs=self._jobs, device=self._device, solving=self._solving, **parts,
+            jobs=self._jobs, device=self._device, solving=self._solving, counters=counters, stopping=stopping,
         )
         self._capture_thread = threading.Thread(target=self._runner.main, name="mpitof-capture", daemon=True)
         self._solver_thread = threading.Thread(target=self._solving.main, name="mpitof-solver", daemon=True)
