@@ -9,7 +9,7 @@ Every place that waits for something to come back calls :func:`retry` with a
 - a transport waiting for a device that vanished to re-enumerate
   (:data:`mpitof.driver.transports.base.DEVICE_REAPPEAR`: every 50 ms until a deadline);
 - the daemon re-opening its device, forever until it stops
-  (``Backoff(reopen_backoff_s, 2, reopen_max_backoff_s)`` with the daemon's stop event).
+  (:func:`mpitof.daemon.device.reopen_policy`, with the daemon's stop event).
 
 The rule is the same everywhere: call; on an exception of ``retry_on`` wait the
 next delay and call again; give up (re-raising the last exception) when the next

@@ -378,7 +378,11 @@ class CaptureService:
             )
 
     def metrics_text(self, *, accept: str | None = None) -> str:
-        """The metrics' exposition, in the format an ``Accept`` header asks for."""
+        """The metrics' exposition, in the format an ``Accept`` header asks for.
+
+        A consistent copy is taken under the lock; the (slower) rendering runs
+        outside it, so a scrape never holds up the capture thread.
+        """
         with self._lock:
             counters = dataclasses.replace(
                 self.counters,
@@ -386,9 +390,8 @@ class CaptureService:
                 solves=dict(self.counters.solves),
                 solve_seconds_buckets=list(self.counters.solve_seconds_buckets),
             )
-            return metrics.render(
-                counters,
-                driver=self._device.driver_totals(),
+            inputs = dict(
+                driver=dict(self._device.driver_totals()),
                 queue_depth=self._jobs.depth,
                 queue_capacity=self.settings.queue_size,
                 paused=self._jobs.paused,
@@ -400,5 +403,5 @@ class CaptureService:
                     "refused": dict(self.connections.refused),
                     "timed_out": {"all": self.connections.timed_out},
                 },
-                accept=accept,
             )
+        return metrics.render(counters, accept=accept, **inputs)
