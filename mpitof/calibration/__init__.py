@@ -14,8 +14,9 @@ See ``docs/calibration.md``.
 from __future__ import annotations
 
 from mpitof.calibration.apply import calibration_attributes, check_plan, response_for_sweep, sweep_identity
-from mpitof.calibration.estimate import EstimationSettings, ResponseEstimate, estimate_response
+from mpitof.calibration.estimate import estimate_response
 from mpitof.calibration.model import Calibration
+from mpitof.calibration.response import EstimationSettings, ResponseEstimate
 from mpitof.calibration.store import load_calibration, save_calibration
 from mpitof.calibration.target import calibrate_sweeps
 

@@ -27,7 +27,7 @@ class Calibration:
         Statistical phase uncertainty of ``h``, relative amplitude uncertainty, rms
         phase error of one pixel after calibration, and the per-frequency phase
         terms left once the constant delay is removed (see
-        :class:`~mpitof.calibration.estimate.ResponseEstimate`).
+        :class:`~mpitof.calibration.response.ResponseEstimate`).
     delay_m : float
         Constant delay of the system as a path length, metres.
     phase_offset_rad : float
