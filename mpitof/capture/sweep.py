@@ -17,13 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from mpitof.capture.layout import DECOMPOSITION_ARRAYS, hdf5_reason, open_sweep_file
+from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.store import (
     STATUS_ABORTED,
     STATUS_COMPLETE,
     STATUS_IN_PROGRESS,
     SweepWriter,
 )
+from mpitof.capture.swmr import hdf5_reason
+from mpitof.capture.validate import DECOMPOSITION_ARRAYS
 from mpitof.errors import CaptureInterrupted, DamagedSweepFile, MpitofError, SettingError, StorageError
 
 
@@ -385,7 +387,7 @@ def load_sweep(path: str | Path) -> Sweep:
     """Load a sweep file: its captured frames, headers, metadata and decomposition.
 
     Works on complete files, files being written and files left by a killed writer.
-    The file's layout is checked first (:func:`mpitof.capture.layout.check_layout`).
+    The file's layout is checked first (:func:`mpitof.capture.validate.check_layout`).
 
     Returns
     -------
