@@ -117,7 +117,6 @@ def estimate_response(
     return combine_fits(fits, f, settings)
 
 
-
 def _check_inputs(
     raw: np.ndarray | Sequence[np.ndarray],
     frequency_hz: np.ndarray,

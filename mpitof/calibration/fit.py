@@ -135,7 +135,6 @@ def fit_capture(
     )
 
 
-
 def combine_fits(fits: list[CaptureFit], f: np.ndarray, s: EstimationSettings) -> ResponseEstimate:
     """Check that the captures agree, pool them, and check the pooled response."""
     mismatch = None

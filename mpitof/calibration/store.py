@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from mpitof.calibration.model import Calibration
-from mpitof.capture.store import replace_synced
+from mpitof.capture.files import replace_synced
 from mpitof.errors import CalibrationError, StorageError
 
 #: Value of ``/calibration@file_kind``.

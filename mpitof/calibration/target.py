@@ -11,7 +11,7 @@ from mpitof.calibration.apply import MAX_FREQUENCY_MISMATCH_HZ, sweep_identity
 from mpitof.calibration.estimate import estimate_response
 from mpitof.calibration.model import Calibration
 from mpitof.calibration.response import EstimationSettings, ResponseEstimate
-from mpitof.capture.store import now_iso
+from mpitof.capture.fileformat import now_iso
 from mpitof.capture.sweep import Sweep
 from mpitof.errors import CalibrationError
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from mpitof.capture.output import check_can_create
-from mpitof.capture.store import write_decomposition
+from mpitof.capture.rewrite import write_decomposition
 from mpitof.capture.sweep import Sweep, load_sweep
 from mpitof.errors import SolverError
 from mpitof.interrupts import critical_section
@@ -214,6 +214,6 @@ def decompose_file(
         max_components=int(max_components),
         solve_time_s=float(seconds),
         components=summarise(depth, amplitude, count),
-        count_histogram={int(v): int(c) for v, c in zip(values, counts)},
+        count_histogram={int(v): int(c) for v, c in zip(values, counts, strict=False)},
         calibration=str(calibration_attrs.get("calibration", "")),
     )

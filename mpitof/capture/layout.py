@@ -56,6 +56,7 @@ __all__ = [
     "check_layout",
     "hdf5_reason",
     "open_sweep_file",
+    "read_status",
 ]
 
 def open_sweep_file(path: str | os.PathLike, *, repairable: bool = False) -> h5py.File:
@@ -101,3 +102,9 @@ def open_sweep_file(path: str | os.PathLike, *, repairable: bool = False) -> h5p
         h5.close()
         raise
     return h5
+
+
+def read_status(path: str | os.PathLike) -> str:
+    """Return ``/entry@status`` of a sweep file."""
+    with open_sweep_file(path) as h5:
+        return str(h5["entry"].attrs.get("status", ""))

@@ -103,7 +103,7 @@ def resolve_output(
     if out.is_dir() or str(output).endswith(os.sep):
         return next_sweep_path(out, template), False
     prepare_directory(out.parent if str(out.parent) else Path("."))
-    from mpitof.capture.store import never_held_a_frame
+    from mpitof.capture.files import never_held_a_frame
 
     if os.path.lexists(out) and not never_held_a_frame(out):  # an empty file is replaced
         raise StorageError(

@@ -35,12 +35,8 @@ How two writers are kept apart
 from __future__ import annotations
 
 import datetime as _dt
-import errno
-import json
 import os
-import re
 import shutil
-import socket
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -48,198 +44,51 @@ from typing import Any
 import h5py
 import numpy as np
 
-from mpitof import __version__
-from mpitof.capture.layout import open_sweep_file  # noqa: F401  (the reader, re-exported)
+from mpitof.capture.create import build_layout, create_file
+from mpitof.capture.fileformat import (
+    FILE_FORMAT_VERSION,
+    FRAME_FIELDS,
+    NO_DEVICE,
+    STATUS_ABORTED,
+    STATUS_COMPLETE,
+    STATUS_IN_PROGRESS,
+    STATUSES,
+    now_iso,
+)
+from mpitof.capture.files import (
+    damaged_handles,
+    keep_damaged,
+    never_held_a_frame,
+    orphan_path,
+    replace_synced,
+    storage_error,
+)
+from mpitof.capture.layout import open_sweep_file, read_status
 from mpitof.capture.lock import SweepLock
-from mpitof.errors import OtherBoardError, StorageError
+from mpitof.capture.resume import reopen_for_resume
+from mpitof.capture.rewrite import clear_unfinished_slots, rewrite_sweep_file, write_decomposition
+from mpitof.errors import StorageError
 
-#: Values of the ``/entry@status`` attribute.
-STATUS_IN_PROGRESS = "in_progress"
-STATUS_COMPLETE = "complete"
-STATUS_ABORTED = "aborted"
-STATUSES = (STATUS_IN_PROGRESS, STATUS_COMPLETE, STATUS_ABORTED)
-
-#: Format version of the layout written by this module (``/entry@file_format``).
-FILE_FORMAT_VERSION = 1
-
-#: Per-frame metadata datasets under ``/entry/sweep``: name -> (dtype, fill value).
-FRAME_FIELDS: dict[str, tuple[str, Any]] = {
-    "frequency_hz": ("f8", np.nan),
-    "integration_time_us": ("f8", np.nan),
-    "frame_counter": ("i8", -1),
-    "timestamp": ("f8", np.nan),
-    "temperature_c": ("f8", np.nan),
-    "host_time": ("f8", np.nan),
-}
-
-
-#: Fill value of ``/entry/sweep/device_index`` for a slot not captured yet.
-NO_DEVICE = -1
-
-#: HDF5 files whose writer hit a write error; kept alive, never closed (see
-#: :meth:`SweepWriter._abandon`).
-_DAMAGED: list[Any] = []
-
-
-def damaged_handles() -> int:
-    """How many HDF5 files this process holds after a failed write.
-
-    A process holding any must leave with ``os._exit``: the interpreter's
-    clean-up would free them, which can crash inside HDF5.
-    """
-    return len(_DAMAGED)
-
-
-def now_iso() -> str:
-    """The current time as an ISO 8601 string with the UTC offset."""
-    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
-
-
-def _storage_error(action: str, path: Path | str, exc: BaseException) -> StorageError:
-    err = getattr(exc, "errno", None)
-    if err is None:  # HDF5 puts the errno in its message
-        found = re.search(r"errno = (\d+)", str(exc))
-        err = int(found.group(1)) if found else None
-    if err == errno.ENOSPC or "No space" in str(exc):
-        why = "the disk is full"
-    elif err == errno.EFBIG or "File too large" in str(exc):
-        why = "the file size limit was reached"
-    elif err in (errno.EACCES, errno.EPERM) or "ermission" in str(exc):
-        why = "permission denied"
-    elif err == errno.EROFS:
-        why = "the file system is read-only"
-    else:
-        why = str(exc) or type(exc).__name__
-    return StorageError(f"cannot {action} {path}: {why}")
-
-
-def _json(value: Any) -> str:
-    return json.dumps(value, sort_keys=True, default=str)
-
-
-def _text(value: Any) -> Any:
-    return value.decode() if isinstance(value, bytes) else value
-
-
-def _identity(path: Path) -> tuple[int, int]:
-    st = os.stat(path)
-    return st.st_dev, st.st_ino
-
-
-def never_held_a_frame(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is an empty regular file (0 bytes), which a create that
-    failed on a full disk, or was killed at once, leaves; a new capture may replace
-    it, as it holds nothing."""
-    try:
-        st = os.lstat(path)
-    except OSError:
-        return False
-    import stat as _stat
-
-    return _stat.S_ISREG(st.st_mode) and st.st_size == 0
-
-
-def orphan_path(path: str | os.PathLike) -> Path:
-    """A free name beside ``path`` for a writer's frames when ``path`` itself was
-    replaced by another program: ``<stem>.orphan-<pid><suffix>``."""
-    path = Path(path)
-    for i in range(1000):
-        tail = f"-{i}" if i else ""
-        candidate = path.with_name(f"{path.stem}.orphan-{os.getpid()}{tail}{path.suffix}")
-        if not os.path.lexists(candidate):
-            return candidate
-    raise StorageError(f"no free name beside {path} for this capture's frames")
-
-
-def _devices(entry: h5py.Group) -> list[dict[str, Any]]:
-    """``/entry@devices``, or for a file from before it, ``[/entry@device]``."""
-    for key, wrap in (("devices", False), ("device", True)):
-        raw = entry.attrs.get(key)
-        if raw is None:
-            continue
-        try:
-            value = json.loads(_text(raw))
-        except (TypeError, ValueError):
-            continue
-        value = [value] if wrap else value
-        if isinstance(value, list):
-            return [d for d in value if isinstance(d, dict)]
-    return []
-
-
-def _check_same_board(path: Path, devices: list[dict[str, Any]], device: dict[str, Any]) -> None:
-    from mpitof.capture.lock import _printable
-
-    new = str(device.get("serial_number") or "")
-    known = [str(d["serial_number"]) for d in devices if d.get("serial_number")]
-    if new and known and new not in known:
-        raise OtherBoardError(
-            f"{path} was captured on board {_printable(known[0], 64)}, but this device is board "
-            f"{_printable(new, 64)}: resuming would mix two boards in one file; resume it on board "
-            f"{_printable(known[0], 64)}, or pass --force-other-board (each slot records its board)"
-        )
-
-
-def _clear_unfinished_slots(h5: h5py.File) -> list[int]:
-    """Clear ``captured`` where a slot has no finite read-back frequency; return the
-    indices n of every slot that is not captured (in plan order)."""
-    sweep = h5["entry/sweep"]
-    captured = np.asarray(sweep["captured"][...], dtype=bool)
-    headless = captured & ~np.isfinite(np.asarray(sweep["frequency_hz"][...], dtype=float))
-    if headless.any():
-        sweep["captured"][...] = (captured & ~headless).astype("u1")
-    missing = ~captured | headless
-    return [int(n) for n in np.asarray(sweep["frequency_index"][...])[missing]]
-
-
-def _create_file(path: Path, build: Callable[[h5py.File], None]) -> h5py.File:
-    """Create ``path`` exclusively, lay it out with ``build`` and switch it to SWMR.
-
-    The caller holds the file's lock.  On failure the file is removed if it is still
-    the one this call created (never anything else).
-    """
-    if os.path.lexists(path):
-        if not never_held_a_frame(path):
-            raise StorageError(f"{path} already exists; sweeps are never overwritten")
-        path.unlink()  # an empty file that a failed create left: it never held a frame
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
-    except FileExistsError:
-        raise StorageError(f"{path} already exists; sweeps are never overwritten") from None
-    except OSError as exc:
-        raise _storage_error("create", path, exc) from None
-    try:
-        st = os.fstat(fd)
-        ours = (st.st_dev, st.st_ino)
-    finally:
-        os.close(fd)
-
-    def remove_ours() -> None:
-        try:
-            if _identity(path) == ours:
-                path.unlink()
-        except OSError:
-            pass
-
-    try:
-        h5 = h5py.File(path, "w", libver="latest")
-    except (OSError, ValueError) as exc:
-        remove_ours()
-        raise _storage_error("create", path, exc) from None
-    try:
-        build(h5)
-        h5.flush()
-        h5.swmr_mode = True
-    except BaseException as exc:
-        try:
-            h5.close()
-        except (OSError, RuntimeError):  # a close that failed half-way: never touch it again
-            _DAMAGED.append(h5)
-        remove_ours()
-        if isinstance(exc, (OSError, RuntimeError)):
-            raise _storage_error("create", path, exc) from None
-        raise
-    return h5
+#: Names that importers find here; each lives in the module named above.
+__all__ = [
+    "FILE_FORMAT_VERSION",
+    "FRAME_FIELDS",
+    "NO_DEVICE",
+    "STATUSES",
+    "STATUS_ABORTED",
+    "STATUS_COMPLETE",
+    "STATUS_IN_PROGRESS",
+    "SweepWriter",
+    "damaged_handles",
+    "never_held_a_frame",
+    "now_iso",
+    "open_sweep_file",
+    "orphan_path",
+    "read_status",
+    "replace_synced",
+    "rewrite_sweep_file",
+    "write_decomposition",
+]
 
 
 class SweepWriter:
@@ -330,7 +179,7 @@ class SweepWriter:
             raise StorageError(f"cannot create {path}: directory {path.parent} is not writable")
         lock = SweepLock.acquire(path, action="create")
         try:
-            h5 = _create_file(path, lambda h5: _build_layout(
+            h5 = create_file(path, lambda h5: build_layout(
                 h5,
                 indices=indices,
                 integration_time_us=float(integration_time_us),
@@ -383,48 +232,7 @@ class SweepWriter:
         path = Path(path)
         lock = SweepLock.acquire(path, action="resume")
         try:
-            with open_sweep_file(path, repairable=True) as h5:
-                entry = h5["entry"]
-                status = str(_text(entry.attrs.get("status", "")))
-                devices = _devices(entry)
-            if status == STATUS_COMPLETE:
-                raise StorageError(f"{path} is already complete; nothing to resume")
-            if device is not None and not allow_other_board:
-                _check_same_board(path, devices, device)
-            if device is None:
-                position = 0
-            else:
-                known = [_json(d) for d in devices]
-                position = known.index(_json(device)) if _json(device) in known else len(devices)
-
-            def reopen(h5: h5py.File) -> None:
-                entry = h5["entry"]
-                entry.attrs["status"] = STATUS_IN_PROGRESS
-                previous = [str(t) for t in entry.attrs.get("resumed", [])]
-                entry.attrs["resumed"] = np.array(previous + [now_iso()], dtype=h5py.string_dtype())
-                entry.attrs["writer_pid"] = os.getpid()
-                entry.attrs["writer_host"] = socket.gethostname()
-                if device is not None and position == len(devices):
-                    entry.attrs["devices"] = _json(devices + [device])
-                elif "devices" not in entry.attrs:
-                    entry.attrs["devices"] = _json(devices)
-                sweep = entry["sweep"]
-                captured = np.asarray(sweep["captured"][...], dtype=bool)
-                if "device_index" not in sweep:  # a file from before per-slot devices
-                    n = captured.size
-                    sweep.create_dataset(
-                        "device_index", data=np.where(captured, 0, NO_DEVICE).astype("i2"),
-                        chunks=(n,), fillvalue=NO_DEVICE,
-                    )
-                _clear_unfinished_slots(h5)  # a flagged slot without its header is captured again
-
-            rewrite_sweep_file(path, reopen, locked=True)
-            try:
-                h5 = h5py.File(path, "r+", libver="latest")
-                h5.swmr_mode = True
-            except OSError as exc:
-                raise _storage_error("reopen", path, exc) from None
-            indices = np.asarray(h5["entry/sweep/frequency_index"][...], dtype=np.int32)
+            h5, indices, position = reopen_for_resume(path, device=device, allow_other_board=allow_other_board)
             return cls(path, h5, indices, lock, position)
         except BaseException:
             lock.release()
@@ -435,7 +243,7 @@ class SweepWriter:
     @property
     def missing_indices(self) -> list[int]:
         """Planned indices whose frame is not on disk yet, in plan order."""
-        return [int(n) for n, done in zip(self.indices, self.captured) if not done]
+        return [int(n) for n, done in zip(self.indices, self.captured, strict=False) if not done]
 
     def write_frame(self, frame: Any) -> None:
         """Write one frame into its slot and flush it to disk.
@@ -483,7 +291,7 @@ class SweepWriter:
             self._captured.flush()
         except (OSError, RuntimeError) as exc:  # h5py reports failed flushes as RuntimeError
             done = int(self.captured.sum())
-            err = _storage_error("write frame n=%d to" % index, self.path, exc)
+            err = storage_error("write frame n=%d to" % index, self.path, exc)
             self.failure = StorageError(
                 f"{err}; the {done} frame(s) written before are safe in the file; "
                 f"free space and run: mpitof capture --resume {self.path}"
@@ -500,15 +308,15 @@ class SweepWriter:
         With HDF5 1.14/2.0, closing a file that cannot be extended (ENOSPC, EFBIG)
         fails half-way and leaves the library's object table damaged: a later
         close, or freeing the objects, can crash the process.  So the objects are
-        kept alive in :data:`_DAMAGED` and the file is left exactly as a killed
-        writer leaves it: every frame flagged ``captured`` is safe and readable, and
-        ``mpitof capture --resume`` finishes it.  A process holding damaged
+        kept alive (:func:`~mpitof.capture.files.keep_damaged`) and the file is
+        left exactly as a killed writer leaves it: every frame flagged ``captured``
+        is safe and readable, and ``mpitof capture --resume`` finishes it.  A process holding damaged
         handles must end with ``os._exit`` (see :func:`damaged_handles`).
 
         The file's lock is let go: this writer will never write again, and a
         later resume (the daemon's, after it gave the file a new inode) needs it.
         """
-        _DAMAGED.append(self)
+        keep_damaged(self)
         self._lock.release()
 
     def close(self) -> None:
@@ -569,7 +377,7 @@ class SweepWriter:
         def mark(h5: h5py.File) -> None:
             final = status
             if status == STATUS_COMPLETE:
-                unfinished[:] = _clear_unfinished_slots(h5)
+                unfinished[:] = clear_unfinished_slots(h5)
                 if unfinished:
                     final = STATUS_ABORTED
             h5["entry"].attrs["status"] = final
@@ -580,7 +388,7 @@ class SweepWriter:
         try:
             self._h5.close()
         except (OSError, RuntimeError) as exc:  # flushing the last metadata failed
-            self.failure = _storage_error("close", self.path, exc)
+            self.failure = storage_error("close", self.path, exc)
             self._abandon()
             raise self.failure from None
         try:
@@ -598,231 +406,3 @@ class SweepWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _build_layout(
-    h5: h5py.File,
-    *,
-    indices: np.ndarray,
-    integration_time_us: float,
-    shape: tuple[int, int, int],
-    source: str,
-    device: dict[str, Any],
-    config: dict[str, Any],
-    compression_level: int,
-) -> None:
-    n_freq = int(indices.size)
-    h5.attrs["NX_class"] = "NXroot"
-    h5.attrs["default"] = "entry"
-    h5.attrs["creator"] = f"mpitof {__version__}"
-    h5.attrs["file_time"] = now_iso()
-
-    entry = h5.create_group("entry")
-    entry.attrs["NX_class"] = "NXentry"
-    entry.attrs["default"] = "raw_frames"
-    entry.attrs["status"] = STATUS_IN_PROGRESS
-    entry.attrs["source"] = source
-    entry.attrs["mpitof_version"] = __version__
-    entry.attrs["file_format"] = FILE_FORMAT_VERSION
-    entry.attrs["config"] = _json(config)
-    entry.attrs["device"] = _json(device)
-    entry.attrs["devices"] = _json([device])
-    entry.attrs["start_time"] = now_iso()
-    entry.attrs["end_time"] = ""
-    entry.attrs["planned_integration_time_us"] = integration_time_us
-    entry.attrs["writer_pid"] = os.getpid()
-    entry.attrs["writer_host"] = socket.gethostname()
-    entry.attrs["resumed"] = np.array([], dtype=h5py.string_dtype())
-
-    sweep = entry.create_group("sweep")
-    sweep.attrs["NX_class"] = "NXcollection"
-    raw = sweep.create_dataset(
-        "raw",
-        shape=(n_freq, *shape),
-        dtype="u2",
-        chunks=(1, *shape),
-        compression="gzip" if compression_level else None,
-        compression_opts=compression_level or None,
-        shuffle=bool(compression_level),
-        fillvalue=0,
-    )
-    raw.attrs["units"] = "counts"
-    raw.attrs["long_name"] = "raw 4-bucket ADC counts (frequency, bucket, y, x)"
-    # Small per-frame datasets are chunked too: contiguous storage is allocated late,
-    # which a SWMR writer must not do after the switch.
-    fi = sweep.create_dataset("frequency_index", data=indices, chunks=(n_freq,))
-    fi.attrs["long_name"] = "frequency index n (f = n * f0)"
-    sweep.create_dataset("captured", shape=(n_freq,), dtype="u1", fillvalue=0, chunks=(n_freq,))
-    di = sweep.create_dataset("device_index", shape=(n_freq,), dtype="i2", fillvalue=NO_DEVICE, chunks=(n_freq,))
-    di.attrs["long_name"] = "position in /entry@devices of the device that captured the slot (-1: not captured)"
-    for name, (dtype, fill) in FRAME_FIELDS.items():
-        ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
-        ds.attrs["units"] = {
-            "frequency_hz": "Hz",
-            "integration_time_us": "us",
-            "timestamp": "s",
-            "temperature_c": "degC",
-            "host_time": "s",
-        }.get(name, "")
-    for axis, size in (("bucket", shape[0]), ("y", shape[1]), ("x", shape[2])):
-        sweep.create_dataset(axis, data=np.arange(size, dtype=np.int32))
-
-    # NeXus view of the raw frames, so that silx view / h5web show a picture.
-    frames = entry.create_group("raw_frames")
-    frames.attrs["NX_class"] = "NXdata"
-    frames.attrs["signal"] = "raw"
-    frames.attrs["axes"] = ["frequency_index", "bucket", "y", "x"]
-    for name in ("raw", "frequency_index", "bucket", "y", "x"):
-        frames[name] = sweep[name]
-
-
-# ---------------------------------------------------------------------- reading
-
-
-def read_status(path: str | os.PathLike) -> str:
-    """Return ``/entry@status`` of a sweep file."""
-    with open_sweep_file(path) as h5:
-        return str(h5["entry"].attrs.get("status", ""))
-
-
-def _copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:
-    for key, value in src.items():
-        dst[key] = value
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def replace_synced(tmp: Path, path: Path) -> None:
-    """Sync ``tmp``, rename it over ``path`` atomically, and sync the directory, so
-    that after a crash ``path`` is either the old file or the whole new one."""
-    _fsync(tmp)
-    os.replace(tmp, path)
-    _fsync(path.parent)
-
-
-def rewrite_sweep_file(
-    path: str | os.PathLike,
-    change: Callable[[h5py.File], None],
-    *,
-    locked: bool = False,
-    expect: tuple[int, int] | None = None,
-) -> None:
-    """Apply ``change`` to a sweep file without ever putting the original at risk.
-
-    The file is copied object by object (HDF5 object copy: compressed chunks are
-    copied as they are) into ``<name>.tmp-<pid>`` beside it, ``change(h5)`` is called
-    on the copy opened read-write, the copy is fsynced, and it replaces the original
-    by an atomic rename.  Works on files left by a killed SWMR writer, and the
-    result is a clean, normally closed file.
-
-    The file's :class:`~mpitof.capture.lock.SweepLock` is held throughout (taken
-    here unless ``locked`` says the caller holds it), and the rename happens only if
-    the path still names the inode that was copied; otherwise the changed copy is
-    kept as ``<stem>.orphan-<pid><suffix>`` and the path left alone.
-
-    Parameters
-    ----------
-    locked : bool
-        The caller holds the file's lock already.
-    expect : (st_dev, st_ino), optional
-        The inode the caller wrote; refuse if the path names another one.
-
-    Raises
-    ------
-    SweepLockedError
-        If another writer holds the file (and ``locked`` is false).
-    StorageError
-        If reading the original or writing the copy fails (the original is left
-        untouched and the temporary file removed), or if the path was replaced
-        meanwhile by another program.
-    """
-    path = Path(path)
-    lock = None if locked else SweepLock.acquire(path, action="update")
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        source = _identity(path)
-        if expect is not None and source != expect:
-            raise StorageError(f"{path} was replaced by another program; it was left alone")
-        with open_sweep_file(path, repairable=True) as src, h5py.File(tmp, "w", libver="latest") as dst:
-            _copy_attrs(src.attrs, dst.attrs)
-            for name in src:
-                # One copy call per top-level group keeps hard links inside it
-                # (the NXdata views) pointing at one shared copy.
-                src.copy(src[name], dst, name=name)
-            change(dst)
-        try:
-            now = _identity(path)
-        except FileNotFoundError:
-            now = None
-        if now != source:
-            orphan = orphan_path(path)
-            os.replace(tmp, orphan)
-            raise StorageError(
-                f"{path} was replaced by another program during this update; it was left alone, "
-                f"and the updated copy is {orphan}"
-            )
-        replace_synced(tmp, path)
-    except (OSError, RuntimeError) as exc:
-        tmp.unlink(missing_ok=True)
-        raise _storage_error("update", path, exc) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    finally:
-        if lock is not None:
-            lock.release()
-
-
-
-def write_decomposition(
-    path: str | os.PathLike,
-    arrays: dict[str, np.ndarray],
-    attrs: dict[str, Any],
-) -> None:
-    """Store a decomposition as ``/entry/decomposition`` (replacing any earlier one).
-
-    Parameters
-    ----------
-    path : path-like
-        A sweep file.  It is changed through :func:`rewrite_sweep_file`, so a crash
-        meanwhile leaves the original intact.
-    arrays : dict
-        ``depth`` and ``amplitude`` (K, H, W), ``count`` (H, W) and optionally
-        ``depth_std`` (K, H, W) and ``residual`` (H, W).
-    attrs : dict
-        Scalars describing the run (method, max_components, noise_sigma,
-        calibration, solve_time_s...), stored as attributes of the group.
-    """
-    dtypes = {"count": "u1"}
-
-    def add(h5: h5py.File) -> None:
-        entry = h5["entry"]
-        if "decomposition" in entry:
-            del entry["decomposition"]
-        group = entry.create_group("decomposition")
-        group.attrs["NX_class"] = "NXdata"
-        group.attrs["signal"] = "depth"
-        group.attrs["auxiliary_signals"] = [n for n in ("amplitude", "depth_std") if n in arrays]
-        group.attrs["axes"] = ["component", "y", "x"]
-        k = int(np.asarray(arrays["depth"]).shape[0])
-        group.create_dataset("component", data=np.arange(k, dtype=np.int32))
-        group["y"] = entry["sweep/y"]
-        group["x"] = entry["sweep/x"]
-        units = {"depth": "m", "depth_std": "m", "amplitude": "counts", "residual": "counts^2"}
-        for name, value in arrays.items():
-            data = np.asarray(value, dtype=dtypes.get(name, "f4"))
-            ds = group.create_dataset(name, data=data, compression="gzip", shuffle=True)
-            if name in units:
-                ds.attrs["units"] = units[name]
-        for key, value in attrs.items():
-            group.attrs[key] = "" if value is None else value
-        group.attrs["solved_time"] = now_iso()
-        entry.attrs["default"] = "decomposition"
-
-    rewrite_sweep_file(path, add)

@@ -1,0 +1,158 @@
+"""Creating a new sweep file: its whole layout first, then the switch to SWMR.
+
+Owns :func:`build_layout`, which creates every group, dataset and attribute of a
+sweep at its full size (one slot per planned frequency, and the NeXus views), and
+:func:`create_file`, which creates the file exclusively, lays it out and switches
+it to SWMR mode, removing only the file it made when that fails.  Nothing is
+created afterwards, as SWMR requires.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from mpitof import __version__
+from mpitof.capture.fileformat import (
+    FILE_FORMAT_VERSION,
+    FRAME_FIELDS,
+    NO_DEVICE,
+    STATUS_IN_PROGRESS,
+    json_attr,
+    now_iso,
+)
+from mpitof.capture.files import file_identity, keep_damaged, never_held_a_frame, storage_error
+from mpitof.errors import StorageError
+
+
+def create_file(path: Path, build: Callable[[h5py.File], None]) -> h5py.File:
+    """Create ``path`` exclusively, lay it out with ``build`` and switch it to SWMR.
+
+    The caller holds the file's lock.  On failure the file is removed if it is still
+    the one this call created (never anything else).
+    """
+    if os.path.lexists(path):
+        if not never_held_a_frame(path):
+            raise StorageError(f"{path} already exists; sweeps are never overwritten")
+        path.unlink()  # an empty file that a failed create left: it never held a frame
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+    except FileExistsError:
+        raise StorageError(f"{path} already exists; sweeps are never overwritten") from None
+    except OSError as exc:
+        raise storage_error("create", path, exc) from None
+    try:
+        st = os.fstat(fd)
+        ours = (st.st_dev, st.st_ino)
+    finally:
+        os.close(fd)
+
+    def remove_ours() -> None:
+        try:
+            if file_identity(path) == ours:
+                path.unlink()
+        except OSError:
+            pass
+
+    try:
+        h5 = h5py.File(path, "w", libver="latest")
+    except (OSError, ValueError) as exc:
+        remove_ours()
+        raise storage_error("create", path, exc) from None
+    try:
+        build(h5)
+        h5.flush()
+        h5.swmr_mode = True
+    except BaseException as exc:
+        try:
+            h5.close()
+        except (OSError, RuntimeError):  # a close that failed half-way: never touch it again
+            keep_damaged(h5)
+        remove_ours()
+        if isinstance(exc, (OSError, RuntimeError)):
+            raise storage_error("create", path, exc) from None
+        raise
+    return h5
+
+
+def build_layout(
+    h5: h5py.File,
+    *,
+    indices: np.ndarray,
+    integration_time_us: float,
+    shape: tuple[int, int, int],
+    source: str,
+    device: dict[str, Any],
+    config: dict[str, Any],
+    compression_level: int,
+) -> None:
+    """Create every group, dataset and attribute of a new sweep in ``h5``, at full size."""
+    n_freq = int(indices.size)
+    h5.attrs["NX_class"] = "NXroot"
+    h5.attrs["default"] = "entry"
+    h5.attrs["creator"] = f"mpitof {__version__}"
+    h5.attrs["file_time"] = now_iso()
+
+    entry = h5.create_group("entry")
+    entry.attrs["NX_class"] = "NXentry"
+    entry.attrs["default"] = "raw_frames"
+    entry.attrs["status"] = STATUS_IN_PROGRESS
+    entry.attrs["source"] = source
+    entry.attrs["mpitof_version"] = __version__
+    entry.attrs["file_format"] = FILE_FORMAT_VERSION
+    entry.attrs["config"] = json_attr(config)
+    entry.attrs["device"] = json_attr(device)
+    entry.attrs["devices"] = json_attr([device])
+    entry.attrs["start_time"] = now_iso()
+    entry.attrs["end_time"] = ""
+    entry.attrs["planned_integration_time_us"] = integration_time_us
+    entry.attrs["writer_pid"] = os.getpid()
+    entry.attrs["writer_host"] = socket.gethostname()
+    entry.attrs["resumed"] = np.array([], dtype=h5py.string_dtype())
+
+    sweep = entry.create_group("sweep")
+    sweep.attrs["NX_class"] = "NXcollection"
+    raw = sweep.create_dataset(
+        "raw",
+        shape=(n_freq, *shape),
+        dtype="u2",
+        chunks=(1, *shape),
+        compression="gzip" if compression_level else None,
+        compression_opts=compression_level or None,
+        shuffle=bool(compression_level),
+        fillvalue=0,
+    )
+    raw.attrs["units"] = "counts"
+    raw.attrs["long_name"] = "raw 4-bucket ADC counts (frequency, bucket, y, x)"
+    # Small per-frame datasets are chunked too: contiguous storage is allocated late,
+    # which a SWMR writer must not do after the switch.
+    fi = sweep.create_dataset("frequency_index", data=indices, chunks=(n_freq,))
+    fi.attrs["long_name"] = "frequency index n (f = n * f0)"
+    sweep.create_dataset("captured", shape=(n_freq,), dtype="u1", fillvalue=0, chunks=(n_freq,))
+    di = sweep.create_dataset("device_index", shape=(n_freq,), dtype="i2", fillvalue=NO_DEVICE, chunks=(n_freq,))
+    di.attrs["long_name"] = "position in /entry@devices of the device that captured the slot (-1: not captured)"
+    for name, (dtype, fill) in FRAME_FIELDS.items():
+        ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
+        ds.attrs["units"] = {
+            "frequency_hz": "Hz",
+            "integration_time_us": "us",
+            "timestamp": "s",
+            "temperature_c": "degC",
+            "host_time": "s",
+        }.get(name, "")
+    for axis, size in (("bucket", shape[0]), ("y", shape[1]), ("x", shape[2])):
+        sweep.create_dataset(axis, data=np.arange(size, dtype=np.int32))
+
+    # NeXus view of the raw frames, so that silx view / h5web show a picture.
+    frames = entry.create_group("raw_frames")
+    frames.attrs["NX_class"] = "NXdata"
+    frames.attrs["signal"] = "raw"
+    frames.attrs["axes"] = ["frequency_index", "bucket", "y", "x"]
+    for name in ("raw", "frequency_index", "bucket", "y", "x"):
+        frames[name] = sweep[name]

@@ -1,0 +1,52 @@
+"""The values a sweep file's attributes and per-slot datasets take, shared by every writer.
+
+Owns the ``/entry@status`` values, the format version written, the per-frame
+metadata datasets and their fill values, the "no device" slot marker, and how
+values are put into attributes (ISO 8601 times, JSON text).  The layout itself is
+written by :mod:`mpitof.capture.create` and checked by :mod:`mpitof.capture.validate`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from typing import Any
+
+import numpy as np
+
+#: Values of the ``/entry@status`` attribute.
+STATUS_IN_PROGRESS = "in_progress"
+STATUS_COMPLETE = "complete"
+STATUS_ABORTED = "aborted"
+STATUSES = (STATUS_IN_PROGRESS, STATUS_COMPLETE, STATUS_ABORTED)
+
+#: Format version of the layout mpitof writes (``/entry@file_format``).
+FILE_FORMAT_VERSION = 1
+
+#: Per-frame metadata datasets under ``/entry/sweep``: name -> (dtype, fill value).
+FRAME_FIELDS: dict[str, tuple[str, Any]] = {
+    "frequency_hz": ("f8", np.nan),
+    "integration_time_us": ("f8", np.nan),
+    "frame_counter": ("i8", -1),
+    "timestamp": ("f8", np.nan),
+    "temperature_c": ("f8", np.nan),
+    "host_time": ("f8", np.nan),
+}
+
+#: Fill value of ``/entry/sweep/device_index`` for a slot not captured yet.
+NO_DEVICE = -1
+
+
+def now_iso() -> str:
+    """The current time as an ISO 8601 string with the UTC offset."""
+    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
+
+
+def json_attr(value: Any) -> str:
+    """``value`` as JSON text with sorted keys (as ``@config``, ``@device`` and ``@devices`` hold it)."""
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def attr_text(value: Any) -> Any:
+    """An attribute's value with bytes decoded to ``str``."""
+    return value.decode() if isinstance(value, bytes) else value
