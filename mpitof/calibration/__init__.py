@@ -2,7 +2,7 @@
 
 * :func:`estimate_response` (arrays in, :class:`ResponseEstimate` out) fits h(f)
   robustly from raw sweeps of a flat target at known distances;
-* :func:`calibrate_sweeps` does it for captured :class:`~mpitof.capture.sweep.Sweep`
+* :func:`calibrate_sweeps` does it for captured :class:`~mpitof.capture.reader.Sweep`
   objects and returns a :class:`Calibration` carrying the board's identity;
 * :func:`save_calibration` / :func:`load_calibration` keep it in an HDF5 file;
 * :func:`response_for_sweep` checks that a calibration belongs to a sweep's board

@@ -27,7 +27,7 @@ def sweep_identity(metadata: dict[str, Any]) -> tuple[str, str]:
     Parameters
     ----------
     metadata : dict
-        :attr:`mpitof.capture.sweep.Sweep.metadata` (its ``device`` record).
+        :attr:`mpitof.capture.reader.Sweep.metadata` (its ``device`` record).
 
     Raises
     ------

@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from mpitof.capture.sweep import ProgressCallback, Sweep, load_sweep, run_sweep
+from mpitof.capture.reader import Sweep, load_sweep
+from mpitof.capture.sweep import ProgressCallback, run_sweep
 
 #: The emulator's calibration target scene (``configs/scenes/flat.toml``).
 TARGET_SCENE = "flat"

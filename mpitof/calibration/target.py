@@ -12,7 +12,7 @@ from mpitof.calibration.estimate import estimate_response
 from mpitof.calibration.model import Calibration
 from mpitof.calibration.response import EstimationSettings, ResponseEstimate
 from mpitof.capture.fileformat import now_iso
-from mpitof.capture.sweep import Sweep
+from mpitof.capture.reader import Sweep
 from mpitof.errors import CalibrationError
 
 

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from mpitof.capture.output import check_can_create
+from mpitof.capture.reader import Sweep, load_sweep
 from mpitof.capture.rewrite import write_decomposition
-from mpitof.capture.sweep import Sweep, load_sweep
 from mpitof.errors import SolverError
 from mpitof.interrupts import critical_section
 

@@ -1,6 +1,6 @@
 """Opening a sweep file for reading, and checking its layout in one place.
 
-Every reader of sweep files (:func:`~mpitof.capture.sweep.load_sweep`, ``mpitof
+Every reader of sweep files (:func:`~mpitof.capture.reader.load_sweep`, ``mpitof
 inspect``, ``solve``, ``plot``, the daemon's start-up scan, the rewrite of a file
 for resume) opens it through :func:`open_sweep_file`.  It answers quickly, with one
 :class:`~mpitof.errors.StorageError`, for any file it cannot trust:

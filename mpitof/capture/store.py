@@ -30,6 +30,15 @@ How two writers are kept apart
 * Each slot records which device wrote it (``/entry/sweep/device_index`` into the
   ``/entry@devices`` list), and a resume on another board is refused unless asked
   for.
+
+Where the parts live
+--------------------
+This module holds :class:`SweepWriter`.  The layout of a new file and its exclusive
+create are in :mod:`mpitof.capture.create`, the rewrite by copy and the stored
+decomposition in :mod:`mpitof.capture.rewrite`, what a resume checks and changes in
+:mod:`mpitof.capture.resume`, the attribute values in
+:mod:`mpitof.capture.fileformat` and the file-system helpers in
+:mod:`mpitof.capture.files`; their public names are re-exported here.
 """
 
 from __future__ import annotations

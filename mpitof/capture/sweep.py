@@ -1,9 +1,12 @@
-"""Sweeps: capturing a frequency plan into memory and a crash-safe file, and
-loading it back.
+"""Sweeps: capturing a frequency plan into memory and a crash-safe file.
 
-A :class:`Sweep` is what a capture returns and what :func:`load_sweep` reads: the
-raw stack of the frames that were captured, their read-back headers, and the file's
-metadata.  :func:`run_sweep` drives a :class:`~mpitof.driver.Camera` through a plan.
+:func:`run_sweep` drives a :class:`~mpitof.driver.Camera` through a plan, writing
+each frame through a :class:`~mpitof.capture.store.SweepWriter` as it arrives;
+:func:`resume_sweep` captures only what an interrupted file lacks.  Both return a
+:class:`~mpitof.capture.reader.Sweep` (the raw stack of the frames that were
+captured, their read-back headers, and the file's metadata), the form
+:func:`~mpitof.capture.reader.load_sweep` reads back; both names are re-exported
+here.
 """
 
 from __future__ import annotations
@@ -17,16 +20,24 @@ from typing import Any
 
 import numpy as np
 
+from mpitof.capture.fileformat import STATUS_ABORTED, STATUS_COMPLETE, STATUS_IN_PROGRESS
 from mpitof.capture.layout import open_sweep_file
-from mpitof.capture.store import (
-    STATUS_ABORTED,
-    STATUS_COMPLETE,
-    STATUS_IN_PROGRESS,
-    SweepWriter,
-)
-from mpitof.capture.swmr import hdf5_reason
-from mpitof.capture.validate import DECOMPOSITION_ARRAYS
-from mpitof.errors import CaptureInterrupted, DamagedSweepFile, MpitofError, SettingError, StorageError
+from mpitof.capture.reader import Sweep, load_sweep
+from mpitof.capture.store import SweepWriter
+from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
+
+__all__ = [
+    "ProgressCallback",
+    "Sweep",
+    "SweepProgress",
+    "camera_sweep",
+    "check_plan",
+    "load_sweep",
+    "open_sweep_writer",
+    "reopen_sweep_writer",
+    "resume_sweep",
+    "run_sweep",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,65 +61,6 @@ class SweepProgress:
 
 
 ProgressCallback = Callable[[SweepProgress], None]
-
-
-@dataclasses.dataclass
-class Sweep:
-    """A captured (possibly partial) sweep.
-
-    Attributes
-    ----------
-    raw : (F, 4, H, W) uint16 ndarray
-        Raw 4-bucket counts of the captured frames, ordered as planned.
-    frequency_index : (F,) int ndarray
-        Index n of each frame.
-    frequency_hz : (F,) float64 ndarray
-        Modulation frequency read back from the board for each frame.
-    integration_time_us, frame_counter, timestamp_s, temperature_c : (F,) ndarray
-        The rest of each frame's header.
-    metadata : dict
-        ``status``, ``source``, ``device``, ``config``, ``start_time``,
-        ``end_time``, ``mpitof_version``, ``missing_indices`` (planned but not
-        captured) and, for a file, ``path``.
-    path : Path or None
-        The sweep file, when there is one.
-    decomposition : dict of ndarray or None
-        From ``/entry/decomposition`` when the file has been solved, in the axis
-        order of :func:`mpitof.solver.decompose`: ``depth``, ``amplitude`` and
-        ``depth_std`` (H, W, K), ``count`` and ``residual`` (H, W), and ``attrs``
-        (the group's attributes).
-    """
-
-    raw: np.ndarray
-    frequency_index: np.ndarray
-    frequency_hz: np.ndarray
-    integration_time_us: np.ndarray
-    frame_counter: np.ndarray
-    timestamp_s: np.ndarray
-    temperature_c: np.ndarray
-    metadata: dict[str, Any]
-    path: Path | None = None
-    decomposition: dict[str, np.ndarray] | None = None
-
-    @property
-    def status(self) -> str:
-        """``complete``, ``in_progress`` or ``aborted``."""
-        return str(self.metadata.get("status", ""))
-
-    @property
-    def complete(self) -> bool:
-        """Whether every planned frequency was captured."""
-        return self.status == STATUS_COMPLETE and not self.metadata.get("missing_indices")
-
-    def phasors(self) -> np.ndarray:
-        """Complex phasors z of shape (H, W, F) by the paper's eq. 4,
-        ``z = (m0 - m2) + 1j*(m3 - m1)``."""
-        from mpitof.solver import phasors
-
-        return phasors(self.raw)
-
-    def __len__(self) -> int:
-        return int(self.raw.shape[0])
 
 
 def _frames_to_sweep(frames: list[Any], metadata: dict[str, Any], path: Path | None) -> Sweep:
@@ -381,84 +333,6 @@ def resume_sweep(
         return load_sweep(path)
     run_sweep(camera, missing, integration, writer=writer, progress=progress, stop=stop)
     return load_sweep(path)
-
-
-def load_sweep(path: str | Path) -> Sweep:
-    """Load a sweep file: its captured frames, headers, metadata and decomposition.
-
-    Works on complete files, files being written and files left by a killed writer.
-    The file's layout is checked first (:func:`mpitof.capture.validate.check_layout`).
-
-    Returns
-    -------
-    Sweep
-        Its ``decomposition`` arrays are in the axis order of
-        :func:`mpitof.solver.decompose`: ``depth``, ``amplitude`` and ``depth_std``
-        (H, W, K), ``count`` and ``residual`` (H, W).  (The file stores the
-        per-path maps as (K, H, W), an image stack in silx view or h5web.)
-
-    Raises
-    ------
-    StorageError
-        If the file is missing.
-    InvalidSweepFile
-        If it is not a sweep file this version can read.
-    DamagedSweepFile
-        If it is truncated or damaged, including a frame that cannot be read.
-    """
-    path = Path(path)
-    with open_sweep_file(path) as h5:
-        try:
-            return _read_sweep(h5, path)
-        except (OSError, RuntimeError) as exc:  # a chunk or heap past a cut, a bad checksum
-            raise DamagedSweepFile(f"truncated or damaged file: {path}: {hdf5_reason(exc)}") from None
-
-
-def _read_sweep(h5: Any, path: Path) -> Sweep:
-    entry = h5["entry"]
-    sweep = entry["sweep"]
-    captured = np.asarray(sweep["captured"][...], dtype=bool)
-    positions = np.flatnonzero(captured)
-    raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
-    indices = np.asarray(sweep["frequency_index"][...])
-
-    def col(name: str, dtype: str) -> np.ndarray:
-        return np.asarray(sweep[name][...], dtype=dtype)[positions]
-
-    metadata: dict[str, Any] = {}
-    for key, value in entry.attrs.items():
-        if isinstance(value, bytes):
-            value = value.decode()
-        if key in ("config", "device", "devices"):
-            value = json.loads(value)  # a JSON object: checked by the layout
-        elif isinstance(value, np.ndarray):
-            value = [v.decode() if isinstance(v, bytes) else v for v in value.tolist()]
-        elif isinstance(value, np.generic):
-            value = value.item()
-        metadata[key] = value
-    metadata["missing_indices"] = [int(n) for n in indices[~captured]]
-    metadata["path"] = str(path)
-    decomposition = None
-    if "decomposition" in entry:
-        group = entry["decomposition"]
-        decomposition = {}
-        for name in DECOMPOSITION_ARRAYS:
-            if name in group:
-                value = group[name][...]
-                decomposition[name] = np.moveaxis(value, 0, -1) if value.ndim == 3 else value
-        decomposition["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in group.attrs.items()}
-    return Sweep(
-        raw=np.asarray(raw),
-        frequency_index=indices[positions].astype("i4"),
-        frequency_hz=col("frequency_hz", "f8"),
-        integration_time_us=col("integration_time_us", "f8"),
-        frame_counter=col("frame_counter", "i8"),
-        timestamp_s=col("timestamp", "f8"),
-        temperature_c=col("temperature_c", "f8"),
-        metadata=metadata,
-        path=path,
-        decomposition=decomposition,
-    )
 
 
 def camera_sweep(
