@@ -6,7 +6,9 @@ the bytes on the wire, documented in ``docs/protocol.md``.
 
 - :mod:`.framing`: packet header, CRCs, :func:`encode_packet`, :class:`Decoder`;
 - :mod:`.codes`: packet types, error codes, registers, states and flags;
-- :mod:`.messages`: the payload layout of every request and reply;
+- :mod:`.messages`: the fixed-size payload layouts and the payload class of each
+  packet type;
+- :mod:`.variable`: the variable-length payloads (READ_CHUNK and ERROR replies);
 - :mod:`.chunks`: cutting a frame into chunks and reassembling it.
 """
 
@@ -44,14 +46,11 @@ from mpitof.protocol.framing import (
     parse_header,
 )
 from mpitof.protocol.messages import (
-    MAX_ERROR_MESSAGE_BYTES,
     MAX_STATUS_WAIT_US,
     REPLY_PAYLOADS,
     REQUEST_PAYLOADS,
     SERIAL_NUMBER_BYTES,
-    ChunkReply,
     ChunkRequest,
-    ErrorReply,
     FrameHeader,
     FrameRequest,
     IdentifyReply,
@@ -65,6 +64,7 @@ from mpitof.protocol.messages import (
     StatusRequest,
     TriggerReply,
 )
+from mpitof.protocol.variable import MAX_ERROR_MESSAGE_BYTES, ChunkReply, ErrorReply
 
 __all__ = [
     "BoardFlag",

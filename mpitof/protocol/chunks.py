@@ -12,7 +12,8 @@ from __future__ import annotations
 import zlib
 
 from mpitof.errors import ProtocolError
-from mpitof.protocol.messages import ChunkReply, FrameHeader
+from mpitof.protocol.messages import FrameHeader
+from mpitof.protocol.variable import ChunkReply
 
 
 def chunk_count(total_bytes: int, chunk_size_bytes: int) -> int:

@@ -1,9 +1,11 @@
-"""Payload layouts of every request and reply (little-endian, no padding between fields).
+"""Fixed-size payload layouts of the requests and replies, and the payload class of
+each packet type (little-endian, no padding between fields).
 
 Each class is one payload: :meth:`pack` gives its bytes, :meth:`unpack` parses them
 and raises :class:`~mpitof.errors.ProtocolError` on a wrong length or a field that
 cannot be read.  Requests with an empty payload (IDENTIFY, TRIGGER) have no class.
-``docs/protocol.md`` has the byte tables.
+The two variable-length payloads (READ_CHUNK and ERROR replies) are in
+:mod:`mpitof.protocol.variable`.  ``docs/protocol.md`` has the byte tables.
 """
 
 from __future__ import annotations
@@ -13,13 +15,35 @@ from dataclasses import dataclass, fields
 from typing import ClassVar, Self
 
 from mpitof.errors import ProtocolError
-from mpitof.protocol.codes import ErrorCode, PacketType
-from mpitof.protocol.framing import MAX_PAYLOAD_BYTES
+from mpitof.protocol.codes import PacketType
+from mpitof.protocol.variable import MAX_ERROR_MESSAGE_BYTES, ChunkReply, ErrorReply
+
+# The variable-length payloads live in mpitof.protocol.variable; re-exported here.
+__all__ = [
+    "MAX_ERROR_MESSAGE_BYTES",
+    "MAX_STATUS_WAIT_US",
+    "REPLY_PAYLOADS",
+    "REQUEST_PAYLOADS",
+    "SERIAL_NUMBER_BYTES",
+    "ChunkReply",
+    "ChunkRequest",
+    "ErrorReply",
+    "FrameHeader",
+    "FrameRequest",
+    "IdentifyReply",
+    "RegisterAddress",
+    "RegisterValue",
+    "SetFrequencyReply",
+    "SetFrequencyRequest",
+    "SetIntegrationReply",
+    "SetIntegrationRequest",
+    "StatusReply",
+    "StatusRequest",
+    "TriggerReply",
+]
 
 #: Bytes of the serial-number field of IDENTIFY (ASCII, NUL-padded).
 SERIAL_NUMBER_BYTES = 16
-#: Longest human-readable message in an ERROR reply, bytes of UTF-8.
-MAX_ERROR_MESSAGE_BYTES = 240
 #: Longest wait a STATUS request may ask for, microseconds.
 MAX_STATUS_WAIT_US = 2_000_000
 
@@ -37,6 +61,7 @@ class _Fixed:
         ProtocolError
             If a field does not fit its wire type.
         """
+        # Every subclass is a dataclass; this mixin itself is not, hence the ignore.
         values = [getattr(self, f.name) for f in fields(self)]  # type: ignore[arg-type]
         try:
             return self._STRUCT.pack(*values)
@@ -331,119 +356,6 @@ class ChunkRequest(_Fixed):
     """Counter of the frame."""
     chunk_index: int
     """Index of the chunk, ``0..chunk_count - 1``."""
-
-
-_CHUNK_PREFIX = struct.Struct("<IH2xI")
-
-
-@dataclass(frozen=True, slots=True)
-class ChunkReply:
-    """READ_CHUNK reply: 12 bytes of prefix, then the chunk's data."""
-
-    frame_counter: int
-    """Counter of the frame."""
-    chunk_index: int
-    """Index of the chunk."""
-    offset_bytes: int
-    """Offset of the chunk's first byte in the frame data."""
-    data: bytes | memoryview
-    """The chunk's data bytes."""
-
-    PREFIX_SIZE: ClassVar[int] = _CHUNK_PREFIX.size
-    #: Most data bytes one chunk can carry.
-    MAX_DATA_BYTES: ClassVar[int] = MAX_PAYLOAD_BYTES - _CHUNK_PREFIX.size
-
-    def pack(self) -> bytes:
-        """The payload bytes.
-
-        Raises
-        ------
-        ProtocolError
-            If a field does not fit or the data exceeds :attr:`MAX_DATA_BYTES`.
-        """
-        if len(self.data) > self.MAX_DATA_BYTES:
-            raise ProtocolError(
-                f"chunk of {len(self.data)} bytes exceeds the maximum of {self.MAX_DATA_BYTES}"
-            )
-        try:
-            prefix = _CHUNK_PREFIX.pack(self.frame_counter, self.chunk_index, self.offset_bytes)
-        except struct.error as exc:
-            raise ProtocolError(f"cannot encode ChunkReply prefix: {exc}") from exc
-        return prefix + self.data
-
-    @classmethod
-    def unpack(cls, payload: bytes | bytearray | memoryview) -> ChunkReply:
-        """Parse a payload; ``data`` is a zero-copy view into ``payload``.
-
-        Raises
-        ------
-        ProtocolError
-            If the payload is shorter than the prefix.
-        """
-        if len(payload) < _CHUNK_PREFIX.size:
-            raise ProtocolError(
-                f"ChunkReply payload must be at least {_CHUNK_PREFIX.size} bytes, got {len(payload)}"
-            )
-        frame_counter, chunk_index, offset = _CHUNK_PREFIX.unpack_from(payload)
-        return cls(frame_counter, chunk_index, offset, memoryview(payload)[_CHUNK_PREFIX.size :])
-
-
-_ERROR_PREFIX = struct.Struct("<BB2x")
-
-
-@dataclass(frozen=True, slots=True)
-class ErrorReply:
-    """ERROR reply: a code, the refused request's type and a message (4 + n bytes)."""
-
-    code: int
-    """:class:`~mpitof.protocol.codes.ErrorCode`."""
-    request_type: int
-    """Type of the request refused (0 if it could not be read)."""
-    message: str = ""
-    """Human-readable detail, UTF-8, at most 240 bytes; may be empty."""
-
-    def pack(self) -> bytes:
-        """The payload bytes (a longer message is cut at 240 bytes of UTF-8).
-
-        Raises
-        ------
-        ProtocolError
-            If ``code`` or ``request_type`` is outside 0..255.
-        """
-        text = self.message.encode("utf-8")[:MAX_ERROR_MESSAGE_BYTES]
-        try:
-            return _ERROR_PREFIX.pack(self.code, self.request_type) + text
-        except struct.error as exc:
-            raise ProtocolError(f"cannot encode ErrorReply: {exc}") from exc
-
-    @classmethod
-    def unpack(cls, payload: bytes | bytearray | memoryview) -> ErrorReply:
-        """Parse a payload (a message cut inside a UTF-8 sequence is decoded with
-        replacement characters).
-
-        Raises
-        ------
-        ProtocolError
-            If the payload is shorter than 4 bytes.
-        """
-        if len(payload) < _ERROR_PREFIX.size:
-            raise ProtocolError(f"ErrorReply payload must be at least 4 bytes, got {len(payload)}")
-        code, request_type = _ERROR_PREFIX.unpack_from(payload)
-        message = bytes(payload[_ERROR_PREFIX.size :]).decode("utf-8", errors="replace")
-        return cls(code, request_type, message)
-
-    def describe(self) -> str:
-        """``"OUT_OF_RANGE (0x04) to SET_FREQUENCY: <message>"``."""
-        try:
-            name = ErrorCode(self.code).name
-        except ValueError:
-            name = "unknown error"
-        try:
-            request = PacketType(self.request_type).name
-        except ValueError:
-            request = f"request 0x{self.request_type:02X}"
-        text = f"{name} (0x{self.code:02X}) to {request}"
-        return f"{text}: {self.message}" if self.message else text
 
 
 #: Payload class of each request type that has one (IDENTIFY and TRIGGER are empty).
