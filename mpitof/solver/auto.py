@@ -40,8 +40,9 @@ from concurrent.futures import Executor
 
 import numpy as np
 
+from mpitof.solver.batch import Block
 from mpitof.solver.detect import fft_length, peak_power, strongest_peak
-from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.model import SweepModel
 from mpitof.solver.order import sigma2_from_residual, threshold_factor, whiteness_threshold
 from mpitof.solver.refine import Refined, concat_refined, refine
 from mpitof.solver.result import BlockResult

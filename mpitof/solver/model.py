@@ -24,12 +24,16 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 
+from mpitof.solver.batch import Block, Evaluation
+from mpitof.solver.gram import GramTable
 from mpitof.solver.grid import FrequencyGrid
 from mpitof.solver.smallsolve import cho_solve, cholesky
+
+# Block and Evaluation live in mpitof.solver.batch; they are re-exported here.
+__all__ = ["Block", "Evaluation", "SweepModel"]
 
 #: Target truncation error of the PLL-error Taylor series.
 _TAYLOR_TOL = 1e-13
@@ -37,8 +41,6 @@ _TAYLOR_TOL = 1e-13
 _MAX_TAYLOR_ORDER = 12
 #: Length of the low power table (the outer-product trick).
 _LOW = 8
-#: Points per Rayleigh width of the Gram tables.
-_GRAM_TABLE_DENSITY = 32
 
 
 class SweepModel:
@@ -117,8 +119,7 @@ class SweepModel:
         #: (3, width) powers nu^0, nu^1, nu^2 at present places (Gram diagonals).
         self.nu_powers = w2[None, :] * nu[None, :] ** np.arange(3)[:, None]
         self._local = threading.local()
-        self._gram_table: tuple[float, float, np.ndarray, np.ndarray] | None = None
-        self._table_lock = threading.Lock()
+        self._gram = GramTable(grid, self.w2[pos])
 
     def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A reusable complex buffer of ``shape``, private to the calling thread.
@@ -289,10 +290,9 @@ class SweepModel:
     def gram_pairs(self, diff: np.ndarray) -> np.ndarray:
         """Gram sums ``sum nu^p exp(-1j nu diff)`` of pixels that use every sample.
 
-        They depend on the phase difference only, so they come from a table of the
-        moments ``M_s(x) = sum nu^s exp(-1j nu x)`` on a fine grid of x and a Taylor
-        series around the nearest node, ``S_p(x + e) = sum_r (-1j e)^r / r! M_{p+r}(x)``,
-        truncated where it is exact to ~1e-14.
+        They depend on the phase difference only, so they come from the moment
+        table (:class:`~mpitof.solver.gram.GramTable`); a difference outside the
+        table is summed directly.
 
         Parameters
         ----------
@@ -303,56 +303,10 @@ class SweepModel:
         -------
         s : (3, pairs, A) complex128 ndarray
         """
-        start, spacing, moments, inv_fact = self._table()
-        pos = (diff - start) / spacing
-        node = np.rint(pos)
-        last = moments.shape[1] - 1
-        if np.any(~np.isfinite(node)) or node.min() < 0 or node.max() > last:
+        s = self._gram.pairs(diff)
+        if s is None:
             return self._gram_pairs_direct(diff, None, self.order_for(diff))
-        eps = (pos - node) * spacing
-        idx = node.astype(np.intp)
-        terms = inv_fact.size
-        gathered = moments[:, idx]  # (terms + 2, pairs, A)
-        power = np.empty((terms,) + diff.shape, dtype=np.complex128)
-        power[0] = 1.0
-        step = -1j * eps
-        for r in range(1, terms):
-            np.multiply(power[r - 1], step, out=power[r])
-        power *= inv_fact.reshape((-1,) + (1,) * diff.ndim)
-        return np.stack(
-            [np.einsum("r...,r...->...", power, gathered[p : p + terms]) for p in range(3)]
-        )
-
-    def _table(self) -> tuple[float, float, np.ndarray, np.ndarray]:
-        """The moment table of :meth:`gram_pairs`, built on first use."""
-        table = self._gram_table
-        if table is not None:
-            return table
-        with self._table_lock:
-            if self._gram_table is not None:
-                return self._gram_table
-            g = self.grid
-            spacing = g.theta_period / (g.span * _GRAM_TABLE_DENSITY)
-            reach = 2.0 * g.theta_period
-            nodes = np.arange(-reach, reach + spacing, spacing)
-            nu = g.nu
-            half = 0.5 * spacing * float(np.max(np.abs(nu)))
-            terms = 1
-            term = 1.0
-            while term * math.exp(half) > _TAYLOR_TOL and terms < 40:
-                term *= half / terms
-                terms += 1
-            weight = self.w2[g.positions]
-            powers = weight[None, :] * nu[None, :] ** np.arange(terms + 2)[:, None]
-            moments = np.empty((terms + 2, nodes.size), dtype=np.complex128)
-            chunk = 4096
-            for s0 in range(0, nodes.size, chunk):
-                x = np.multiply.outer(nu, nodes[s0 : s0 + chunk])
-                e = np.cos(x) - 1j * np.sin(x)
-                moments[:, s0 : s0 + chunk] = powers @ e
-            inv_fact = np.array([1.0 / math.factorial(r) for r in range(terms)])
-            self._gram_table = (float(nodes[0]), float(spacing), moments, inv_fact)
-            return self._gram_table
+        return s
 
     def normal_equations(self, ev: Evaluation) -> tuple[np.ndarray, np.ndarray]:
         """Gauss-Newton system of the variable-projection fit in ``theta``.
@@ -396,139 +350,6 @@ class SweepModel:
             r -= np.einsum("wka,ka->wa", self.basis(theta), a)
         r *= self.present[:, None] if block.weight is None else block.weight
         return r
-
-
-@dataclass(frozen=True, eq=False)
-class Block:
-    """A batch of pixels on the grid places of a :class:`SweepModel`.
-
-    Attributes
-    ----------
-    z : (width, A) complex128 ndarray
-        Phasors, zero at places without a frequency and at excluded samples.
-    weight : (width, A) float64 ndarray or None
-        1 where a sample is used, 0 elsewhere; None when every pixel uses every
-        frequency of the grid.
-    energy : (A,) float64 ndarray
-        ``sum w2 |z|^2`` (the weighted energy).
-    count : (A,) int64 ndarray
-        Samples used per pixel.
-    diag : (3, A) float64 ndarray
-        ``sum w2 nu^p`` over the samples used, p = 0, 1, 2 (Gram diagonals).
-    """
-
-    z: np.ndarray
-    weight: np.ndarray | None
-    energy: np.ndarray
-    count: np.ndarray
-    diag: np.ndarray
-
-    @classmethod
-    def build(cls, model: SweepModel, z: np.ndarray, keep: np.ndarray | None) -> Block:
-        """Place (A, F) phasors on the grid.
-
-        Parameters
-        ----------
-        model : SweepModel
-        z : (A, F) complex ndarray
-            Finite phasors in the grid's frequency order.
-        keep : (A, F) bool ndarray or None
-            Samples to use (None: all).
-        """
-        n_px = z.shape[0]
-        out = np.zeros((model.width, n_px), dtype=np.complex128)
-        pos = model.grid.positions
-        if keep is None:
-            zu = z
-            out[pos] = z.T
-            weight = None
-            diag = np.repeat((model.nu_powers @ model.present)[:, None], n_px, axis=1)
-            count = np.full(n_px, model.grid.size, dtype=np.int64)
-        else:
-            zu = np.where(keep, z, 0.0)
-            out[pos] = zu.T
-            weight = np.zeros((model.width, n_px))
-            weight[pos] = keep.T
-            diag = model.nu_powers @ weight
-            count = keep.sum(axis=1).astype(np.int64)
-        w = model.w2[pos]
-        energy = np.einsum("af,af,f->a", zu.real, zu.real, w) + np.einsum(
-            "af,af,f->a", zu.imag, zu.imag, w
-        )
-        return cls(z=out, weight=weight, energy=energy, count=count, diag=diag)
-
-    def take(self, index: np.ndarray) -> Block:
-        """The sub-block of pixels ``index`` (integer or boolean)."""
-        return Block(
-            z=self.z[:, index],
-            weight=None if self.weight is None else self.weight[:, index],
-            energy=self.energy[index],
-            count=self.count[index],
-            diag=self.diag[:, index],
-        )
-
-    @property
-    def size(self) -> int:
-        """Number of pixels A."""
-        return int(self.energy.size)
-
-
-@dataclass(frozen=True, eq=False)
-class Evaluation:
-    """The model at one ``theta`` for a block of A pixels and K components.
-
-    Attributes
-    ----------
-    theta : (K, A) float64 ndarray
-    a : (K, A) complex128 ndarray
-        Least-squares amplitudes.
-    residual : (A,) float64 ndarray
-        ``||z - E a||^2`` (as ``||z||^2 - b^H a``; may sit a rounding error below 0).
-    b : (K, A) complex128 ndarray
-        ``E^H z``.
-    t1 : (K, A) complex128 ndarray
-        ``(nu E)^H z``.
-    gram : (3, K, K, A) complex128 ndarray
-        ``sum nu^p conj(e_i) e_j`` for p = 0, 1, 2.
-    low : (K, K, A) complex128 ndarray
-        Cholesky factor of ``gram[0]``.
-    """
-
-    theta: np.ndarray
-    a: np.ndarray
-    residual: np.ndarray
-    b: np.ndarray
-    t1: np.ndarray
-    gram: np.ndarray
-    low: np.ndarray
-
-    def take(self, keep: np.ndarray) -> Evaluation:
-        """The evaluation restricted to pixels ``keep``."""
-        return Evaluation(
-            theta=self.theta[:, keep],
-            a=self.a[:, keep],
-            residual=self.residual[keep],
-            b=self.b[:, keep],
-            t1=self.t1[:, keep],
-            gram=self.gram[..., keep],
-            low=self.low[..., keep],
-        )
-
-    def where(self, mask: np.ndarray, other: Evaluation) -> Evaluation:
-        """Pixel by pixel: this evaluation where ``mask``, else ``other``."""
-
-        def pick(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-            return np.where(mask, x, y)
-
-        return Evaluation(
-            theta=pick(self.theta, other.theta),
-            a=pick(self.a, other.a),
-            residual=pick(self.residual, other.residual),
-            b=pick(self.b, other.b),
-            t1=pick(self.t1, other.t1),
-            gram=pick(self.gram, other.gram),
-            low=pick(self.low, other.low),
-        )
 
 
 def _horner(y: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -26,7 +26,8 @@ import math
 import numpy as np
 import scipy.fft
 
-from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.batch import Block
+from mpitof.solver.model import SweepModel
 from mpitof.solver.order import sigma2_from_residual, threshold_factor, within_noise_ahead
 from mpitof.solver.result import BlockResult
 from mpitof.solver.smallsolve import solve_hermitian

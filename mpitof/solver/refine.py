@@ -24,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.batch import Block
+from mpitof.solver.model import SweepModel
 from mpitof.solver.smallsolve import solve_hermitian
 
 #: Largest step per iteration, in Rayleigh widths of theta.
