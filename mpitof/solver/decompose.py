@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import functools
 import math
-import numbers
-import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -13,11 +11,21 @@ import numpy as np
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.errors import SolverError
 from mpitof.solver import auto, omp
+from mpitof.solver.batch import Block
+from mpitof.solver.checks import (
+    check_calibration,
+    check_int,
+    check_mask,
+    check_open_unit,
+    check_sigma,
+    check_z,
+)
 from mpitof.solver.grid import DEFAULT_FREQUENCY_RTOL, FrequencyGrid
-from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.model import SweepModel
 from mpitof.solver.order import DEFAULT_FALSE_ALARM
 from mpitof.solver.result import BlockResult, Decomposition
 from mpitof.solver.smallsolve import inverse_diagonal
+from mpitof.solver.threads import blas_cap, blas_thread_count, worker_count
 
 METHODS = ("auto", "omp")
 #: Default pixels per block of the default method (a whole 160 x 120 frame).
@@ -41,6 +49,7 @@ def decompose(
     false_alarm: float = DEFAULT_FALSE_ALARM,
     block_pixels: int | None = None,
     workers: int | None = None,
+    blas_threads: int | None = None,
     omp_columns: int = omp.PAPER_COLUMNS,
     max_iterations: int = 30,
     frequency_rtol: float = DEFAULT_FREQUENCY_RTOL,
@@ -88,6 +97,12 @@ def decompose(
     workers : int, optional
         Threads, >= 1 (default: the CPU count, at most 2): over the chunks of each
         stage for ``"auto"``, over blocks for ``"omp"``.
+    blas_threads : int, optional
+        BLAS threads under the workers while the solve runs, >= 1 (default 1:
+        one BLAS thread per worker, so workers x BLAS threads <= cores; also for
+        a single worker, which measured faster than a multi-threaded BLAS).  Pass
+        the CPU count for the library's own setting.  The limit is process-wide
+        while the solve runs (:mod:`mpitof.solver.threads`).
     omp_columns : int, optional
         L, dictionary columns of ``"omp"`` (default 62832), >= the grid span.
     max_iterations : int, optional
@@ -103,7 +118,8 @@ def decompose(
     ------
     SolverError
         If ``z`` is not a complex64/complex128 array, shapes disagree, F < 2K + 1,
-        a frequency is off the ``n f0`` grid, or an argument is out of range.
+        a frequency is off the ``n f0`` grid, or an argument is out of range
+        (``workers`` and ``blas_threads`` in 1 .. 1024).
 
     Notes
     -----
@@ -147,7 +163,7 @@ def decompose(
     far from its last path leaves a refinement early) and more sensitive to weak
     paths: pass ``estimate_noise_sigma(raw)`` when the raw counts are at hand.
     """
-    z = _check_z(z)
+    z = check_z(z)
     grid = FrequencyGrid.from_frequencies(
         frequency_hz, base_frequency_hz=base_frequency_hz, frequency_rtol=frequency_rtol
     )
@@ -156,30 +172,29 @@ def decompose(
         raise SolverError(
             f"z has {n_freq} frequencies on its last axis but frequency_hz has {grid.size}"
         )
-    kmax = _check_int("max_components", max_components, 1, MAX_COMPONENTS)
+    kmax = check_int("max_components", max_components, 1, MAX_COMPONENTS)
     if n_freq < 2 * kmax + 1:
         raise SolverError(
             f"{kmax} components need at least {2 * kmax + 1} frequencies (2K+1), got {n_freq}"
         )
     if method not in METHODS:
         raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    fa = _check_open_unit("false_alarm", false_alarm)
-    iters = _check_int("max_iterations", max_iterations, 1, 10_000)
+    fa = check_open_unit("false_alarm", false_alarm)
+    iters = check_int("max_iterations", max_iterations, 1, 10_000)
     default_block = DEFAULT_OMP_BLOCK_PIXELS if method == "omp" else DEFAULT_BLOCK_PIXELS
-    block = default_block if block_pixels is None else _check_int(
+    block = default_block if block_pixels is None else check_int(
         "block_pixels", block_pixels, 1, 1 << 30
     )
-    n_workers = min(os.cpu_count() or 1, 2) if workers is None else _check_int(
-        "workers", workers, 1, 1024
-    )
-    columns = _check_int("omp_columns", omp_columns, grid.span, 1 << 26)
+    n_workers = worker_count(workers)
+    n_blas = blas_thread_count(blas_threads)
+    columns = check_int("omp_columns", omp_columns, grid.span, 1 << 26)
 
     pix_shape = z.shape[:-1]
     n_pix = math.prod(pix_shape)
     flat = z.reshape(n_pix, n_freq)
-    sigma = _check_sigma(noise_sigma, pix_shape)
-    h = _check_calibration(calibration, n_freq)
-    excl = _check_mask(mask, z.shape)
+    sigma = check_sigma(noise_sigma, pix_shape)
+    h = check_calibration(calibration, n_freq)
+    excl = check_mask(mask, z.shape)
 
     model = _model(grid, None if h is None else np.abs(h) ** 2, frequency_rtol)
     out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
@@ -233,11 +248,12 @@ def decompose(
 
     starts = range(0, n_pix, block)
     try:
-        if method == "omp" and pool is not None and len(starts) > 1:
-            list(pool.map(run, starts))
-        else:
-            for s in starts:
-                run(s)
+        with blas_cap(n_blas):
+            if method == "omp" and pool is not None and len(starts) > 1:
+                list(pool.map(run, starts))
+            else:
+                for s in starts:
+                    run(s)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -364,82 +380,3 @@ def _unit_scale(
         peak = np.where(valid, np.maximum(peak, sigma), 0.0)
     exponent = np.frexp(peak)[1]  # peak in [2^(e-1), 2^e)
     return np.where(peak > 0.0, np.ldexp(1.0, exponent - 1), 1.0)
-
-
-# -- checks -------------------------------------------------------------------------
-
-
-def _check_z(z: object) -> np.ndarray:
-    if not isinstance(z, np.ndarray):
-        raise SolverError(f"z must be a complex numpy array, got {type(z).__name__}")
-    if z.dtype not in (np.complex64, np.complex128):
-        raise SolverError(
-            f"z must be complex64 or complex128 (phasors), got {z.dtype}; "
-            "turn raw counts into phasors with mpitof.solver.phasors(raw)"
-        )
-    if z.ndim < 1 or z.shape[-1] == 0:
-        raise SolverError(f"z must have shape (..., F) with F >= 1, got {z.shape}")
-    return z
-
-
-def _check_int(name: str, value: object, low: int, high: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise SolverError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
-    if not low <= int(value) <= high:
-        raise SolverError(f"{name} must be in [{low}, {high}], got {value}")
-    return int(value)
-
-
-def _check_open_unit(name: str, value: object) -> float:
-    try:
-        out = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise SolverError(f"{name} must be a number in (0, 1), got {value!r}") from None
-    if not 0.0 < out < 1.0:
-        raise SolverError(f"{name} must be in (0, 1), got {value!r}")
-    return out
-
-
-def _check_sigma(noise_sigma: object, pix_shape: tuple[int, ...]) -> np.ndarray | None:
-    if noise_sigma is None:
-        return None
-    try:
-        s = np.asarray(noise_sigma, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise SolverError("noise_sigma must be a number or an array of numbers") from None
-    try:
-        s = np.broadcast_to(s, pix_shape)
-    except ValueError:
-        raise SolverError(
-            f"noise_sigma of shape {s.shape} does not match the pixel shape {pix_shape}"
-        ) from None
-    if not np.all(np.isfinite(s)) or np.any(s < 0.0):
-        raise SolverError("noise_sigma must be finite and >= 0")
-    return s.reshape(-1)
-
-
-def _check_calibration(calibration: object, n_freq: int) -> np.ndarray | None:
-    if calibration is None:
-        return None
-    try:
-        h = np.asarray(calibration, dtype=np.complex128)
-    except (TypeError, ValueError):
-        raise SolverError("calibration must be an array of complex numbers") from None
-    if h.shape != (n_freq,):
-        raise SolverError(f"calibration must have shape ({n_freq},), got {h.shape}")
-    if not np.all(np.isfinite(h)) or np.any(h == 0):
-        raise SolverError("calibration must be finite and nonzero at every frequency")
-    return h
-
-
-def _check_mask(mask: object, shape: tuple[int, ...]) -> np.ndarray | None:
-    if mask is None:
-        return None
-    m = np.asarray(mask)
-    if m.dtype != np.bool_:
-        raise SolverError(f"mask must be a bool array (True = exclude), got {m.dtype}")
-    try:
-        m = np.broadcast_to(m, shape)
-    except ValueError:
-        raise SolverError(f"mask of shape {m.shape} does not broadcast to z's {shape}") from None
-    return m.reshape(-1, shape[-1])
