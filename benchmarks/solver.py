@@ -3,6 +3,7 @@ bound, honest error bars, and cost that follows scene complexity.
 
     python benchmarks/solver.py            # full run (a few minutes)
     python benchmarks/solver.py --quick    # a short run
+    python benchmarks/solver.py --blas     # only the BLAS cap against no cap
 
 For each method (the default ``auto`` and the paper's ``omp`` with L = 62832) at
 several SNRs and separations of three paths, the run prints:
@@ -19,12 +20,20 @@ time against error.  SNR is per path and per sample, ``|a|^2 / E|n|^2``; all thr
 paths have the same SNR.  Targets (issue 4): ``auto`` <= 0.5 s per K = 3 frame on
 two cores, >= 100x faster than ``omp``, RMSE <= 1.1 CRB at >= 15 dB and >= 1
 Rayleigh, ``depth_std`` within 20 % of the RMSE, 90 %-single >= 2x faster.
+
+The BLAS section (issue 15) times the same frames with the default cap (one BLAS
+thread per solver worker, :mod:`mpitof.solver.threads`) and without it
+(``blas_threads`` = the CPU count, the library's own setting), interleaved in one
+run, for one and two workers; then again with a background process burning one
+core.  It prints medians and the uncapped / capped ratio.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -39,6 +48,11 @@ from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 from mpitof.solver import crb_depth_std, decompose, estimate_noise_sigma, phasors
+
+try:
+    import threadpoolctl
+except ImportError:  # the BLAS section needs it; the rest does not
+    threadpoolctl = None
 
 FRAME = (120, 160)
 N_PIXELS = FRAME[0] * FRAME[1]
@@ -112,12 +126,12 @@ def sweep_table(args, rng: np.random.Generator) -> list[dict]:
                 if method == "omp" and not args.omp_configs:
                     continue
                 if method == "auto":
-                    t, res = timed(lambda: decompose(z, FREQ, 3, noise_sigma=SIGMA), args.repeat)
+                    t, res = timed(lambda z=z: decompose(z, FREQ, 3, noise_sigma=SIGMA), args.repeat)
                     per_frame = t * N_PIXELS / args.pixels
                 else:
                     sub = slice(0, args.omp_pixels)
                     t, res = timed(
-                        lambda: decompose(z[sub], FREQ, 3, method="omp", noise_sigma=SIGMA), 1
+                        lambda z=z, sub=sub: decompose(z[sub], FREQ, 3, method="omp", noise_sigma=SIGMA), 1
                     )
                     per_frame = t * N_PIXELS / args.omp_pixels
                     depth_s, amp_s = depth[sub], amp[sub]
@@ -213,6 +227,71 @@ def complexity_ratio(args, rng: np.random.Generator) -> float:
     return ratio
 
 
+def blas_threads_now() -> str:
+    """The thread count of each loaded BLAS library, as threadpoolctl reports it."""
+    libs = [lib for lib in threadpoolctl.threadpool_info() if lib["user_api"] == "blas"]
+    return ", ".join(f"{lib['internal_api']} {lib['version']}: {lib['num_threads']}" for lib in libs)
+
+
+def timed_medians(fns: dict, repeat: int) -> tuple[dict, dict]:
+    """Median wall and CPU seconds of several calls, run interleaved."""
+    wall: dict = {k: [] for k in fns}
+    cpu: dict = {k: [] for k in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[name].append(time.perf_counter() - w0)
+            cpu[name].append(time.process_time() - c0)
+    return ({k: float(np.median(v)) for k, v in wall.items()},
+            {k: float(np.median(v)) for k, v in cpu.items()})
+
+
+def blas_cap(args) -> dict:
+    """Frame time with the default BLAS cap against the library's own setting."""
+    cores = os.cpu_count() or 1
+    print("\n== BLAS cap: one BLAS thread per solver worker against the library's setting ==")
+    print(f"cores {cores}; BLAS before: {blas_threads_now()}")
+    model = SensorModel(Scene.load("paper"), seed=1, response=SystemResponse.none())
+    raw = np.stack([model.render(f, 47_000.0, frequency_index=i) for i, f in enumerate(FREQ)])
+    z, sigma = phasors(raw), estimate_noise_sigma(raw)
+    fns = {}
+    for workers in (1, 2):
+        for label, blas in (("capped", None), ("uncapped", cores)):
+            fns[(workers, label)] = (lambda w=workers, b=blas: decompose(
+                z, FREQ, 3, noise_sigma=sigma, workers=w, blas_threads=b))
+    capped, free = decompose(z, FREQ, 3, noise_sigma=sigma), decompose(
+        z, FREQ, 3, noise_sigma=sigma, blas_threads=cores)
+    same = all(np.array_equal(getattr(capped, n), getattr(free, n)) for n in ("count", "merged", "converged"))
+    diff = {n: int(np.sum(~np.isclose(getattr(capped, n), getattr(free, n), rtol=0, atol=0, equal_nan=True)))
+            for n in ("depth", "amplitude", "depth_std", "residual")}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = max(float(np.nanmax(np.abs(getattr(capped, n) - getattr(free, n)) / np.abs(getattr(capped, n))))
+                  for n in ("depth", "amplitude", "depth_std", "residual"))
+    print(f"paper scene, full 160 x 120 x 77 frame, {args.blas_repeat} interleaved repeats")
+    print(f"with and without the cap: counts and flags identical {same}; pixels whose value differs "
+          f"{diff}; largest relative difference {rel:.1e}")
+    ratios = {}
+    loads = [("machine as found", 0), ("plus a background process burning one core", 1)]
+    for load_name, burners in loads:
+        procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(burners)]
+        try:
+            wall, cpu = timed_medians(fns, args.blas_repeat)
+        finally:
+            for proc in procs:
+                proc.kill()
+                proc.wait()
+        print(f"-- {load_name} (load average now {os.getloadavg()[0]:.1f}) --")
+        print(f"{'workers':>7} {'capped s':>9} {'uncapped s':>11} {'ratio':>6}   CPU s capped / uncapped")
+        for workers in (1, 2):
+            c, u = wall[(workers, "capped")], wall[(workers, "uncapped")]
+            ratios[(load_name, workers)] = u / c
+            print(f"{workers:7d} {c:9.3f} {u:11.3f} {u / c:6.2f}   "
+                  f"{cpu[(workers, 'capped')]:.3f} / {cpu[(workers, 'uncapped')]:.3f}")
+    print(f"BLAS after: {blas_threads_now()}")
+    return ratios
+
+
 def figure(rows: list[dict], path: Path) -> None:
     fig = Figure(figsize=(7.0, 4.2))
     ax = fig.subplots()
@@ -251,7 +330,15 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer configurations, one repeat")
     parser.add_argument("--out", type=Path, default=Path("out/solver-benchmark.png"))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--blas", action="store_true", help="only the BLAS cap against no cap")
+    parser.add_argument("--blas-repeat", type=int, default=7, help="repeats of the BLAS section")
     args = parser.parse_args()
+    if args.blas:
+        if threadpoolctl is None:
+            parser.error("the BLAS section needs threadpoolctl")
+        print(f"cpu count {os.cpu_count()}; numpy {np.__version__}")
+        blas_cap(args)
+        return
     if args.quick:
         args.snr, args.sep = [15.0, 30.0], [1.0, 2.0]
         args.pixels, args.omp_pixels, args.repeat = 4000, 16, 1
@@ -260,11 +347,14 @@ def main() -> None:
         args.pixels, args.omp_pixels, args.repeat = N_PIXELS, 48, 3
     args.omp_configs = True
     rng = np.random.default_rng(args.seed)
-    print(f"cpu count {os.cpu_count()}; numpy {np.__version__}; BLAS threads not controlled "
-          "(threadpoolctl not installed)")
+    print(f"cpu count {os.cpu_count()}; numpy {np.__version__}; solver BLAS threads: one per worker "
+          "(the default cap)")
     rows = sweep_table(args, rng)
     speed = paper_speed(args)
     ratio = complexity_ratio(args, rng)
+    if threadpoolctl is not None:
+        args.blas_repeat = 1 if args.quick else 5
+        blas_cap(args)
     figure(rows, args.out)
     print("\n== Against the targets ==")
     ok = [r for r in rows if r["method"] == "auto" and r["snr"] >= 15 and r["sep"] >= 1.0]

@@ -2,8 +2,8 @@
 
 Checked on the real BLAS libraries numpy and scipy load, through threadpoolctl's
 own report: the cap holds while a solve runs, the library's setting comes back
-after it, overlapping holders share one cap, and the answer does not depend on
-the number of BLAS threads.
+after it, overlapping holders share one cap, and the answer agrees to rounding
+whatever the number of BLAS threads.
 """
 
 from __future__ import annotations
@@ -108,9 +108,18 @@ def test_an_explicit_count_is_applied(two_blas_threads):
 def test_the_answer_does_not_depend_on_the_blas_threads(two_blas_threads, frame, workers):
     capped = decompose(frame, FREQ, 3, noise_sigma=SIGMA, workers=workers)
     free = decompose(frame, FREQ, 3, noise_sigma=SIGMA, workers=workers, blas_threads=2)
-    for name in ("depth", "amplitude", "phase", "depth_std", "count", "residual", "noise_sigma",
-                 "merged", "unresolved", "invalid", "converged"):
+    # Counts and flags are the same; numbers agree to rounding (OpenBLAS may sum a
+    # product in another order with another thread count; on this frame they
+    # come out bit-identical).
+    for name in ("count", "merged", "unresolved", "invalid", "converged"):
         np.testing.assert_array_equal(getattr(capped, name), getattr(free, name), err_msg=name)
+    for name in ("depth", "amplitude", "phase", "depth_std", "residual", "noise_sigma"):
+        np.testing.assert_allclose(getattr(capped, name), getattr(free, name), rtol=1e-9, atol=1e-15,
+                                   err_msg=name)
+    # The same BLAS setting gives the same bits, run after run.
+    again = decompose(frame, FREQ, 3, noise_sigma=SIGMA, workers=workers)
+    for name in ("depth", "amplitude", "depth_std", "residual"):
+        np.testing.assert_array_equal(getattr(capped, name), getattr(again, name), err_msg=name)
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1025, 1.5, True, "2", np.float64(2.0)])

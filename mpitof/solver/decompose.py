@@ -153,8 +153,9 @@ def decompose(
     amplitudes and noise levels scale with ``z``.  The residual, in squared
     units, saturates to inf (or 0) where its value leaves the float range
     (``|z|`` beyond about 1e154 in float64, 1e19 in float32).  Results are
-    deterministic: bit-identical for any ``workers``, and equal to rounding
-    (~1e-12) for other ``block_pixels``.
+    deterministic: bit-identical for any ``workers`` (at a given
+    ``blas_threads``), and equal to rounding (~1e-12) for other
+    ``block_pixels`` or ``blas_threads``.
 
     Cost follows the scene: dark pixels stop before any fit, and a pixel leaves the
     working set as soon as its residual is within the noise, so a frame of mostly
