@@ -39,6 +39,7 @@ from collections.abc import Callable
 from concurrent.futures import Executor
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpitof.solver.batch import Block
 from mpitof.solver.detect import fft_length, peak_power, strongest_peak
@@ -110,15 +111,15 @@ def solve_block(
     kmax = max_components
     out = BlockResult.empty(kmax, size)
     out.residual[:] = block.energy
-    known = sigma2 is not None
     # Most paths a pixel can hold with its samples (2k + 1 <= N).
     cap = np.minimum(kmax, (block.count - 1) // 2)
-    if known:
+    # Residual energy within the noise, per stage k = 0 .. K (noise level known).
+    thr: list[NDArray[np.float64]] = []
+    if sigma2 is not None:
         out.sigma2[:] = sigma2
         thr = [sigma2 * threshold_factor(block.count, k, false_alarm) for k in range(kmax + 1)]
         active = (cap >= 1) & (block.energy > thr[0])
     else:
-        thr = None
         out.sigma2[:] = sigma2_from_residual(block.energy, block.count, np.zeros(size))
         active = (cap >= 1) & (block.energy > 0.0)
         lit = np.flatnonzero(active)
@@ -132,13 +133,20 @@ def solve_block(
         if idx.size == 0:
             break
         sub = block.take(idx)
-        s2 = None if not known else sigma2[idx]
+        s2 = None if sigma2 is None else sigma2[idx]
         exit_above = None
-        if known and k < kmax:
+        if sigma2 is not None and k < kmax:
             # A pixel at its cap cannot take another path: let it converge.
             exit_above = np.where(cap[idx] > k, EXIT_FACTOR * thr[k][idx], np.inf)
 
-        def task(part: slice, sub=sub, s2=s2, exit_above=exit_above, tp=theta_prev, ap=a_prev):
+        def task(
+            part: slice,
+            sub: Block = sub,
+            s2: NDArray[np.float64] | None = s2,
+            exit_above: NDArray[np.float64] | None = exit_above,
+            tp: NDArray[np.float64] = theta_prev,
+            ap: NDArray[np.complex128] = a_prev,
+        ) -> Refined:
             return _detect_and_refine(
                 model,
                 sub.take(part),
@@ -150,7 +158,7 @@ def solve_block(
             )
 
         ref = concat_refined(_map_chunks(task, idx.size, chunk_pixels, pool))
-        if known:
+        if sigma2 is not None:
             # A residual a little above the noise may be a local optimum, not a
             # missing path: re-detect each path against the others (cyclic
             # re-detection) before concluding.
@@ -159,7 +167,9 @@ def solve_block(
                 sel = np.flatnonzero(suspect)
                 p_block, p_ref, p_s2 = sub.take(sel), ref.take(sel), sigma2[idx[sel]]
 
-                def polish(part: slice, pb=p_block, pr=p_ref, ps=p_s2):
+                def polish(
+                    part: slice, pb: Block = p_block, pr: Refined = p_ref, ps: NDArray[np.float64] = p_s2
+                ) -> Refined:
                     return _polish(model, pb.take(part), pr.take(part), ps[part], max_iter)
 
                 better = concat_refined(_map_chunks(polish, sel.size, chunk_pixels, pool))
@@ -172,9 +182,14 @@ def solve_block(
             sel = np.flatnonzero(degenerate)
             fix = _drop_weakest(model, ref.theta[:, sel], ref.a[:, sel])
             fix_block = sub.take(sel)
-            fix_s2 = None if not known else sigma2[idx[sel]]
+            fix_s2 = None if sigma2 is None else sigma2[idx[sel]]
 
-            def refit(part: slice, fb=fix_block, fx=fix, fs=fix_s2):
+            def refit(
+                part: slice,
+                fb: Block = fix_block,
+                fx: NDArray[np.float64] = fix,
+                fs: NDArray[np.float64] | None = fix_s2,
+            ) -> Refined:
                 return refine(
                     model, fb.take(part), fx[:, part],
                     sigma2=None if fs is None else fs[part], max_iter=max_iter,
@@ -184,7 +199,7 @@ def solve_block(
             where = idx[sel]
             out.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
             out.merged[where] = True
-            if not known:
+            if sigma2 is None:
                 out.sigma2[where] = sigma2_from_residual(
                     ref2.residual, fix_block.count, np.full(sel.size, k - 1)
                 )
@@ -194,12 +209,12 @@ def solve_block(
             idx[fits], ref.theta[:, fits], ref.a[:, fits], ref.residual[fits],
             ref.hessian[:, :, fits], ref.converged[fits],
         )
-        if not known:
+        if sigma2 is None:
             out.sigma2[idx[fits]] = sigma2_from_residual(
                 ref.residual[fits], sub.count[fits], np.full(fits.size, k)
             )
         done |= cap[idx] <= k
-        if known:
+        if sigma2 is not None:
             done |= ref.residual <= thr[k][idx]
         else:
             open_ = np.flatnonzero(~done)
@@ -254,15 +269,20 @@ def _white(
     ``residual``) is white noise."""
     if block.size == 0:
         return np.zeros(0, dtype=bool)
-    paths = 0 if theta is None else theta.shape[0]
-    resid = block.z if paths == 0 else model.residual_vectors(block, theta, a)
+    if theta is None or a is None or theta.shape[0] == 0:
+        paths = 0
+        resid = block.z
+    else:
+        paths = theta.shape[0]
+        resid = model.residual_vectors(block, theta, a)
     energy = np.maximum(residual, 0.0)
     if model.weighted:
         resid = resid * np.sqrt(model.w2)[:, None]
     peak = peak_power(model, resid) / np.maximum(block.count, 1)
     s2 = sigma2_from_residual(energy, block.count, np.full(block.size, paths))
     u = whiteness_threshold(block.count, paths, fft_length(model.grid.span), false_alarm)
-    return peak <= u * s2
+    white: NDArray[np.bool_] = peak <= u * s2
+    return white
 
 
 def _polish(
@@ -305,7 +325,8 @@ def _nominal_residual(model: SweepModel, block: Block, theta: np.ndarray, a: np.
     ec = model.conj_basis(theta)  # (W, k, A)
     fit = np.conj(np.einsum("wka,ka->wa", ec, np.conj(a)))
     fit *= model.present[:, None] if block.weight is None else block.weight
-    return block.z - fit
+    resid: NDArray[np.complex128] = block.z - fit
+    return resid
 
 
 def _degenerate(
@@ -322,7 +343,8 @@ def _degenerate(
     fitted = np.maximum(block.energy - residual, 0.0)
     power = block.diag[0] * np.sum(np.abs(a) ** 2, axis=0)
     cancel = power > CANCELLATION * fitted
-    return close | cancel
+    out: NDArray[np.bool_] = close | cancel
+    return out
 
 
 def _drop_weakest(model: SweepModel, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -337,4 +359,5 @@ def _drop_weakest(model: SweepModel, theta: np.ndarray, a: np.ndarray) -> np.nda
     weaker = np.where(np.abs(a[first, cols]) < np.abs(a[second, cols]), first, second)
     keep = np.ones((k, size), dtype=bool)
     keep[weaker, cols] = False
-    return theta.T[keep.T].reshape(size, k - 1).T
+    kept: NDArray[np.float64] = theta.T[keep.T].reshape(size, k - 1).T
+    return kept

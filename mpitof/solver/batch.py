@@ -11,12 +11,15 @@ the model builds and consumes them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol, TypeAlias
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mpitof.solver.grid import FrequencyGrid
+
+#: Selects pixels: a slice, integer positions or a boolean mask.
+PixelIndex: TypeAlias = slice | NDArray[np.integer[Any]] | NDArray[np.bool_]
 
 
 class GridPlaces(Protocol):
@@ -88,8 +91,8 @@ class Block:
         )
         return cls(z=out, weight=weight, energy=energy, count=count, diag=diag)
 
-    def take(self, index: np.ndarray) -> Block:
-        """The sub-block of pixels ``index`` (integer or boolean)."""
+    def take(self, index: PixelIndex) -> Block:
+        """The sub-block of pixels ``index`` (a slice, integer or boolean)."""
         return Block(
             z=self.z[:, index],
             weight=None if self.weight is None else self.weight[:, index],
@@ -133,7 +136,7 @@ class Evaluation:
     gram: np.ndarray
     low: np.ndarray
 
-    def take(self, keep: np.ndarray) -> Evaluation:
+    def take(self, keep: PixelIndex) -> Evaluation:
         """The evaluation restricted to pixels ``keep``."""
         return Evaluation(
             theta=self.theta[:, keep],

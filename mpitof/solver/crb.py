@@ -17,6 +17,7 @@ reduces to ``var(theta) >= 6 sigma^2 / (|a|^2 N (N^2 - 1))``.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpitof.constants import SPEED_OF_LIGHT_M_S
 from mpitof.errors import SolverError
@@ -66,7 +67,7 @@ def fisher_information(
     w = 4.0 * np.pi * f / SPEED_OF_LIGHT_M_S  # (F,)
     e = np.exp(1j * d[..., None, :] * w[:, None])  # (..., F, K)
     jac = np.concatenate([1j * w[:, None] * e * a[..., None, :], e, 1j * e], axis=-1)
-    fim = np.einsum("...fi,...fj->...ij", np.conj(jac), jac).real
+    fim: NDArray[np.float64] = np.einsum("...fi,...fj->...ij", np.conj(jac), jac).real
     return fim * (2.0 / s**2)[..., None, None]
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.errors import SolverError
@@ -346,7 +348,7 @@ class _Output:
             # A depth a hair below the range can round up to it in float32: keep it
             # inside [0, range) at the last representable value.
             top = np.nextafter(np.array(grid.depth_range_m, dtype=self.dtype), self.dtype(0))
-            depth32 = self.depth.astype(self.dtype)
+            depth32: NDArray[np.floating[Any]] = self.depth.astype(self.dtype)
             self.depth = np.where(depth32 > top, top, depth32)
 
         return Decomposition(

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import scipy.fft
+from numpy.typing import NDArray
 
 from mpitof.solver.model import SweepModel
 
@@ -55,7 +56,8 @@ def strongest_peak(
         offset = np.where(curv < 0.0, 0.5 * (left - right) / curv, 0.0)
     offset = np.clip(offset, -0.5, 0.5)
     phi = (2.0 * math.pi / length) * (peak + offset)
-    return np.mod(phi, 2.0 * math.pi) / model.grid.step
+    theta: NDArray[np.float64] = np.mod(phi, 2.0 * math.pi) / model.grid.step
+    return theta
 
 
 def peak_power(model: SweepModel, residual: np.ndarray, *, oversampling: int = OVERSAMPLING) -> np.ndarray:
@@ -75,7 +77,8 @@ def peak_power(model: SweepModel, residual: np.ndarray, *, oversampling: int = O
         Over the :func:`fft_length` points of the zero-padded FFT; for white noise
         of power sigma^2 on N samples each point has mean ``N sigma^2``.
     """
-    return _periodogram(model, residual, oversampling).max(axis=1, initial=0.0)
+    power: NDArray[np.float64] = _periodogram(model, residual, oversampling).max(axis=1, initial=0.0)
+    return power
 
 
 def _periodogram(model: SweepModel, residual: np.ndarray, oversampling: int) -> np.ndarray:
@@ -84,6 +87,6 @@ def _periodogram(model: SweepModel, residual: np.ndarray, oversampling: int) -> 
     span = model.grid.span
     rows = np.ascontiguousarray(residual[:span].T)  # (A, span)
     spec = scipy.fft.fft(rows, n=fft_length(span, oversampling), axis=1)
-    power = spec.real**2
+    power: NDArray[np.float64] = spec.real**2
     power += spec.imag**2
     return power

@@ -26,6 +26,7 @@ import math
 import threading
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpitof.solver.batch import Block, Evaluation
 from mpitof.solver.gram import GramTable
@@ -354,7 +355,7 @@ class SweepModel:
 
 def _horner(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``sum_q y[q] * x**q`` for y of shape (Q+1, ...) and x broadcastable to y[0]."""
-    out = y[-1].copy()
+    out: NDArray[np.complex128] = y[-1].copy()
     for q in range(y.shape[0] - 2, -1, -1):
         out *= x
         out += y[q]

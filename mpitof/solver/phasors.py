@@ -12,6 +12,7 @@ the noise of every pixel and frequency without knowing the signal, which is what
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mpitof.errors import SolverError
 
@@ -85,7 +86,7 @@ def saturation_mask(raw: np.ndarray, *, full_scale: float | None = None) -> np.n
                 "(it defaults only for unsigned integers)"
             )
         full_scale = float(np.iinfo(raw.dtype).max)
-    sat = np.any(raw >= full_scale, axis=1)  # (F, ...)
+    sat: NDArray[np.bool_] = np.any(raw >= full_scale, axis=1)  # (F, ...)
     return np.moveaxis(sat, 0, -1).copy()
 
 

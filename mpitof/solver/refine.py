@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpitof.solver.batch import Block
+from mpitof.solver.batch import Block, PixelIndex
 from mpitof.solver.model import SweepModel
 from mpitof.solver.smallsolve import solve_hermitian
 
@@ -80,7 +80,7 @@ class Refined:
     converged: np.ndarray
     history: list[np.ndarray] | None
 
-    def take(self, index: np.ndarray) -> Refined:
+    def take(self, index: PixelIndex) -> Refined:
         """The result for pixels ``index`` (history dropped)."""
         return Refined(
             theta=self.theta[:, index],
