@@ -15,7 +15,8 @@ the workers run, :func:`blas_cap` limits BLAS with ``threadpoolctl``:
   the library's own setting back).
 
 The limit is process-wide (OpenBLAS has one thread count, not one per thread), so
-it is applied once around the whole parallel section, never inside a worker.
+it is applied once around the whole parallel section, never inside a worker, to
+the BLAS libraries loaded at the first solve (numpy's and scipy's).
 Solves that overlap in several threads of one process share the cap of the first
 one, and the library's own setting comes back when the last one ends.  Other
 threads of the process that call BLAS meanwhile run under the cap too.
@@ -34,8 +35,9 @@ import contextlib
 import os
 import threading
 from collections.abc import Iterator
+from typing import Any
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from mpitof.solver.checks import check_int
 
@@ -79,13 +81,18 @@ class _BlasCap:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._holders = 0
-        self._limiter: threadpool_limits | None = None
+        # Finding the loaded libraries costs about a millisecond: done once, at
+        # the first solve (numpy's and scipy's BLAS are loaded by then).
+        self._controller: ThreadpoolController | None = None
+        self._limiter: Any = None  # threadpoolctl's limiter object (the package is untyped)
 
     @contextlib.contextmanager
     def hold(self, threads: int) -> Iterator[None]:
         with self._lock:
             if self._holders == 0:
-                self._limiter = threadpool_limits(limits=threads, user_api="blas")
+                if self._controller is None:
+                    self._controller = ThreadpoolController()
+                self._limiter = self._controller.limit(limits=threads, user_api="blas")
             self._holders += 1
         try:
             yield
