@@ -3,8 +3,9 @@
 :func:`~mpitof.solver.decompose` runs chunks of pixels on a pool of ``workers``
 threads, and every chunk calls BLAS (the matrix products of
 :mod:`mpitof.solver.model`).  OpenBLAS runs each call on one thread per core, so
-two workers on two cores kept four threads busy, and a solve was slower than with
-one BLAS thread per worker, much more so on a loaded machine (issue 15).  While
+two workers on two cores kept four threads busy: a frame took 2-3x the time and
+2.5x the CPU of one BLAS thread per worker on a loaded two-core machine
+(``python benchmarks/solver.py --blas``).  While
 the workers run, :func:`blas_cap` limits BLAS with ``threadpoolctl``:
 
 * ``blas_threads=None`` (the default): one BLAS thread per worker, so
@@ -21,12 +22,12 @@ Solves that overlap in several threads of one process share the cap of the first
 one, and the library's own setting comes back when the last one ends.  Other
 threads of the process that call BLAS meanwhile run under the cap too.
 
-OpenBLAS 0.3.30/0.3.31 (the numpy and scipy wheels) has one more rule, seen on
-this machine: once the process's main thread has set the thread count, a count
-set from any other thread is ignored.  A solve called from the main thread (the
-command line, a script) or from a worker thread of a process whose main thread
-never sets it (the daemon) is capped; a solve from a worker thread after the
-main thread set a count runs under the main thread's count.
+The OpenBLAS of the numpy and scipy wheels (0.3.30, 0.3.31) follows one more
+rule, found by experiment: once the process's main thread has set the thread
+count, a count set from any other thread is ignored.  A solve called from the
+main thread (the command line, a script, the daemon's solver process) is capped;
+so is one from another thread of a process whose main thread never set a count;
+a solve from another thread after the main thread set one runs under that count.
 """
 
 from __future__ import annotations
