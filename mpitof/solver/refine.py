@@ -24,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpitof.solver.model import Block, SweepModel
+from mpitof.solver.batch import Block, PixelIndex
+from mpitof.solver.model import SweepModel
 from mpitof.solver.smallsolve import solve_hermitian
 
 #: Largest step per iteration, in Rayleigh widths of theta.
@@ -79,7 +80,7 @@ class Refined:
     converged: np.ndarray
     history: list[np.ndarray] | None
 
-    def take(self, index: np.ndarray) -> Refined:
+    def take(self, index: PixelIndex) -> Refined:
         """The result for pixels ``index`` (history dropped)."""
         return Refined(
             theta=self.theta[:, index],
