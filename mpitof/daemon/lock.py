@@ -174,7 +174,7 @@ class DeviceLock:
             file cannot be created.
         """
         try:
-            for key, path in zip(self.keys, self.paths):
+            for key, path in zip(self.keys, self.paths, strict=True):
                 self._fds.append(self._take(key, path))
         except BaseException:
             self.release()
