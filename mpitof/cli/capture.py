@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from mpitof.cli.common import (
     stop_on_signals,
 )
 from mpitof.config import parse_frequencies
+from mpitof.console import FrameProgress, print_summary
 from mpitof.errors import CaptureInterrupted, ConfigError, MpitofError, SettingError
 
 EPILOG = """\
@@ -70,41 +70,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "submitted to the daemon that owns the device, and followed)",
     )
     p.set_defaults(func=run)
-
-
-class _Progress:
-    """A tqdm bar on a terminal; a line every ~10% otherwise (quiet mode: nothing)."""
-
-    def __init__(self, total: int, *, quiet: bool, desc: str):
-        self.total = total
-        self.quiet = quiet
-        self.bar = None
-        self.start = time.perf_counter()
-        self._next_report = 0.1
-        if not quiet and sys.stderr.isatty():
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, dynamic_ncols=True)
-
-    def __call__(self, event) -> None:
-        frame = event.frame
-        if self.bar is not None:
-            self.bar.set_postfix_str(f"n={frame.frequency_index} f={frame.frequency_hz / 1e6:.4f} MHz")
-            self.bar.update(1)
-        elif not self.quiet and event.done / self.total >= self._next_report:
-            elapsed = time.perf_counter() - self.start
-            rate = event.done / elapsed if elapsed > 0 else 0.0
-            eta = (self.total - event.done) / rate if rate > 0 else 0.0
-            print(
-                f"  {event.done}/{self.total} frames, n={frame.frequency_index} "
-                f"({frame.frequency_hz / 1e6:.4f} MHz), {rate:.1f} frames/s, ETA {eta:.1f} s",
-                file=sys.stderr,
-            )
-            self._next_report += 0.1
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,15 +132,9 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
             missing = before.metadata["missing_indices"]
             if solving:  # checked before capturing, as for a new sweep
                 k = _components(config, args, len(before) + len(missing))
-            progress = _Progress(len(missing), quiet=args.quiet, desc="resume")
             start = time.perf_counter()
-            try:
-                with stop_on_signals() as stop:
-                    sweep = resume_sweep(
-                        cam, path, progress=progress, stop=stop, allow_other_board=args.force_other_board
-                    )
-            finally:
-                progress.close()
+            with FrameProgress(len(missing), quiet=args.quiet, desc="resume") as progress, stop_on_signals() as stop:
+                sweep = resume_sweep(cam, path, progress=progress, stop=stop, allow_other_board=args.force_other_board)
             where.update(path=path, phase="solve" if solving else "capture")
             captured_now = len(missing)
         else:
@@ -187,21 +146,17 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
 
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
-            progress = _Progress(len(indices), quiet=args.quiet, desc="capture")
             start = time.perf_counter()
-            try:
-                with stop_on_signals() as stop:
-                    run_sweep(
-                        cam,
-                        indices,
-                        config.sweep.integration_time_us,
-                        path=path,
-                        config=config.model_dump(mode="json"),
-                        progress=progress,
-                        stop=stop,
-                    )
-            finally:
-                progress.close()
+            with FrameProgress(len(indices), quiet=args.quiet, desc="capture") as progress, stop_on_signals() as stop:
+                run_sweep(
+                    cam,
+                    indices,
+                    config.sweep.integration_time_us,
+                    path=path,
+                    config=config.model_dump(mode="json"),
+                    progress=progress,
+                    stop=stop,
+                )
             where.update(path=path, phase="solve" if solving else "capture")
             sweep = load_sweep(path)
             captured_now = len(indices)
@@ -261,23 +216,3 @@ def _daemon_client(config):
     from mpitof.daemon.client import find_daemon
 
     return find_daemon(config)
-
-
-def print_summary(path, sweep, captured_now: int, elapsed: float, stats) -> None:
-    """Print the file's path, a one-line summary of the sweep and the link counters."""
-    f_mhz = sweep.frequency_hz / 1e6
-    print(str(path))
-    print(
-        f"captured {captured_now} frame(s) in {elapsed:.2f} s ({captured_now / max(elapsed, 1e-9):.1f} frames/s); "
-        f"sweep: {len(sweep)} frequencies, n={sweep.frequency_index.min()}..{sweep.frequency_index.max()} "
-        f"({f_mhz.min():.4f}..{f_mhz.max():.4f} MHz), "
-        f"integration {sweep.integration_time_us[0] / 1000:g} ms, source={sweep.metadata.get('source')}, "
-        f"status={sweep.status}"
-    )
-    if stats is not None:
-        print("link: " + _format_stats(stats))
-
-
-def _format_stats(stats) -> str:
-    data = stats.model_dump() if hasattr(stats, "model_dump") else vars(stats)
-    return ", ".join(f"{k}={v}" for k, v in data.items())

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from mpitof.config import Config
+from mpitof.console import FrameProgress, print_summary
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.daemon.client import DaemonClient
 from mpitof.errors import (
@@ -100,7 +101,6 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
     MpitofError, StorageError, SolverError
         If the sweep or its decomposition failed on the daemon.
     """
-    from mpitof.cli.capture import _Progress, print_summary
     from mpitof.cli.common import stop_on_signals
 
     with client:
@@ -116,12 +116,9 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
             f"mpitof: sweep {job_id} queued on the capture daemon (pid {ping['pid']}, {client.path})",
             file=sys.stderr,
         )
-        progress = _Progress(total, quiet=args.quiet, desc="resume" if args.resume else "capture")
-        try:
-            with stop_on_signals() as stop:
-                job, run = _follow(client, job_id, on_disk, progress, stop)
-        finally:
-            progress.close()
+        desc = "resume" if args.resume else "capture"
+        with FrameProgress(total, quiet=args.quiet, desc=desc) as progress, stop_on_signals() as stop:
+            job, run = _follow(client, job_id, on_disk, progress, stop)
         if run is None or run["state"] != "complete":
             _raise_for(job, run)
         while run["solve"]["state"] in ("pending", "running"):
