@@ -274,7 +274,7 @@ class FaultyLink:
     def _damage_up(self, packet: bytes) -> bytes:
         plan, rng, counters = self.plan, self._up_rng, self.counters
         draws = [rng.random() for _ in range(3)]
-        if not any(d < p for d, p in zip(draws, (plan.flip_up, plan.drop_up, plan.dup_up))):
+        if not any(d < p for d, p in zip(draws, (plan.flip_up, plan.drop_up, plan.dup_up), strict=True)):
             return packet
         buf = bytearray(packet)
         if draws[0] < plan.flip_up:

@@ -43,7 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 import mpitof
 from mpitof.constants import SENSOR_HEIGHT, SENSOR_WIDTH
-from mpitof.emulator.sensor import SensorSettings
+from mpitof.emulator.sensor_settings import SensorSettings
 from mpitof.emulator.textmap import SUPPORTED_CHARACTERS, text_mask
 from mpitof.errors import ConfigError
 

@@ -66,10 +66,8 @@ paper's integration time (66 ms) the brightest buckets of the paper scene reach 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from mpitof.constants import (
     BUCKETS,
@@ -78,33 +76,14 @@ from mpitof.constants import (
     SPEED_OF_LIGHT_M_S,
 )
 from mpitof.emulator.response import MAX_RESPONSE_FREQUENCY_HZ, SystemResponse
+from mpitof.emulator.scene import Scene
+from mpitof.emulator.sensor_settings import SensorSettings
 from mpitof.errors import SettingError
 
-if TYPE_CHECKING:
-    from mpitof.emulator.scene import Scene
+__all__ = ["ADC_MAX_COUNTS", "SensorModel", "SensorSettings"]
 
 #: Largest value of the 16-bit ADC.
 ADC_MAX_COUNTS = 65535
-
-
-class SensorSettings(BaseModel):
-    """Photometric and electronic settings of the emulated PMD pixel array.
-
-    See the module Notes for the model and the reasons behind the defaults.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    signal_rate_e_per_s: float = Field(default=5.6e6, gt=0.0, le=1.0e12)
-    """Photo-electrons per second in each bucket's DC level from a return of Gamma = 1."""
-    modulation_depth: float = Field(default=1.0, gt=0.0, le=1.0)
-    """Modulation amplitude s0 of the light and the demodulation (1 = full)."""
-    gain_e_per_count: float = Field(default=6.0, gt=0.0, le=1000.0)
-    """Conversion gain of the readout, photo-electrons per ADC count."""
-    offset_counts: float = Field(default=1000.0, ge=0.0, le=30000.0)
-    """Black level added to every bucket, ADC counts."""
-    read_noise_counts: float = Field(default=4.0, ge=0.0, le=1000.0)
-    """Standard deviation of the Gaussian read noise, ADC counts."""
 
 
 class SensorModel:
@@ -152,8 +131,6 @@ class SensorModel:
         response: SystemResponse | None = None,
         settings: SensorSettings | None = None,
     ) -> None:
-        from mpitof.emulator.scene import Scene
-
         if isinstance(scene, str):
             scene = Scene.load(scene)
         _check_count("seed", seed)
