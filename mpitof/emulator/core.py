@@ -1,0 +1,328 @@
+"""The emulated board's device state behind its packet interface.
+
+:class:`BoardCore` is what the FPGA's logic holds: the register map, the PLL and
+integration settings, the status flags, the integration timer and the frame buffer
+(:class:`~mpitof.emulator.frames.FrameBuffer`).  It knows no bytes and no packets:
+:class:`~mpitof.emulator.board.Board` decodes a request, calls one method here and
+packs the reply.  A request the board refuses raises :class:`Refusal`, which the
+board turns into an ERROR reply.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+from mpitof import constants
+from mpitof.emulator.clock import Clock
+from mpitof.emulator.frames import Exposure, FrameBuffer, Sensor, StoredFrame
+from mpitof.emulator.pll import PllSetting, best_setting
+from mpitof.errors import SettingError
+from mpitof.protocol import (
+    PROTOCOL_MINOR_VERSION,
+    PROTOCOL_VERSION,
+    WRITABLE_REGISTERS,
+    BoardFlag,
+    BoardState,
+    ChunkReply,
+    Control,
+    ErrorCode,
+    Register,
+    StatusFlag,
+    StatusReply,
+)
+
+#: Temperature above which STATUS sets OVER_TEMPERATURE, milli-degrees C.
+OVER_TEMPERATURE_MC = 70_000
+
+
+class Refusal(Exception):
+    """A request the board answers with an ERROR reply (``code``, ``message``)."""
+
+    def __init__(self, code: ErrorCode, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class BoardCore:
+    """Registers, PLL, integration timer, status flags and frame buffer of the board.
+
+    Parameters
+    ----------
+    sensor : Sensor
+        Renders the frames.
+    clock : Clock
+        Times the exposures.
+    firmware_version : tuple of int
+        (major, minor, patch), each 0..255.
+    emulator : bool
+        Whether BOARD_FLAGS has the EMULATOR bit.
+    reference_clock_hz : int
+        PLL and integration-timer reference, 5 MHz..1 GHz.
+    chunk_size_bytes : int
+        Frame bytes per READ_CHUNK reply, even, 1024..61428.
+    frame_buffer_depth : int
+        Completed frames kept, 1..16.
+    counters : collections.Counter
+        The board's counters (the frame buffer adds ``frames_rendered``).
+
+    Raises
+    ------
+    SettingError
+        If a parameter is outside its range, or the sensor is larger than the
+        PMD19k-2 (a sweep file holds no larger frames).
+
+    Notes
+    -----
+    :meth:`power_on` starts a power-on: every setting back to its default and an
+    empty frame buffer.  ``exposures_started`` counts across power-ons.
+    """
+
+    def __init__(
+        self,
+        sensor: Sensor,
+        clock: Clock,
+        *,
+        firmware_version: tuple[int, int, int],
+        emulator: bool,
+        reference_clock_hz: int,
+        chunk_size_bytes: int,
+        frame_buffer_depth: int,
+        counters: Counter[str],
+    ):
+        if len(firmware_version) != 3 or not all(0 <= v <= 255 for v in firmware_version):
+            raise SettingError(f"firmware version {firmware_version} must be 3 numbers in 0..255")
+        if not 5_000_000 <= reference_clock_hz <= 1_000_000_000:
+            raise SettingError(f"reference clock {reference_clock_hz} Hz outside 5 MHz..1 GHz")
+        if not (1024 <= chunk_size_bytes <= ChunkReply.MAX_DATA_BYTES and chunk_size_bytes % 2 == 0):
+            raise SettingError(
+                f"chunk size {chunk_size_bytes} must be even and in 1024..{ChunkReply.MAX_DATA_BYTES}"
+            )
+        if not 1 <= frame_buffer_depth <= 16:
+            raise SettingError(f"frame buffer depth {frame_buffer_depth} outside 1..16")
+        if not (1 <= sensor.width <= constants.SENSOR_WIDTH and 1 <= sensor.height <= constants.SENSOR_HEIGHT):
+            raise SettingError(
+                f"sensor size {sensor.width}x{sensor.height} outside 1..{constants.SENSOR_WIDTH}"
+                f"x1..{constants.SENSOR_HEIGHT} (the PMD19k-2's)"
+            )
+        self.sensor = sensor
+        self.clock = clock
+        self.firmware_version = tuple(firmware_version)
+        self.emulator = bool(emulator)
+        self.reference_clock_hz = int(reference_clock_hz)
+        self.chunk_size_bytes = int(chunk_size_bytes)
+        self.frame_buffer_depth = int(frame_buffer_depth)
+        self.counters = counters
+        self.base_frequency_hz = round(constants.BASE_FREQUENCY_HZ)
+        self.min_frequency_index = 1
+        self.max_frequency_index = constants.MAX_FREQUENCY_INDEX
+        self.min_integration_time_us = round(constants.MIN_INTEGRATION_TIME_US)
+        self.max_integration_time_us = round(constants.MAX_INTEGRATION_TIME_US)
+        self.default_integration_cycles = self.cycles_for_ns(round(constants.DEFAULT_INTEGRATION_TIME_US * 1000))
+        #: Exposures started since the board was built, across power-ons.
+        self.exposures_started = 0
+
+    def power_on(self, boot_id: int) -> None:
+        """Start power-on ``boot_id``: settings to defaults, frame buffer emptied."""
+        self.boot_id = boot_id
+        self.boot_time_s = self.clock.now()
+        #: Set by a CONTROL write with SOFT_RESET; the board then powers on again.
+        self.reset_requested = False
+        self.frequency_index = 0
+        self.pll: PllSetting | None = None
+        self.integration_cycles = self.default_integration_cycles
+        self.scratch = 0
+        self.flags = StatusFlag.POWER_ON
+        self.frames = FrameBuffer(
+            self.sensor,
+            depth=self.frame_buffer_depth,
+            chunk_size_bytes=self.chunk_size_bytes,
+            reference_clock_hz=self.reference_clock_hz,
+            boot_id=boot_id,
+            boot_time_s=self.boot_time_s,
+            counters=self.counters,
+        )
+
+    @property
+    def exposing(self) -> Exposure | None:
+        """The exposure in flight, if any."""
+        return self.frames.exposing
+
+    def uptime_s(self) -> float:
+        """Seconds since power-on."""
+        return self.clock.now() - self.boot_time_s
+
+    def temperature_mc(self) -> int:
+        """Current sensor temperature, milli-degrees Celsius.
+
+        It drifts slowly as the board warms up: ``30 + 6 (1 - exp(-u / 900 s))``
+        degrees after ``u`` seconds of uptime, plus a 0.1 degree ripple.
+        """
+        u = max(0.0, self.uptime_s())
+        celsius = 30.0 + 6.0 * (1.0 - math.exp(-u / 900.0)) + 0.1 * math.sin(2 * math.pi * u / 37.0)
+        return round(celsius * 1000.0)
+
+    # -- registers ---------------------------------------------------------------------
+
+    def register(self, address: int) -> int:
+        """The value of the register at ``address`` (BAD_ADDRESS if there is none)."""
+        pll = self.pll
+        if address == Register.FIRMWARE_VERSION:
+            major, minor, patch = self.firmware_version
+            return (major << 16) | (minor << 8) | patch
+        if address == Register.PROTOCOL_VERSION:
+            return (PROTOCOL_VERSION << 8) | PROTOCOL_MINOR_VERSION
+        if address == Register.BOARD_FLAGS:
+            return int(BoardFlag.EMULATOR) if self.emulator else 0
+        if address == Register.BOOT_ID:
+            return self.boot_id
+        if address == Register.CONTROL:
+            return 0
+        if address == Register.STATUS:
+            status = self.status_reply()
+            return status.state | (status.flags << 8)
+        if address == Register.LAST_FRAME_COUNTER:
+            return self.frames.last_completed()
+        if address == Register.TEMPERATURE_MC:
+            return self.temperature_mc() & 0xFFFFFFFF
+        if address == Register.UPTIME_MS:
+            return int(self.uptime_s() * 1000) & 0xFFFFFFFF
+        if address == Register.FREQUENCY_INDEX:
+            return self.frequency_index
+        if address == Register.PLL_M:
+            return pll.m if pll else 0
+        if address == Register.PLL_N:
+            return pll.n if pll else 0
+        if address == Register.PLL_C:
+            return pll.c if pll else 0
+        if address == Register.INTEGRATION_CYCLES:
+            return self.integration_cycles
+        if address == Register.SCRATCH:
+            return self.scratch
+        raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
+
+    def write_register(self, address: int, value: int) -> None:
+        """Write ``value`` to the register at ``address``, with the register's effect."""
+        self.register(address)  # BAD_ADDRESS for an unknown one
+        if address not in WRITABLE_REGISTERS:
+            raise Refusal(ErrorCode.READ_ONLY, f"register 0x{address:04X} is read-only")
+        if address == Register.CONTROL:
+            self._write_control(value)
+        elif address == Register.FREQUENCY_INDEX:
+            self.program_frequency(value)
+        elif address == Register.INTEGRATION_CYCLES:
+            self._check_idle("write INTEGRATION_CYCLES")
+            lo = self.cycles_for_ns(self.min_integration_time_us * 1000)
+            hi = self.cycles_for_ns(self.max_integration_time_us * 1000)
+            if not lo <= value <= hi:
+                raise Refusal(ErrorCode.OUT_OF_RANGE, f"integration cycles {value} outside {lo}..{hi}")
+            self.integration_cycles = value
+        else:
+            self.scratch = value
+
+    def _write_control(self, value: int) -> None:
+        known = int(Control.TRIGGER | Control.CLEAR_FLAGS | Control.SOFT_RESET)
+        if value & ~known:
+            raise Refusal(
+                ErrorCode.OUT_OF_RANGE,
+                f"CONTROL bits 0x{value & ~known:08X} undefined (defined: 0x{known:08X})",
+            )
+        if value & Control.CLEAR_FLAGS:
+            self.flags = StatusFlag(0)
+        if value & Control.TRIGGER:
+            self.start_exposure()
+        if value & Control.SOFT_RESET:
+            self.reset_requested = True
+
+    # -- actions -----------------------------------------------------------------------
+
+    def _check_idle(self, what: str) -> None:
+        exposure = self.frames.exposing
+        if exposure is not None:
+            raise Refusal(ErrorCode.BUSY, f"cannot {what} while frame {exposure.frame_counter} is exposing")
+
+    def program_frequency(self, index: int) -> PllSetting:
+        """Program the PLL for frequency index ``index`` (BUSY while exposing)."""
+        self._check_idle("change the frequency")
+        if not self.min_frequency_index <= index <= self.max_frequency_index:
+            raise Refusal(
+                ErrorCode.OUT_OF_RANGE,
+                f"frequency index {index} outside {self.min_frequency_index}..{self.max_frequency_index}",
+            )
+        pll = best_setting(index * self.base_frequency_hz, self.reference_clock_hz)
+        self.frequency_index = index
+        self.pll = pll
+        return pll
+
+    def set_integration_ns(self, ns: int) -> int:
+        """Set the integration time nearest ``ns`` nanoseconds; return its cycles."""
+        self._check_idle("SET_INTEGRATION")
+        lo, hi = self.min_integration_time_us * 1000, self.max_integration_time_us * 1000
+        if not lo <= ns <= hi:
+            raise Refusal(
+                ErrorCode.OUT_OF_RANGE,
+                f"integration time {ns} ns outside {lo}..{hi} ns "
+                f"({self.min_integration_time_us}..{self.max_integration_time_us} us)",
+            )
+        self.integration_cycles = self.cycles_for_ns(ns)
+        return self.integration_cycles
+
+    def start_exposure(self) -> Exposure:
+        """Trigger an exposure with the programmed frequency and integration time."""
+        self._check_idle("TRIGGER")
+        if self.pll is None:
+            raise Refusal(ErrorCode.NOT_CONFIGURED, "no frequency set since power-on; send SET_FREQUENCY first")
+        exposure = self.frames.start(self.frequency_index, self.pll, self.integration_cycles, self.clock.now())
+        self.exposures_started += 1
+        return exposure
+
+    def service(self) -> None:
+        """Complete the running exposure if its time is up."""
+        exposing, now = self.frames.exposing, self.clock.now()
+        if exposing is None or now < exposing.end_s:
+            return
+        if self.frames.complete(now, self.temperature_mc()):
+            self.flags |= StatusFlag.FRAME_OVERWRITTEN
+
+    def stored_frame(self, counter: int) -> StoredFrame:
+        """The completed frame ``counter``, rendered (NO_SUCH_FRAME if not held)."""
+        frame = self.frames.get(counter)
+        if frame is None:
+            held = ", ".join(str(c) for c in self.frames.held()) or "none"
+            exposing = self.frames.exposing
+            more = f"; exposing: {exposing.frame_counter}" if exposing else ""
+            raise Refusal(ErrorCode.NO_SUCH_FRAME, f"frame {counter} is not in the buffer (frames held: {held}{more})")
+        return frame
+
+    # -- status ------------------------------------------------------------------------
+
+    def status_reply(self) -> StatusReply:
+        """The STATUS reply as of now (sets OVER_TEMPERATURE when it is too hot)."""
+        exposure = self.frames.exposing
+        now = self.clock.now()
+        temperature = self.temperature_mc()
+        if temperature > OVER_TEMPERATURE_MC:
+            self.flags |= StatusFlag.OVER_TEMPERATURE
+        if exposure is not None:
+            state = BoardState.EXPOSING
+            remaining = max(0, math.ceil((exposure.end_s - now) * 1e6))
+        else:
+            state = BoardState.READY if self.frames else BoardState.IDLE
+            remaining = 0
+        return StatusReply(
+            state=int(state),
+            flags=int(self.flags),
+            last_frame_counter=self.frames.last_completed(),
+            exposing_frame_counter=exposure.frame_counter if exposure else 0,
+            remaining_us=remaining,
+            temperature_mc=temperature,
+            boot_id=self.boot_id,
+            uptime_us=self.frames.board_time_us(now),
+        )
+
+    # -- units -------------------------------------------------------------------------
+
+    def cycles_for_ns(self, ns: int) -> int:
+        """Reference-clock cycles nearest to ``ns`` nanoseconds (halves round up)."""
+        return (ns * self.reference_clock_hz + 500_000_000) // 1_000_000_000

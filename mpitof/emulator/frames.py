@@ -1,0 +1,215 @@
+"""The emulated board's exposures and frame buffer, for one power-on.
+
+:class:`FrameBuffer` numbers the exposures, keeps the one in flight, moves it to the
+buffer of completed frames when its time is up (evicting the oldest beyond the
+buffer's depth), and renders a stored frame with the sensor the first time the host
+reads it.  It knows nothing of packets: :class:`~mpitof.emulator.core.BoardCore`
+decides when an exposure may start and what the host is told.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from mpitof import constants
+from mpitof.emulator.pll import PllSetting
+from mpitof.protocol import FrameHeader, chunk_count
+
+
+class Sensor(Protocol):
+    """What the board needs from a sensor model (:class:`~mpitof.emulator.sensor.SensorModel`)."""
+
+    width: int
+    height: int
+
+    def render(
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        *,
+        frequency_index: int,
+        exposure_number: int = 0,
+    ) -> np.ndarray: ...
+
+
+@dataclass
+class Exposure:
+    """One triggered exposure: what was programmed when it started, and when it ends."""
+
+    frame_counter: int
+    frequency_index: int
+    pll: PllSetting
+    integration_cycles: int
+    start_s: float
+    end_s: float
+    exposure_number: int
+
+
+@dataclass
+class StoredFrame:
+    """A completed exposure in the frame buffer.
+
+    The sensor renders it on first access (header or chunk read), not when the
+    exposure completes: the host triggers the next exposure first and reads this
+    one out meanwhile, so the render runs during the next exposure, as the
+    readout of a real sensor does, instead of delaying the next trigger.
+    """
+
+    exposure: Exposure
+    temperature_mc: int
+    header: FrameHeader | None = None
+    data: bytes | None = None
+    read: bool = False
+
+
+class FrameBuffer:
+    """The exposure in flight and the completed frames of one power-on.
+
+    Parameters
+    ----------
+    sensor : Sensor
+        Renders the frames.
+    depth : int
+        Completed frames kept.
+    chunk_size_bytes : int
+        Frame bytes per READ_CHUNK reply, as the headers state it.
+    reference_clock_hz : int
+        The integration timer's clock.
+    boot_id : int
+        Identifier of the power-on, stamped on every header.
+    boot_time_s : float
+        Clock time of the power-on; header timestamps count from it.
+    counters : collections.Counter
+        The board's counters; ``frames_rendered`` counts each render.
+    """
+
+    def __init__(
+        self,
+        sensor: Sensor,
+        *,
+        depth: int,
+        chunk_size_bytes: int,
+        reference_clock_hz: int,
+        boot_id: int,
+        boot_time_s: float,
+        counters: Counter[str],
+    ):
+        self.sensor = sensor
+        self.depth = depth
+        self.chunk_size_bytes = chunk_size_bytes
+        self.reference_clock_hz = reference_clock_hz
+        self.boot_id = boot_id
+        self.boot_time_s = boot_time_s
+        self.counters = counters
+        #: The exposure in flight, if any.
+        self.exposing: Exposure | None = None
+        self.next_frame_counter = 1
+        self._frames: OrderedDict[int, StoredFrame] = OrderedDict()
+        self._exposure_numbers: Counter[tuple[int, int]] = Counter()
+
+    def __bool__(self) -> bool:
+        """Whether any completed frame is held."""
+        return bool(self._frames)
+
+    def held(self) -> list[int]:
+        """Frame counters of the completed frames held, oldest first."""
+        return list(self._frames)
+
+    def last_completed(self) -> int:
+        """Counter of the newest completed frame held, 0 if none."""
+        return next(reversed(self._frames)) if self._frames else 0
+
+    def start(self, frequency_index: int, pll: PllSetting, integration_cycles: int, now_s: float) -> Exposure:
+        """Start the next exposure at ``now_s`` (the caller checked that none is in flight).
+
+        Its exposure number counts the earlier exposures of the same frequency and
+        integration since power-on, so that a re-triggered frame gets fresh noise.
+        """
+        key = (frequency_index, integration_cycles)
+        number = self._exposure_numbers[key]
+        self._exposure_numbers[key] = number + 1
+        exposure = Exposure(
+            frame_counter=self.next_frame_counter,
+            frequency_index=frequency_index,
+            pll=pll,
+            integration_cycles=integration_cycles,
+            start_s=now_s,
+            end_s=now_s + integration_cycles / self.reference_clock_hz,
+            exposure_number=number,
+        )
+        self.next_frame_counter += 1
+        self.exposing = exposure
+        return exposure
+
+    def complete(self, now_s: float, temperature_mc: int) -> bool:
+        """Move the exposure in flight to the buffer if its time is up.
+
+        Returns True when that evicted a frame the host had not read.
+        """
+        exposure = self.exposing
+        if exposure is None or now_s < exposure.end_s:
+            return False
+        self.exposing = None
+        self._frames[exposure.frame_counter] = StoredFrame(exposure, temperature_mc)
+        overwritten = False
+        while len(self._frames) > self.depth:
+            _, evicted = self._frames.popitem(last=False)
+            overwritten = overwritten or not evicted.read
+        return overwritten
+
+    def get(self, counter: int) -> StoredFrame | None:
+        """The completed frame ``counter``, rendered, or None if it is not held."""
+        frame = self._frames.get(counter)
+        if frame is not None and frame.data is None:
+            self._render(frame)
+        return frame
+
+    def integration_us(self, cycles: int) -> float:
+        """Integration time of ``cycles`` timer cycles, microseconds."""
+        return cycles * 1e6 / self.reference_clock_hz
+
+    def board_time_us(self, t: float) -> int:
+        """Microseconds from the power-on to clock time ``t`` (0 before it)."""
+        return max(0, int(round((t - self.boot_time_s) * 1e6)))
+
+    def _render(self, stored: StoredFrame) -> None:
+        """Render a stored exposure's frame and header (once)."""
+        exposure = stored.exposure
+        integration_us = self.integration_us(exposure.integration_cycles)
+        buckets = self.sensor.render(
+            exposure.pll.frequency_hz,
+            integration_us,
+            frequency_index=exposure.frequency_index,
+            exposure_number=exposure.exposure_number,
+        )
+        expected = (constants.BUCKETS, self.sensor.height, self.sensor.width)
+        if buckets.shape != expected or buckets.dtype != np.uint16:
+            raise TypeError(
+                f"sensor rendered {buckets.dtype} {buckets.shape}, expected uint16 {expected}"
+            )
+        data = np.ascontiguousarray(buckets, dtype="<u2").tobytes()
+        self.counters["frames_rendered"] += 1
+        header = FrameHeader(
+            frame_counter=exposure.frame_counter,
+            boot_id=self.boot_id,
+            frequency_index=exposure.frequency_index,
+            chunk_count=chunk_count(len(data), self.chunk_size_bytes),
+            chunk_size_bytes=self.chunk_size_bytes,
+            total_bytes=len(data),
+            frame_crc32=zlib.crc32(data),
+            frequency_hz=exposure.pll.frequency_hz,
+            integration_cycles=exposure.integration_cycles,
+            temperature_mc=stored.temperature_mc,
+            timestamp_us=self.board_time_us(exposure.start_s),
+            integration_time_us=integration_us,
+            width=self.sensor.width,
+            height=self.sensor.height,
+            buckets=constants.BUCKETS,
+            bytes_per_sample=2,
+        )
+        stored.header, stored.data = header, data
