@@ -36,6 +36,16 @@ def captures(tmp_path_factory):
     return out
 
 
+def test_capture_progress_off_a_terminal_is_plain_lines(captures):
+    _, proc = captures["inprocess"]
+    assert "\r" not in proc.stderr  # stderr is a pipe: no bar redrawn in place
+    progress = [line for line in proc.stderr.splitlines() if " frames, n=" in line]
+    assert len(progress) == len(INDICES)  # fewer than ten frames: a line each
+    assert progress[0].startswith("  capture:  17% 1/6 frames, n=1 f=0.79")
+    assert progress[-1].startswith("  capture: 100% 6/6 frames, n=77 f=61.1")
+    assert "frames/s, ETA " in progress[-1]
+
+
 @pytest.mark.parametrize("name", list(TRANSPORTS))
 def test_capture_file_layout_and_values(captures, name):
     path, proc = captures[name]

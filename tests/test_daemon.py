@@ -423,6 +423,16 @@ def test_cli_capture_goes_through_the_daemon(daemon):
     assert queue.returncode == 0 and "cli.h5" in queue.stdout and queue.stdout.startswith("ID")
 
 
+def test_cli_capture_through_the_daemon_shows_the_progress_of_a_direct_one(daemon):
+    out = daemon.data / "progress.h5"
+    proc = run_cli("capture", "--config", str(daemon.config), "-o", str(out), "--no-solve", cwd=daemon.directory)
+    assert proc.returncode == 0, proc.stderr
+    assert "\r" not in proc.stderr  # stderr is a pipe: plain lines
+    progress = [line for line in proc.stderr.splitlines() if " frames, n=" in line]
+    assert progress and progress[-1].startswith("  capture: 100% 8/8 frames, n=")
+    assert proc.stdout.splitlines()[1].startswith("captured 8 frame(s)")
+
+
 def test_status_and_queue_without_a_daemon(short_dir):
     config = write_config(short_dir)
     proc = run_cli("status", "--config", str(config), cwd=short_dir)
