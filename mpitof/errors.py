@@ -32,9 +32,6 @@ with a distinct exit code.  The tree::
 
 from __future__ import annotations
 
-import errno
-import re
-
 
 class MpitofError(Exception):
     """Base of every error mpitof raises on purpose."""
@@ -132,26 +129,6 @@ class ConfigError(MpitofError):
 class StorageError(MpitofError):
     """Raised when a sweep file cannot be written or read (full disk, bad path,
     not an mpitof file).  Frames already written stay readable."""
-
-    @classmethod
-    def from_os_error(cls, action: str, path: object, exc: BaseException) -> StorageError:
-        """The error for ``exc`` (an OSError, or HDF5's error that names an errno)
-        raised while trying to ``action`` ``path``: "cannot ACTION PATH: why"."""
-        err = getattr(exc, "errno", None)
-        if err is None:  # HDF5 puts the errno in its message
-            found = re.search(r"errno = (\d+)", str(exc))
-            err = int(found.group(1)) if found else None
-        if err == errno.ENOSPC or "No space" in str(exc):
-            why = "the disk is full"
-        elif err == errno.EFBIG or "File too large" in str(exc):
-            why = "the file size limit was reached"
-        elif err in (errno.EACCES, errno.EPERM) or "ermission" in str(exc):
-            why = "permission denied"
-        elif err == errno.EROFS:
-            why = "the file system is read-only"
-        else:
-            why = str(exc) or type(exc).__name__
-        return cls(f"cannot {action} {path}: {why}")
 
 
 class SweepLockedError(StorageError):

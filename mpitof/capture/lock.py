@@ -123,6 +123,8 @@ class SweepLock:
         StorageError
             If the lock file cannot be created (directory not writable...).
         """
+        from mpitof.capture.store import _storage_error
+
         path = Path(path)
         lock_path = lock_path_for(path)
         for _ in range(_ATTEMPTS):
@@ -134,9 +136,9 @@ class SweepLock:
                 try:  # someone else's lock file that we may read: flock works on it too
                     fd = os.open(lock_path, os.O_RDONLY | os.O_CLOEXEC)
                 except OSError as exc:
-                    raise StorageError.from_os_error(action, path, exc) from None
+                    raise _storage_error(action, path, exc) from None
             except OSError as exc:
-                raise StorageError.from_os_error(action, path, exc) from None
+                raise _storage_error(action, path, exc) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -147,7 +149,7 @@ class SweepLock:
                 ) from None
             except OSError as exc:
                 os.close(fd)
-                raise StorageError.from_os_error(action, path, exc) from None
+                raise _storage_error(action, path, exc) from None
             try:
                 same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:

@@ -35,8 +35,10 @@ How two writers are kept apart
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import json
 import os
+import re
 import shutil
 import socket
 from collections.abc import Callable, Sequence
@@ -50,8 +52,6 @@ from mpitof import __version__
 from mpitof.capture.layout import open_sweep_file  # noqa: F401  (the reader, re-exported)
 from mpitof.capture.lock import SweepLock
 from mpitof.errors import OtherBoardError, StorageError
-
-_storage_error = StorageError.from_os_error
 
 #: Values of the ``/entry@status`` attribute.
 STATUS_IN_PROGRESS = "in_progress"
@@ -93,6 +93,24 @@ def damaged_handles() -> int:
 def now_iso() -> str:
     """The current time as an ISO 8601 string with the UTC offset."""
     return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="milliseconds")
+
+
+def _storage_error(action: str, path: Path | str, exc: BaseException) -> StorageError:
+    err = getattr(exc, "errno", None)
+    if err is None:  # HDF5 puts the errno in its message
+        found = re.search(r"errno = (\d+)", str(exc))
+        err = int(found.group(1)) if found else None
+    if err == errno.ENOSPC or "No space" in str(exc):
+        why = "the disk is full"
+    elif err == errno.EFBIG or "File too large" in str(exc):
+        why = "the file size limit was reached"
+    elif err in (errno.EACCES, errno.EPERM) or "ermission" in str(exc):
+        why = "permission denied"
+    elif err == errno.EROFS:
+        why = "the file system is read-only"
+    else:
+        why = str(exc) or type(exc).__name__
+    return StorageError(f"cannot {action} {path}: {why}")
 
 
 def _json(value: Any) -> str:
