@@ -53,7 +53,7 @@ class FrameProgress:
         self.total = int(total)
         self.stream = stream if stream is not None else sys.stderr
         isatty = getattr(self.stream, "isatty", None)
-        self.lines = not quiet and not (isatty is not None and isatty())
+        self.plain_lines = not quiet and not (isatty is not None and isatty())
         # In line mode tqdm only keeps the count and the clock: an infinite delay keeps
         # it from ever drawing, and the lines are printed here from its format_dict.
         self.bar = _bar_class()(
@@ -63,7 +63,7 @@ class FrameProgress:
             file=self.stream,
             disable=quiet,
             dynamic_ncols=True,
-            delay=math.inf if self.lines else 0.0,
+            delay=math.inf if self.plain_lines else 0.0,
         )
         self._next_tenth = 1
 
@@ -71,7 +71,7 @@ class FrameProgress:
         frame = event.frame
         self.bar.set_postfix_str(f"n={frame.frequency_index} f={frame.frequency_hz / 1e6:.4f} MHz", refresh=False)
         self.bar.update(event.done - self.bar.n)
-        if self.lines and 10 * event.done >= self._next_tenth * self.total:
+        if self.plain_lines and 10 * event.done >= self._next_tenth * self.total:
             while 10 * event.done >= self._next_tenth * self.total:
                 self._next_tenth += 1
             print(self.line(), file=self.stream)

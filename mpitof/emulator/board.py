@@ -19,19 +19,17 @@ from __future__ import annotations
 import threading
 import zlib
 from collections import Counter
+from typing import Any
 
-from mpitof import constants
 from mpitof.emulator.clock import Clock, SimulatedClock
 from mpitof.emulator.core import BoardCore, Refusal
 from mpitof.emulator.frames import Sensor
 from mpitof.errors import SettingError
 from mpitof.protocol import (
     MAX_STATUS_WAIT_US,
-    PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     REQUEST_PAYLOADS,
     STATE_CHANGING_REQUESTS,
-    BoardFlag,
     ChunkReply,
     ChunkRequest,
     DamagedPacket,
@@ -39,7 +37,6 @@ from mpitof.protocol import (
     ErrorCode,
     ErrorReply,
     FrameRequest,
-    IdentifyReply,
     Packet,
     PacketType,
     RegisterAddress,
@@ -64,6 +61,18 @@ REFERENCE_CLOCK_HZ = 50_000_000
 CHUNK_SIZE_BYTES = 19_200
 #: Completed frames the board keeps.
 FRAME_BUFFER_DEPTH = 2
+
+
+def _setting(name: str, doc: str, *, settable: bool = False) -> property:
+    """A read-through property of the board for a setting held by its core."""
+
+    def get(board: Board) -> Any:
+        return getattr(board._core, name)
+
+    def put(board: Board, value: Any) -> None:
+        setattr(board._core, name, value)
+
+    return property(get, put if settable else None, doc=doc)
 
 
 class Board:
@@ -140,15 +149,17 @@ class Board:
         self.sensor = sensor
         self.seed = seed
         self.serial_number = serial_number
-        self.firmware_version = self._core.firmware_version
-        self.reference_clock_hz = self._core.reference_clock_hz
-        self.chunk_size_bytes = self._core.chunk_size_bytes
-        self.frame_buffer_depth = self._core.frame_buffer_depth
-        self.emulator = self._core.emulator
         self.boot_count = 0
         self._lock = threading.RLock()
         self._out = bytearray()
         self._power_on(keep_output=False)
+
+    # The settings the core checked and holds (one copy of each).
+    firmware_version = _setting("firmware_version", "(major, minor, patch) of the firmware.")
+    reference_clock_hz = _setting("reference_clock_hz", "PLL and integration-timer reference, Hz.")
+    chunk_size_bytes = _setting("chunk_size_bytes", "Frame bytes per READ_CHUNK reply.")
+    frame_buffer_depth = _setting("frame_buffer_depth", "Completed frames kept.")
+    emulator = _setting("emulator", "Whether IDENTIFY sets the EMULATOR flag (settable).", settable=True)
 
     # -- byte pipe -----------------------------------------------------------------
 
@@ -290,28 +301,7 @@ class Board:
     # -- handlers: each returns the reply payload or raises Refusal --------------------
 
     def _on_identify(self, packet: Packet) -> bytes:
-        core = self._core
-        major, minor, patch = core.firmware_version
-        return IdentifyReply(
-            protocol_major=PROTOCOL_VERSION,
-            protocol_minor=PROTOCOL_MINOR_VERSION,
-            flags=int(BoardFlag.EMULATOR) if core.emulator else 0,
-            firmware_version=(major << 16) | (minor << 8) | patch,
-            serial_number=self.serial_number,
-            sensor_width=self.sensor.width,
-            sensor_height=self.sensor.height,
-            buckets=constants.BUCKETS,
-            adc_bits=constants.ADC_BITS,
-            min_frequency_index=core.min_frequency_index,
-            max_frequency_index=core.max_frequency_index,
-            base_frequency_hz=core.base_frequency_hz,
-            reference_clock_hz=core.reference_clock_hz,
-            min_integration_time_us=core.min_integration_time_us,
-            max_integration_time_us=core.max_integration_time_us,
-            chunk_size_bytes=core.chunk_size_bytes,
-            boot_id=core.boot_id,
-            frame_buffer_depth=core.frame_buffer_depth,
-        ).pack()
+        return self._core.identify(self.serial_number).pack()
 
     def _on_read_reg(self, packet: Packet) -> bytes:
         address = RegisterAddress.unpack(packet.payload).address

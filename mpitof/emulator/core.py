@@ -27,6 +27,7 @@ from mpitof.protocol import (
     ChunkReply,
     Control,
     ErrorCode,
+    IdentifyReply,
     Register,
     StatusFlag,
     StatusReply,
@@ -295,7 +296,31 @@ class BoardCore:
             raise Refusal(ErrorCode.NO_SUCH_FRAME, f"frame {counter} is not in the buffer (frames held: {held}{more})")
         return frame
 
-    # -- status ------------------------------------------------------------------------
+    # -- replies that report the state -------------------------------------------------
+
+    def identify(self, serial_number: str) -> IdentifyReply:
+        """The IDENTIFY reply of a board with this serial number."""
+        major, minor, patch = self.firmware_version
+        return IdentifyReply(
+            protocol_major=PROTOCOL_VERSION,
+            protocol_minor=PROTOCOL_MINOR_VERSION,
+            flags=int(BoardFlag.EMULATOR) if self.emulator else 0,
+            firmware_version=(major << 16) | (minor << 8) | patch,
+            serial_number=serial_number,
+            sensor_width=self.sensor.width,
+            sensor_height=self.sensor.height,
+            buckets=constants.BUCKETS,
+            adc_bits=constants.ADC_BITS,
+            min_frequency_index=self.min_frequency_index,
+            max_frequency_index=self.max_frequency_index,
+            base_frequency_hz=self.base_frequency_hz,
+            reference_clock_hz=self.reference_clock_hz,
+            min_integration_time_us=self.min_integration_time_us,
+            max_integration_time_us=self.max_integration_time_us,
+            chunk_size_bytes=self.chunk_size_bytes,
+            boot_id=self.boot_id,
+            frame_buffer_depth=self.frame_buffer_depth,
+        )
 
     def status_reply(self) -> StatusReply:
         """The STATUS reply as of now (sets OVER_TEMPERATURE when it is too hot)."""
