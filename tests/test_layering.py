@@ -192,7 +192,7 @@ def test_no_import_cycles_inside_the_package():
     module, otherwise to ``pkg`` (its ``__init__``).  Importing ``pkg.mod`` also runs
     ``pkg/__init__.py`` first, but that implicit step is not an edge: a package's
     ``__init__`` that re-exports its submodules is then no cycle with them, while a
-    submodule that imports a name from its own package's ``__init__`` is one.  A
+    submodule that imports a name from an ``__init__`` which imports it back is one.  A
     package's lazy ``__getattr__`` (``importlib.import_module`` of a string) is not an
     import statement and is not counted.
     """
