@@ -43,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 import mpitof
 from mpitof.constants import SENSOR_HEIGHT, SENSOR_WIDTH
+from mpitof.emulator.overrides import describe, set_path
 from mpitof.emulator.sensor_settings import SensorSettings
 from mpitof.emulator.textmap import SUPPORTED_CHARACTERS, text_mask
 from mpitof.errors import ConfigError
@@ -301,12 +302,12 @@ class Scene(BaseModel):
                 if not isinstance(target, str):
                     raise ConfigError(f"{source}: parameters.{key} must be a dotted path string")
                 dotted = tuple(target.split("."))
-                _set_path(data, dotted, value, key=key, source=source, aliases=aliases)
+                set_path(data, dotted, value, key=key, source=source, aliases=aliases, fields=cls.model_fields)
                 override_paths[dotted] = key
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            raise ConfigError(_describe(exc, source, override_paths, data)) from exc
+            raise ConfigError(describe(exc, source, override_paths, data)) from exc
 
     @staticmethod
     def _resolve(name_or_path: str | Path) -> Path:
@@ -355,82 +356,3 @@ class Scene(BaseModel):
             gamma[k] = np.where(mask, refl * round_trip, 0.0)
             round_trip = np.where(mask, round_trip * layer.transmittance**2, round_trip)
         return depth, gamma, covered
-
-
-def _set_path(
-    data: dict[str, Any],
-    path: tuple[str, ...],
-    value: str,
-    *,
-    key: str,
-    source: str,
-    aliases: dict[str, Any],
-) -> None:
-    """Set ``value`` at the dotted ``path`` in the raw scene ``data``."""
-
-    def unknown(why: str) -> ConfigError:
-        names = ", ".join(sorted(aliases)) or "(none)"
-        return ConfigError(
-            f"{source}: unknown override key {key!r} ({why}); this scene's parameters: "
-            f"{names}; any field can also be named by its dotted path, e.g. layers.0.depth_m"
-        )
-
-    if not path or any(not part for part in path):
-        raise unknown("empty path segment")
-    if path[0] not in Scene.model_fields or path[0] == "parameters":
-        raise unknown(f"{path[0]!r} is not a scene field")
-    node: Any = data
-    for depth, part in enumerate(path):
-        last = depth == len(path) - 1
-        if isinstance(node, list):
-            if not (part.isascii() and part.isdigit()) or int(part) >= len(node):
-                raise unknown(f"no element {part!r} in {'.'.join(path[:depth])}")
-            if last:
-                node[int(part)] = value
-            else:
-                node = node[int(part)]
-        elif isinstance(node, dict):
-            if last:
-                node[part] = value
-            else:
-                node = node.setdefault(part, {})
-        else:
-            raise unknown(f"{'.'.join(path[:depth])} has no fields")
-
-
-def _describe(
-    exc: ValidationError,
-    source: str,
-    override_paths: dict[tuple[str, ...], str],
-    data: dict[str, Any],
-) -> str:
-    """One message naming every bad field of a failed scene validation."""
-    problems = []
-    for error in exc.errors():
-        loc = tuple(str(part) for part in error["loc"])
-        # Union members add their type name to the location; drop those parts.
-        loc = tuple(part for part in loc if not _is_union_tag(part))
-        field = ".".join(loc) or "(top level)"
-        if error["type"] == "extra_forbidden" and loc in override_paths:
-            problems.append(f"unknown override key {override_paths[loc]!r} (no field {field})")
-            continue
-        where = f"field {field!r}"
-        if loc in override_paths:
-            where += f" (override {override_paths[loc]!r})"
-        message = error["msg"]
-        if error["type"] == "missing":
-            message = "required field is missing"
-        elif error["type"] == "extra_forbidden":
-            message = "unknown field"
-        else:
-            message += f" (got {error['input']!r})"
-        problems.append(f"{where}: {message}")
-    name = data.get("name") if isinstance(data, dict) else None
-    label = f" (scene {name!r})" if isinstance(name, str) else ""
-    return f"{source}{label}: " + "; ".join(problems)
-
-
-def _is_union_tag(part: str) -> bool:
-    return part in {"Region", "function-after[_check_order(), Region]"} or part.startswith(
-        ("literal[", "function-")
-    )
