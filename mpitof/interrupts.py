@@ -121,3 +121,36 @@ def unraisable_hook(unraisable: Any) -> None:
 def signal_name() -> str:
     """``"SIGTERM"``, ``"SIGINT"``..., or ``"a signal"`` before any arrived."""
     return signal.Signals(last_signal).name if last_signal is not None else "a signal"
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """Turn SIGINT and SIGTERM into a stop request for the duration of the block.
+
+    For front ends only (the CLI and the daemon client's ``capture``), which own
+    the process's signals; library code never calls it.
+
+    The first signal sets the returned event (the capture finishes the frame in
+    flight, then stops cleanly); a second one raises KeyboardInterrupt at once.
+    """
+    stop = threading.Event()
+    previous: dict[int, Any] = {}
+
+    def handler(signum: int, _frame: Any) -> None:
+        global last_signal
+        last_signal = signum
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print(
+            f"\nmpitof: {signal.Signals(signum).name} received; finishing the frame in flight...",
+            file=sys.stderr,
+        )
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

@@ -62,6 +62,18 @@ def test_protocol_does_no_io():
             assert not {top(n) for n in names} & {"serial", "usb", "socket", "os", "threading", "h5py"}, mod
 
 
+def test_only_the_cli_imports_the_cli():
+    """The CLI sits on top: no library module (the daemon's client included) reaches up into it."""
+    offenders = [
+        (mod, sorted(n for n in names if n.startswith("mpitof.cli")))
+        for mod, names in modules()
+        if not mod.startswith("mpitof/cli/")
+        and mod != "mpitof/__main__.py"
+        and any(n.startswith("mpitof.cli") for n in names)
+    ]
+    assert offenders == []
+
+
 def test_runtime_never_imports_tests():
     offenders = [mod for mod, names in modules() if any(top(n) in {"tests", "conftest", "pytest"} for n in names)]
     assert offenders == []

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mpitof.cli.common import add_config_flags, config_from_args, stop_on_signals
+from mpitof.cli.common import add_config_flags, config_from_args
+from mpitof.interrupts import stop_on_signals
 
 #: Calibration file written when ``-o`` is not given.
 DEFAULT_OUTPUT = "calibration.h5"

@@ -13,11 +13,11 @@ from mpitof.cli.common import (
     announce_device,
     components_for,
     config_from_args,
-    stop_on_signals,
 )
 from mpitof.config import parse_frequencies
 from mpitof.console import FrameProgress, print_summary
 from mpitof.errors import CaptureInterrupted, ConfigError, MpitofError, SettingError
+from mpitof.interrupts import stop_on_signals
 
 EPILOG = """\
 examples:

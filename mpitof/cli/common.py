@@ -1,16 +1,11 @@
-"""Pieces shared by the CLI commands: config flags, device resolution, signals."""
+"""Pieces shared by the CLI commands: config flags and device resolution."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-import threading
-from collections.abc import Iterator
 from typing import Any
 
-from mpitof import interrupts
 from mpitof.config import Config, load_config, parse_duration_us
 from mpitof.errors import ConfigError, SettingError
 
@@ -119,30 +114,3 @@ def announce_device(config: Config, *, quiet: bool = False) -> None:
         )
 
 
-@contextlib.contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """Turn SIGINT and SIGTERM into a stop request for the duration of the block.
-
-    The first signal sets the returned event (the capture finishes the frame in
-    flight, then stops cleanly); a second one raises KeyboardInterrupt at once.
-    """
-    stop = threading.Event()
-    previous: dict[int, Any] = {}
-
-    def handler(signum: int, _frame: Any) -> None:
-        interrupts.last_signal = signum
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-        print(
-            f"\nmpitof: {signal.Signals(signum).name} received; finishing the frame in flight...",
-            file=sys.stderr,
-        )
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, handler)
-    try:
-        yield stop
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)

@@ -101,7 +101,7 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
     MpitofError, StorageError, SolverError
         If the sweep or its decomposition failed on the daemon.
     """
-    from mpitof.cli.common import stop_on_signals
+    from mpitof.interrupts import stop_on_signals
 
     with client:
         ping = client.ping()
