@@ -26,8 +26,9 @@ with a distinct exit code.  The tree::
     ├── SolverError
     ├── CalibrationError
     ├── CaptureInterrupted
-    └── DaemonError
-        └── DaemonRefused
+    ├── DaemonError
+    │   └── DaemonRefused
+    └── MissingExtra (in mpitof.extras; also an ImportError)
 """
 
 from __future__ import annotations

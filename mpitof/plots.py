@@ -18,10 +18,13 @@ import math
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from mpitof.constants import SPEED_OF_LIGHT_M_S
+from mpitof.extras import needs
+
+with needs("plot", "mpitof.plots"):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
 #: Resolution of the PNG files, dots per inch.
 DPI = 110

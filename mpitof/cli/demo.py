@@ -105,6 +105,7 @@ def find_layers(depth: np.ndarray, count: int, *, window_m: float = LAYER_WINDOW
 
 
 def run(args: argparse.Namespace) -> int:
+    from mpitof import plots  # noqa: F401  (before capturing: MissingExtra without matplotlib)
     from mpitof.calibration import calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import capture_target, emulator_target_url
     from mpitof.capture.decompose import decompose_file

@@ -13,5 +13,8 @@ STORAGE = 4
 SOLVER = 5
 #: The capture daemon answered and refused the request (its error code is in the message).
 DAEMON_REFUSED = 6
+#: The command needs an optional dependency that is not installed; the line names the
+#: extra that brings it (``pip install 'mpitof[plot]'``), see :mod:`mpitof.extras`.
+MISSING_EXTRA = 7
 #: The capture was interrupted by SIGINT/SIGTERM; the file is marked ``aborted``.
 INTERRUPTED = 130

@@ -4,7 +4,9 @@ Each subcommand lives in its own module ``mpitof.cli.<name>`` that provides
 ``register(subparsers)``; the parser it adds sets ``func`` to a callable taking the
 parsed arguments and returning an exit code.  Errors from the :mod:`mpitof.errors`
 tree are printed as one line on stderr and mapped to the exit codes of
-:mod:`mpitof.cli.exitcodes`; ``--debug`` shows the traceback instead.
+:mod:`mpitof.cli.exitcodes`; ``--debug`` shows the traceback instead.  A command
+whose optional dependency is missing says which extra to install, in one line
+(:mod:`mpitof.extras`).
 
 From its first line :func:`main` turns SIGTERM, like SIGINT, into
 :class:`KeyboardInterrupt` (honouring :mod:`mpitof.interrupts` critical sections),
@@ -22,13 +24,14 @@ import signal
 import sys
 import threading
 
-from mpitof import __version__, errors, interrupts
+from mpitof import __version__, errors, extras, interrupts
 from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate", "daemon", "status", "queue")
 
 _EXIT_FOR = (
+    (extras.MissingExtra, exitcodes.MISSING_EXTRA),
     (errors.CaptureInterrupted, exitcodes.INTERRUPTED),
     (errors.ConfigError, exitcodes.USAGE),
     (errors.SettingError, exitcodes.USAGE),
@@ -206,6 +209,17 @@ def _main(argv: list[str] | None) -> int:
         return exitcodes.USAGE
     try:
         return _leave(int(args.func(args) or 0))
+    except extras.MissingExtra as exc:
+        if args.debug:
+            raise
+        _say(f"mpitof {args.command} {exc.requirement}")
+        return _leave(exitcodes.MISSING_EXTRA)
+    except ModuleNotFoundError as exc:
+        missing = extras.missing_extra(exc, f"mpitof {args.command}")
+        if missing is None or args.debug:
+            raise
+        _say(str(missing))  # an optional module imported outside extras.needs
+        return _leave(exitcodes.MISSING_EXTRA)
     except errors.MpitofError as exc:
         if args.debug:
             raise

@@ -16,11 +16,13 @@ import socket
 from pathlib import Path
 from typing import Any
 
-import httpx
-
 from mpitof.config import Config
 from mpitof.daemon import API_PREFIX, SOCKET_NAME
 from mpitof.errors import DaemonError, DaemonRefused
+from mpitof.extras import needs
+
+with needs("daemon", "mpitof.daemon.client"):
+    import httpx
 
 
 def socket_path(config: Config) -> Path:

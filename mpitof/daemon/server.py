@@ -34,7 +34,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import uvicorn
+from mpitof.extras import needs
+
+with needs("daemon", "mpitof.daemon.server"):
+    import uvicorn
 
 from mpitof.capture.store import damaged_handles
 from mpitof.config import Config
