@@ -172,7 +172,10 @@ def test_garbage_inside_a_packet_damages_it_and_the_next_one_survives(first, sec
     junk = data.draw(st.binary(min_size=1, max_size=30))
     damaged = bytes(raw[:at]) + junk + bytes(raw[at:])
     items, _ = decode_all(damaged + second.encode())
-    assert valid(items) == [second]
+    if damaged.startswith(bytes(raw)):  # the junk repeats the packet's tail: it is whole, the junk after it
+        assert valid(items) == [first, second]
+    else:
+        assert valid(items) == [second]
 
 
 @FAST
