@@ -110,9 +110,10 @@ def test_a_command_whose_extra_is_missing_says_which_to_install_in_one_line(tmp_
     assert not (tmp_path / "demo").exists()  # the demo says so before capturing
 
 
-def test_each_missing_module_of_the_daemon_extra_is_named(tmp_path):
-    result = without("daemon", cwd=tmp_path, blocked=("fastapi",))
-    assert result.stderr.splitlines() == [missing("daemon", "fastapi", "daemon")], result.stderr
+@pytest.mark.parametrize("module", ["fastapi", "starlette", "prometheus_client"])
+def test_each_missing_module_of_the_daemon_extra_is_named(tmp_path, module):
+    result = without("daemon", cwd=tmp_path, blocked=(module,))
+    assert result.stderr.splitlines() == [missing("daemon", module, "daemon")], result.stderr
     assert result.returncode == exitcodes.MISSING_EXTRA
 
 

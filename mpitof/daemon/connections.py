@@ -22,12 +22,14 @@ import socket
 import time
 from typing import Any
 
-from uvicorn.protocols.http.h11_impl import H11Protocol
-
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.middleware import LISTENER_KEY, PEER_KEY, raw_error_response
 from mpitof.daemon.security import Peer, peer_credentials
 from mpitof.daemon.sockets import ACCEPT_BATCH
+from mpitof.extras import needs
+
+with needs("daemon", "mpitof.daemon.connections"):
+    from uvicorn.protocols.http.h11_impl import H11Protocol
 
 #: A peer whose credentials could not be read: refused by every policy.
 _UNKNOWN_PEER = Peer(pid=-1, uid=-1, gid=-1, groups=frozenset())
