@@ -54,7 +54,7 @@ def main() -> None:
         freqs = [cam.set_frequency(n) for n in indices]
         frames = list(cam.frames(indices, t_us))
     sensor = SensorModel(Scene.load("paper"), seed=1)
-    t_emulator = best(lambda: [sensor.render(f, t_us, frequency_index=n) for n, f in zip(indices, freqs)], args.repeat)
+    t_emulator = best(lambda: [sensor.render(f, t_us, frequency_index=n) for n, f in zip(indices, freqs, strict=True)], args.repeat)
 
     def driver() -> None:
         with mpitof.open_camera(URL) as cam:

@@ -111,7 +111,7 @@ def _check(path: Path, reference: np.ndarray) -> tuple[bool, bool, int]:
         sweep = load_sweep(path)
     except (StorageError, OSError, KeyError):
         return False, False, 0
-    same = all(np.array_equal(raw, reference[n - 1]) for raw, n in zip(sweep.raw, sweep.frequency_index))
+    same = all(np.array_equal(raw, reference[n - 1]) for raw, n in zip(sweep.raw, sweep.frequency_index, strict=True))
     return True, same, len(sweep)
 
 

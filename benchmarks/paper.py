@@ -92,7 +92,7 @@ def main() -> None:
         print(f"{seed:4d}  {r['phase_mrad']:8.4f}  {r['amp_pct']:8.4f}  {r['delay_m']:9.4f}")
     print()
     print("layer  scene [m]  paper [m]  calibrated median [m] (spread [mm]) per seed ... | uncalibrated median [m]")
-    for j, (true_m, paper_m) in enumerate(zip(truth, PAPER_RECOVERED_M)):
+    for j, (true_m, paper_m) in enumerate(zip(truth, PAPER_RECOVERED_M, strict=True)):
         cal = "  ".join(f"{r['layers'][j].median_m:8.4f} ({1e3 * r['layers'][j].spread_m:4.1f})" for r in results)
         raw = "  ".join(f"{r['raw_layers'][j].median_m:7.2f}" for r in results)
         print(f"{j + 1:5d}  {true_m:9.2f}  {paper_m:9.2f}  {cal} | {raw}")

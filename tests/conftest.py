@@ -8,6 +8,11 @@ Tests marked ``hardware`` are skipped without the option.
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
 import pytest
 
 #: One URL per transport path to the emulator; the contract suite runs on each.
@@ -46,6 +51,23 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     params.append(pytest.param(real, id="hardware", marks=pytest.mark.hardware))
     # Module scope: a module-scoped fixture (one camera per transport) may use it.
     metafunc.parametrize("contract_url", params, scope="module")
+
+
+@pytest.fixture
+def short_dir() -> Iterator[Path]:
+    """A directory with a short path (Unix socket paths are limited to 107 bytes).
+
+    Daemons that :func:`test_daemon.start_daemon` started in it and that still run
+    are killed at teardown.
+    """
+    path = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
+    try:
+        yield path
+    finally:
+        from test_daemon import reap_daemons  # the daemon harness, imported only where used
+
+        reap_daemons(path)
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -154,7 +154,7 @@ def test_the_same_frames_from_an_honest_board_pass(tmp_path):
     with camera_on(link) as cam:
         sweep = run_sweep(cam, [1, 2, 3], 1000.0, path=tmp_path / "ok.h5")
     assert sweep.complete and np.isfinite(sweep.frequency_hz).all()
-    for n, f in zip(sweep.frequency_index, sweep.frequency_hz):
+    for n, f in zip(sweep.frequency_index, sweep.frequency_hz, strict=True):
         assert abs(f - n * 793_700) / (n * 793_700) < 100e-6
 
 

@@ -24,7 +24,7 @@ def render(model: SensorModel, integration_time_us: float = DEFAULT_INTEGRATION_
     return np.stack(
         [
             model.render(float(f), integration_time_us, frequency_index=int(n))
-            for f, n in zip(FREQUENCY_HZ, INDICES)
+            for f, n in zip(FREQUENCY_HZ, INDICES, strict=True)
         ]
     )
 

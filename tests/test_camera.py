@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 import mpitof
 from mpitof.driver import Camera, Frame, Stats
@@ -185,7 +186,7 @@ def test_frames_are_deterministic_per_seed():
     for seed in (7, 7, 8):
         camera, _, _ = open_emulator(seed)
         runs.append([f.buckets for f in camera.frames([2, 40], 47_000)])
-    assert all(np.array_equal(a, b) for a, b in zip(runs[0], runs[1]))
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
     assert not np.array_equal(runs[0][0], runs[2][0])
 
 
@@ -220,7 +221,7 @@ def test_a_reset_during_a_sweep_loses_nothing():
         if frame.frequency_index == 4:
             board.reset()  # frame 5 is exposing and is lost with the reset
     assert [f.frequency_index for f in got] == list(range(1, 9))
-    assert all(np.array_equal(a, f.buckets) for a, f in zip(expected, got))
+    assert all(np.array_equal(a, f.buckets) for a, f in zip(expected, got, strict=True))
     assert camera.stats.board_resets == 1 and camera.stats.retriggers == 1
     assert camera.stats.dropped_frames == 0 and camera.stats.corrupt_frames_passed == 0
 
@@ -262,7 +263,7 @@ def test_stats_is_a_frozen_snapshot(rig):
     assert isinstance(stats, Stats) and stats.frames == 0
     camera.capture_frame(1)
     assert stats.frames == 0 and camera.stats.frames == 1
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         stats.frames = 3
     assert set(Stats.model_fields) >= {
         "frames", "retries", "crc_errors", "timeouts", "resyncs", "reconnects",

@@ -210,17 +210,6 @@ def running_daemon(directory: Path, **options: Any) -> Iterator[Daemon]:
             assert code == 0, daemon.log()
 
 
-@pytest.fixture
-def short_dir() -> Iterator[Path]:
-    """A directory with a short path (Unix socket paths are limited to 107 bytes)."""
-    path = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
-    try:
-        yield path
-    finally:
-        reap_daemons(path)
-        shutil.rmtree(path, ignore_errors=True)
-
-
 def wait_for(predicate: Callable[[], Any], what: str, timeout: float = WAIT_S, every: float = 0.05) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

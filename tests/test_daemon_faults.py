@@ -23,7 +23,6 @@ from clihelp import popen
 from test_daemon import (
     reference_raw,
     running_daemon,
-    short_dir,  # noqa: F401 - fixture
     start_daemon,
     wait_for,
     wait_sweep,
@@ -48,7 +47,7 @@ def frames_done(client, job_id: int) -> int:
 
 def check_frames(path: Path, reference: np.ndarray) -> int:
     sweep = load_sweep(path)
-    for raw, n in zip(sweep.raw, sweep.frequency_index):
+    for raw, n in zip(sweep.raw, sweep.frequency_index, strict=True):
         np.testing.assert_array_equal(raw, reference[n - 1])
     return len(sweep)
 

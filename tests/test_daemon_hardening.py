@@ -19,7 +19,6 @@ from clihelp import mpitof as run_cli
 from test_daemon import (
     Daemon,
     running_daemon,
-    short_dir,  # noqa: F401 - fixture
     start_daemon,
     wait_for,
     wait_sweep,

@@ -12,7 +12,7 @@ import sys
 import httpx
 import pytest
 from clihelp import cli_env, one_line_error
-from test_daemon import running_daemon, short_dir, start_daemon, wait_sweep, write_config  # noqa: F401
+from test_daemon import running_daemon, start_daemon, wait_sweep, write_config
 
 ORPHAN = """
 import sys

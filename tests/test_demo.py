@@ -70,7 +70,7 @@ def test_demo_prints_layers_beside_the_paper(demo):
     lines = result.stdout.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("layer"))
     rows = lines[header + 1 : header + 4]
-    for row, true_m, paper_m in zip(rows, SCENE_DEPTHS_M, PAPER_RECOVERED_M):
+    for row, true_m, paper_m in zip(rows, SCENE_DEPTHS_M, PAPER_RECOVERED_M, strict=True):
         assert f"{true_m:.2f} m" in row and f"{paper_m:.2f} m" in row
         assert "OUT OF TOLERANCE" not in row
     assert "within 1% or 1 cm of the scene (the paper: within 3%): yes" in result.stdout
@@ -92,7 +92,7 @@ def test_calibrated_layers_within_1_percent_or_1_cm(demo):
     depth, count = dec["depth"], dec["count"]
     assert dec["attrs"]["calibration"] == str((out / "calibration.h5").resolve())
     layers = find_layers(depth, 3)
-    for found, true_m in zip(layers, SCENE_DEPTHS_M):
+    for found, true_m in zip(layers, SCENE_DEPTHS_M, strict=True):
         assert abs(found.median_m - true_m) <= max(0.01 * true_m, 0.01)
     width = count.shape[1]
     # Right half: the near sheet and the wall; left half: all three layers.
@@ -106,7 +106,7 @@ def test_uncalibrated_depths_are_off_by_the_cable_offset_with_spurious_paths(dem
     dec = load_sweep(out / "paper-uncalibrated.h5").decomposition
     assert dec["attrs"]["calibration"] == ""
     layers = find_layers(dec["depth"], 3)
-    offsets = [found.median_m - true_m for found, true_m in zip(layers, SCENE_DEPTHS_M)]
+    offsets = [found.median_m - true_m for found, true_m in zip(layers, SCENE_DEPTHS_M, strict=True)]
     # The 18.56 m cable offset, give or take what the PLL errors and roll-off add.
     assert all(abs(offset - 18.56) < 0.5 for offset in offsets), offsets
     count = dec["count"]

@@ -35,7 +35,7 @@ def clean():
 
 def assert_identical(frames, clean, plan=PLAN):
     assert [f.frequency_index for f in frames] == list(plan)
-    for got, want in zip(frames, clean):
+    for got, want in zip(frames, clean, strict=True):
         assert np.array_equal(got.buckets, want.buckets)
         assert (got.frequency_hz, got.integration_time_us) == (want.frequency_hz, want.integration_time_us)
 

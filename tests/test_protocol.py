@@ -209,7 +209,7 @@ def test_reading_exactly_bytes_needed_never_reads_past_a_packet(stream):
     decoder = Decoder()
     pos = 0
     found = []
-    for expected in stream:
+    for _ in stream:
         while True:
             need = decoder.bytes_needed()
             chunk = raw[pos : pos + need]
@@ -276,7 +276,7 @@ def test_every_fixed_layout_round_trips(cls, data):
     fields = dataclasses.fields(cls)
     formats = _field_formats(cls)
     assert len(fields) == len(formats)
-    values = {f.name: data.draw(_value_for(f, fmt)) for f, fmt in zip(fields, formats)}
+    values = {f.name: data.draw(_value_for(f, fmt)) for f, fmt in zip(fields, formats, strict=True)}
     message = cls(**values)
     payload = message.pack()
     assert len(payload) == cls.size()

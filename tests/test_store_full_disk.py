@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_cli
-from test_daemon import running_daemon, short_dir, wait_for, wait_sweep  # noqa: F401 - fixture
+from test_daemon import running_daemon, wait_for, wait_sweep
 
 from mpitof.capture.lock import lock_path_for
 from mpitof.capture.store import SweepWriter
@@ -111,7 +111,7 @@ def test_a_create_that_fails_on_a_full_disk_leaves_nothing_and_the_retry_works(s
 
 
 @pytest.mark.slow
-def test_the_daemon_retries_a_create_that_failed_on_a_full_disk(short_dir):  # noqa: F811 - fixture
+def test_the_daemon_retries_a_create_that_failed_on_a_full_disk(short_dir):
     data = short_dir / "data"
     data.mkdir()
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(data)], capture_output=True)

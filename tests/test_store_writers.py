@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_cli
-from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
+from test_daemon import running_daemon, start_daemon, wait_for, wait_sweep, write_config
 from test_store import create, frame
 
 import mpitof
@@ -323,7 +323,7 @@ REALTIME = "emulator://paper?seed=3&realtime=1"
 
 
 @pytest.mark.slow
-def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):  # noqa: F811 - fixture
+def test_the_cli_cannot_resume_a_file_the_daemon_is_writing(short_dir):
     # 77 frames of 50 ms: the capture outlasts the start-up of the second process.
     with running_daemon(short_dir, device=REALTIME, frequencies="1:77", integration_time_us=50_000) as daemon:
         with daemon.client() as client:
@@ -350,7 +350,7 @@ RESUMER = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_the_daemon_refuses_to_resume_a_file_another_process_writes(short_dir):  # noqa: F811 - fixture
+def test_the_daemon_refuses_to_resume_a_file_another_process_writes(short_dir):
     config = write_config(short_dir, device=REALTIME, frequencies="1:40", integration_time_us=20_000)
     daemon = start_daemon(short_dir, config)
     with daemon.client() as client:

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_mpitof
-from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
+from test_daemon import running_daemon, start_daemon, wait_for, wait_sweep, write_config
 
 import mpitof
 from mpitof.capture.decompose import decompose_file
@@ -179,7 +179,7 @@ def test_a_file_cut_anywhere_is_refused_or_read_exactly(captures, kind, tmp_path
     assert proc.returncode == 0, proc.stderr
     outcomes = proc.stdout.splitlines()
     assert len(outcomes) == len(paths)
-    assert set(outcomes) <= {"refused", expected}, [(int(s), o) for s, o in zip(sizes, outcomes) if o != "refused"]
+    assert set(outcomes) <= {"refused", expected}, [(int(s), o) for s, o in zip(sizes, outcomes, strict=True) if o != "refused"]
     print(f"{kind}: {outcomes.count('refused')} of {len(paths)} cuts refused, the rest read exactly")
 
 
@@ -247,7 +247,7 @@ def test_a_file_that_is_not_hdf5_is_not_given_to_swmr(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
-def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, short_dir):  # noqa: F811
+def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, short_dir):
     data = short_dir / "data"
     data.mkdir()
     bad = cut(captures["killed"], 512, data)
@@ -264,7 +264,7 @@ def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, s
 
 @pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
-def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):  # noqa: F811
+def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):
     config = write_config(short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:30",
                           integration_time_us=20_000)
     daemon = start_daemon(short_dir, config)
