@@ -4,6 +4,14 @@
 ``--device-address`` idea): every test that takes the ``contract_url`` fixture runs
 against each emulated transport path and, given the option, against ``URL`` too.
 Tests marked ``hardware`` are skipped without the option.
+
+``-m "not slow"`` is the fast subset (under a minute on a quiet 2-core machine). A
+test is marked ``slow`` when it takes more than about half a second there *and* a
+faster test of the subset runs the same code path: the fault matrix of the daemon,
+every extra seed, parameter or transport after the first, CLI subprocesses whose
+check also runs in process. The subset still touches every part: driver, emulator,
+each transport (pty, TCP, USB backend), store, solver, a live daemon and the CLI.
+Mark a whole module with ``pytestmark = pytest.mark.slow`` and say why beside it.
 """
 
 from __future__ import annotations

@@ -58,6 +58,7 @@ def calibration_file(workdir) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_calibrate_reports_residual_phase_error_per_frequency(workdir, calibration_file):
     result = mpitof("calibrate", "--distance", "2.0", "-o", "again.h5", cwd=workdir)
     assert result.returncode == 0, result.stderr
@@ -73,11 +74,13 @@ def test_calibrate_reports_residual_phase_error_per_frequency(workdir, calibrati
     assert any("constant delay 18.5" in line for line in out)
 
 
+@pytest.mark.slow
 def test_existing_output_is_kept(workdir, calibration_file):
     result = mpitof("calibrate", "--distance", "2.0", "-o", "cal.h5", cwd=workdir)
     assert_one_line_error(result, r"cal\.h5: exists.*--force")
 
 
+@pytest.mark.slow
 def test_second_distance_and_saved_sweeps(workdir):
     result = mpitof(
         "calibrate", "-d", "2", "-d", "3.5", "-f", "1:16", "--device", f"emulator://flat?{SMALL}",
@@ -100,12 +103,14 @@ def test_second_distance_and_saved_sweeps(workdir):
     assert from_files.sweeps[0].endswith("calibration-target-2m.h5")
 
 
+@pytest.mark.slow
 def test_non_flat_target_is_refused(workdir):
     result = mpitof("calibrate", "-d", "2", "-f", "20", "--device", f"emulator://paper?{SMALL}", "-o", "paper.h5", cwd=workdir)
     assert_one_line_error(result, r"not a single flat surface.*calibration target is emulator://flat")
     assert not (workdir / "paper.h5").exists()
 
 
+@pytest.mark.slow
 def test_too_dark_target_is_refused(workdir):
     result = mpitof(
         "calibrate", "-d", "2", "-f", "20", "-t", "20us", "--device", f"emulator://flat?{SMALL}", "-o", "dark.h5",
@@ -114,6 +119,7 @@ def test_too_dark_target_is_refused(workdir):
     assert_one_line_error(result, r"too dark to fit.*integration time")
 
 
+@pytest.mark.slow
 def test_capture_and_solve_apply_and_record_the_calibration(workdir, calibration_file):
     result = mpitof(
         "capture", "-f", "77", "--device", f"emulator://paper?{SMALL}", "-o", "paper.h5", "-q",
@@ -149,6 +155,7 @@ def test_calibration_from_config_file_and_flag(tmp_path, monkeypatch):
     assert str(config_from_args(args).solver.calibration) == "flag.h5"
 
 
+@pytest.mark.slow
 def test_calibration_from_another_board_is_refused_before_capturing(workdir, calibration_file):
     result = mpitof(
         "capture", "-f", "20", "--device", f"emulator://paper?serial=EMU-00000002&{SMALL}", "-o", "other.h5", "-q",
@@ -158,6 +165,7 @@ def test_calibration_from_another_board_is_refused_before_capturing(workdir, cal
     assert not (workdir / "other.h5").exists()
 
 
+@pytest.mark.slow
 def test_calibration_over_other_frequencies_is_refused(workdir, calibration_file):
     result = mpitof(
         "calibrate", "-d", "2", "-f", "1:12", "--device", f"emulator://flat?{SMALL}", "-o", "short.h5", "-q",
@@ -177,6 +185,7 @@ def test_calibration_over_other_frequencies_is_refused(workdir, calibration_file
         assert "decomposition" not in h5["entry"]
 
 
+@pytest.mark.slow
 def test_sweep_file_given_as_calibration_is_refused(workdir):
     capture = mpitof(
         "capture", "-f", "8", "--device", f"emulator://paper?{SMALL}", "-o", "small.h5", "-q", "--no-solve",

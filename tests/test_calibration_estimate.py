@@ -56,7 +56,7 @@ def flat_2m() -> tuple[np.ndarray, SensorModel]:
     return render(model), model
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 def test_recovers_hidden_response_within_1_mrad_and_1_percent(seed):
     model = flat(2.0, seed=seed)
     est = estimate_response(render(model), FREQUENCY_HZ, 2.0)
@@ -96,6 +96,7 @@ def flat_3_5m() -> np.ndarray:
     return render(flat(3.5, seed=7))
 
 
+@pytest.mark.slow
 def test_two_distances_agree_and_pool(flat_2m, flat_3_5m):
     raw, model = flat_2m
     est = estimate_response([raw, flat_3_5m], FREQUENCY_HZ, [2.0, 3.5])
@@ -106,6 +107,7 @@ def test_two_distances_agree_and_pool(flat_2m, flat_3_5m):
     assert amplitude_error(est.response, truth) < 0.01
 
 
+@pytest.mark.slow
 def test_wrong_second_distance_is_refused(flat_2m, flat_3_5m):
     raw, _ = flat_2m
     with pytest.raises(CalibrationError, match="disagree.*delay of .*cm.*check the stated distances"):

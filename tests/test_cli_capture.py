@@ -26,17 +26,22 @@ INDICES = [1, 2, 5, 9, 40, 77]
 
 @pytest.fixture(scope="module")
 def captures(tmp_path_factory):
-    """One capture per transport path of the same seeded emulator."""
-    out = {}
-    for name, url in TRANSPORTS.items():
-        d = tmp_path_factory.mktemp(name)
-        proc = mpitof("capture", "--device", url, "-f", ",".join(map(str, INDICES)), "-t", "2ms", "--no-solve", "-o", "s.h5", cwd=d)
-        assert proc.returncode == 0, proc.stderr
-        out[name] = (d / "s.h5", proc)
-    return out
+    """One capture per transport path of the same seeded emulator, each made when a
+    test first asks for it (the fast subset asks for the in-process one only)."""
+
+    class Captures(dict):
+        def __missing__(self, name):
+            d = tmp_path_factory.mktemp(name)
+            args = ("-f", ",".join(map(str, INDICES)), "-t", "2ms", "--no-solve", "-o", "s.h5")
+            proc = mpitof("capture", "--device", TRANSPORTS[name], *args, cwd=d)
+            assert proc.returncode == 0, proc.stderr
+            self[name] = (d / "s.h5", proc)
+            return self[name]
+
+    return Captures()
 
 
-@pytest.mark.parametrize("name", list(TRANSPORTS))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n != "inprocess" else n for n in TRANSPORTS])
 def test_capture_file_layout_and_values(captures, name):
     path, proc = captures[name]
     assert proc.stdout.splitlines()[0].endswith("s.h5")
@@ -66,12 +71,14 @@ def test_capture_file_layout_and_values(captures, name):
     assert np.median(rms / (np.sqrt(2) * sigma)) == pytest.approx(1.0, rel=0.15)
 
 
+@pytest.mark.slow
 def test_frames_identical_across_transports(captures):
     ref = load_sweep(captures["inprocess"][0]).raw
     for name in TRANSPORTS:
         np.testing.assert_array_equal(load_sweep(captures[name][0]).raw, ref)
 
 
+@pytest.mark.slow
 def test_default_capture_solves_and_says_emulator(tmp_path):
     proc = mpitof("capture", "--frequencies", "77", "-q", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -108,6 +115,7 @@ def test_info(tmp_path):
     assert "160" in proc.stdout and "120" in proc.stdout
 
 
+@pytest.mark.slow
 def test_version_and_help(tmp_path):
     proc = mpitof("--version", cwd=tmp_path)
     assert proc.returncode == 0 and proc.stdout.startswith("mpitof ")
@@ -122,17 +130,17 @@ def test_version_and_help(tmp_path):
 @pytest.mark.parametrize(
     ("args", "code", "words"),
     [
-        (["-f", "0"], 2, "at least 1"),
+        pytest.param(["-f", "0"], 2, "at least 1", marks=pytest.mark.slow),
         (["-f", "78"], 2, "highest index 77"),
-        (["-f", "-3"], 2, "start at 1"),
-        (["-f", "5:1"], 2, "backwards"),
-        (["-f", "one,two"], 2, "cannot read"),
-        (["-t", "0ms"], 2, "integration"),
-        (["-t", "5s"], 2, "integration"),
-        (["-t", "soon"], 2, "integration time"),
+        pytest.param(["-f", "-3"], 2, "start at 1", marks=pytest.mark.slow),
+        pytest.param(["-f", "5:1"], 2, "backwards", marks=pytest.mark.slow),
+        pytest.param(["-f", "one,two"], 2, "cannot read", marks=pytest.mark.slow),
+        pytest.param(["-t", "0ms"], 2, "integration", marks=pytest.mark.slow),
+        pytest.param(["-t", "5s"], 2, "integration", marks=pytest.mark.slow),
+        pytest.param(["-t", "soon"], 2, "integration time", marks=pytest.mark.slow),
         (["--device", "bogus://x"], 3, "scheme"),
-        (["--device", "serial:///dev/ttyMPITOF_NONE"], 3, "/dev/ttyMPITOF_NONE"),
-        (["--device", "emulator://nosuchscene"], 2, "nosuchscene"),
+        pytest.param(["--device", "serial:///dev/ttyMPITOF_NONE"], 3, "/dev/ttyMPITOF_NONE", marks=pytest.mark.slow),
+        pytest.param(["--device", "emulator://nosuchscene"], 2, "nosuchscene", marks=pytest.mark.slow),
         (["--config", "missing.toml"], 2, "config file not found"),
     ],
 )
@@ -154,6 +162,7 @@ def test_bad_config_file(tmp_path):
     assert proc.returncode == 2 and "line 2" in one_line_error(proc)
 
 
+@pytest.mark.slow
 def test_unwritable_output(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
@@ -166,6 +175,7 @@ def test_unwritable_output(tmp_path):
     assert blocker.read_text() == "not a directory"
 
 
+@pytest.mark.slow
 def test_full_disk_is_one_line_and_resume_finishes(tmp_path):
     """A file-size limit (EFBIG, as a full disk gives ENOSPC) in a real subprocess."""
     import resource
@@ -195,6 +205,7 @@ def test_full_disk_is_one_line_and_resume_finishes(tmp_path):
     np.testing.assert_array_equal(whole.raw[: len(partial)], partial.raw)
 
 
+@pytest.mark.slow
 def test_example_script_runs(tmp_path):
     import subprocess
     import sys

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import mpitof
 from mpitof.cli.main import main
@@ -74,6 +75,7 @@ def test_emulate_on_a_pty_serves_frames_until_sigterm():
     assert code == 0
 
 
+@pytest.mark.slow
 def test_emulate_on_tcp_serves_frames_until_sigint():
     process, url = _start("--tcp", "0")
     try:
@@ -84,6 +86,7 @@ def test_emulate_on_tcp_serves_frames_until_sigint():
     assert code == 0
 
 
+@pytest.mark.slow
 def test_same_seed_same_frame_as_in_process():
     process, url = _start("--tcp", "0")
     try:

@@ -68,6 +68,7 @@ def resume(tmp_path, reference):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.slow
 def test_signal_finishes_frame_marks_aborted_and_resumes(tmp_path, reference, sig):
     with start_capture(tmp_path) as proc:
         wait_for_frames(tmp_path / "run.h5", 5)
@@ -85,6 +86,7 @@ def test_signal_finishes_frame_marks_aborted_and_resumes(tmp_path, reference, si
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.slow
 def test_kill_9_at_random_point_then_resume(tmp_path, reference, seed):
     rng = np.random.default_rng(seed)
     with start_capture(tmp_path) as proc:
@@ -100,6 +102,7 @@ def test_kill_9_at_random_point_then_resume(tmp_path, reference, seed):
     resume(tmp_path, reference)
 
 
+@pytest.mark.slow
 def test_resume_refuses_complete_file(tmp_path, reference):
     proc = run_cli("capture", "--device", "emulator://paper?seed=5", "-f", "3", "--no-solve", "-o", "done.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

@@ -36,6 +36,7 @@ def test_plot_writes_the_three_figures(files, tmp_path, capsys):
         assert pixels.shape[0] > 200 and pixels[..., :3].std() > 0.05
 
 
+@pytest.mark.slow
 def test_plot_defaults_to_beside_the_file(files, capsys):
     work = files / "beside"
     work.mkdir()

@@ -392,6 +392,7 @@ def test_pause_full_queue_cancel_and_resume(daemon):
         assert "mpitof_sweeps_refused_total" in client.metrics()
 
 
+@pytest.mark.slow
 def test_cli_capture_goes_through_the_daemon(daemon):
     proc = run_cli("capture", "--config", str(daemon.config), "-o", str(daemon.data / "cli.h5"), "-q", "--max-components", "1", cwd=daemon.directory)
     assert proc.returncode == 0, proc.stderr
@@ -412,6 +413,7 @@ def test_cli_capture_goes_through_the_daemon(daemon):
     assert queue.returncode == 0 and "cli.h5" in queue.stdout and queue.stdout.startswith("ID")
 
 
+@pytest.mark.slow
 def test_status_and_queue_without_a_daemon(short_dir):
     config = write_config(short_dir)
     proc = run_cli("status", "--config", str(config), cwd=short_dir)
@@ -422,6 +424,7 @@ def test_status_and_queue_without_a_daemon(short_dir):
     assert (short_dir / "direct.h5").exists()
 
 
+@pytest.mark.slow
 def test_queue_cli_pause_cancel_resume(daemon):
     def queue(*args: str):
         return run_cli("queue", "--config", str(daemon.config), *args, cwd=daemon.directory)

@@ -31,6 +31,10 @@ from test_daemon import (
 
 from mpitof.capture.sweep import load_sweep
 
+#: Every test here runs real-time daemons through crashes and restarts (seconds each);
+#: test_daemon.py keeps a live daemon in the fast subset.
+pytestmark = pytest.mark.slow
+
 REALTIME = "emulator://paper?seed=3&realtime=1"
 PLAN = list(range(1, 31))
 

@@ -21,6 +21,10 @@ import pytest
 from clihelp import cli_env
 from test_daemon import WAIT_S, reap_daemons, start_daemon, wait_for
 
+#: A daemon under a descriptor limit and a flood of sockets: the fast subset keeps
+#: test_daemon.py's live daemon; benchmarks/daemon_flood.py times the full flood.
+pytestmark = pytest.mark.slow
+
 PARTIAL = b"GET /v1/status HTTP/1.1\r\nHost: localhost\r\nX-Slow: "
 
 

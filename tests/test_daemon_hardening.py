@@ -322,6 +322,7 @@ def test_a_full_state_disk_refuses_plans_instead_of_accepting_them(short_dir):
         subprocess.run(["umount", str(state)], check=False)
 
 
+@pytest.mark.slow
 def test_the_pause_survives_a_restart(short_dir):
     daemon = start_daemon(short_dir, frequencies="2")
     with daemon.client() as client:
@@ -348,6 +349,7 @@ def test_the_pause_survives_a_restart(short_dir):
 # --------------------------------------------------------------------------- small things
 
 
+@pytest.mark.slow
 def test_a_solving_plan_says_so_while_it_captures(short_dir):
     with running_daemon(
         short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:6", integration_time_us=20_000,
@@ -412,6 +414,7 @@ def test_many_supplementary_groups_come_from_so_peergroups(tmp_path):
         server.close()
 
 
+@pytest.mark.slow
 def test_a_tcp_listener_off_loopback_is_warned_about(short_dir):
     """Bound to 0.0.0.0 inside a network namespace of its own (only a loopback
     device, so nothing is reachable from outside): one warning line at start."""

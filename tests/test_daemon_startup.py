@@ -38,6 +38,7 @@ def startup_error(proc: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
+@pytest.mark.slow
 def test_stale_socket_and_leftovers_are_found_at_start(short_dir):
     run = short_dir / "run"
     data = short_dir / "data"
@@ -61,6 +62,7 @@ def test_stale_socket_and_leftovers_are_found_at_start(short_dir):
     assert orphan["missing"] == 3 and "mpitof capture --resume" in orphan["hint"]
 
 
+@pytest.mark.slow
 def test_a_path_that_is_not_a_socket_is_refused(short_dir):
     (short_dir / "run").mkdir()
     (short_dir / "run" / "mpitof.sock").write_text("not a socket")
@@ -70,6 +72,7 @@ def test_a_path_that_is_not_a_socket_is_refused(short_dir):
     assert (short_dir / "run" / "mpitof.sock").read_text() == "not a socket"  # left alone
 
 
+@pytest.mark.slow
 def test_a_second_daemon_is_refused(short_dir):
     with running_daemon(short_dir) as first:
         # Same device: the device lock refuses it.
@@ -87,6 +90,7 @@ def test_a_second_daemon_is_refused(short_dir):
             assert wait_sweep(client, client.submit({"frequencies": "2"})["id"])["state"] == "done"
 
 
+@pytest.mark.slow
 def test_the_device_lock_ignores_the_socket_directory_and_the_urls_spelling(short_dir):
     """Two daemons with their own socket directories, and the device spelt two ways:
     the second is refused by the lock in the shared lock directory."""
@@ -105,6 +109,7 @@ def test_the_device_lock_ignores_the_socket_directory_and_the_urls_spelling(shor
             assert client.ping()["pid"] == first.proc.pid
 
 
+@pytest.mark.slow
 def test_tcp_needs_the_bearer_token(short_dir):
     token = "s3cret-token-for-the-tests"
     token_file = short_dir / "token"
@@ -137,10 +142,10 @@ def test_tcp_needs_the_bearer_token(short_dir):
     ("settings", "expected"),
     [
         ({"tcp_enabled": True}, "tcp_enabled needs tcp_token_file"),
-        ({"tcp_enabled": True, "tcp_token_file": "TOKEN"}, "accessible by others"),
-        ({"queue_size": 0}, "daemon.queue_size"),
-        ({"resume_incomplete": "maybe"}, "daemon.resume_incomplete"),
-        ({"allowed_group": "no-such-group-here"}, "no group named 'no-such-group-here'"),
+        pytest.param({"tcp_enabled": True, "tcp_token_file": "TOKEN"}, "accessible by others", marks=pytest.mark.slow),
+        pytest.param({"queue_size": 0}, "daemon.queue_size", marks=pytest.mark.slow),
+        pytest.param({"resume_incomplete": "maybe"}, "daemon.resume_incomplete", marks=pytest.mark.slow),
+        pytest.param({"allowed_group": "no-such-group-here"}, "no group named 'no-such-group-here'", marks=pytest.mark.slow),
     ],
 )
 def test_bad_daemon_settings_are_one_line_errors(short_dir, settings, expected):

@@ -283,6 +283,7 @@ def test_symlink_loops_are_refused(root):
         resolve_output_path(root, "loop/", directory=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay_s", [0.0, 0.3, 0.8])
 def test_a_worker_stopped_mid_solve_leaves_at_once_without_a_plain_text_line(tmp_path, capfd, delay_s):
     """SIGTERM to the solver worker, at several points of a solve: status 143 (or the

@@ -23,6 +23,10 @@ from mpitof.cli.demo import PAPER_RECOVERED_M, find_layers
 from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 
+#: The whole demo runs once for the module (the longest subprocess of the suite);
+#: its stages are in the fast subset one by one (capture, calibration, solve, plot).
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 SCENE_DEPTHS_M = sorted(layer.depth_m for layer in Scene.load("paper").layers)
 

@@ -73,6 +73,7 @@ def test_everything_at_once(clean):
     assert link.counters.resets == 1 and link.counters.disconnects == 1
 
 
+@pytest.mark.slow
 def test_the_example_url_of_the_issue_over_a_full_sweep():
     spec = "flip:1e-4,drop:1e-4,dup:1e-4,stall:0.01,reset_at:30,disconnect_at:40"
     clean, _, _ = capture("", plan=range(1, 46))
@@ -206,7 +207,7 @@ def test_link_reset_drops_bytes_in_flight():
 # -- through real transports -----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("scheme", ["emulator+pty", "emulator+tcp"])
+@pytest.mark.parametrize("scheme", ["emulator+pty", pytest.param("emulator+tcp", marks=pytest.mark.slow)])
 def test_faults_over_a_real_serial_path(clean, scheme):
     url = f"{scheme}://paper?seed=1&fault_seed=3&faults=flip:0.05,garbage:0.1,dup:0.03,reset_at:4"
     with mpitof.open_camera(url, timeout_s=0.2, backoff_s=0.001) as camera:

@@ -42,7 +42,7 @@ def test_coincident_paths_have_an_infinite_bound() -> None:
         crb_depth_std(f, np.array([[3.0]]), np.array([[1.0]]), 0.0)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_default_method_reaches_the_bound(seed: int) -> None:
     """RMSE / CRB within 10 % per path at >= 15 dB and >= 1 Rayleigh, with
     depth_std matching the empirical RMSE within 20 %."""
@@ -67,7 +67,11 @@ def test_default_method_reaches_the_bound(seed: int) -> None:
     np.testing.assert_allclose(reported, rmse, rtol=0.2)
 
 
-@pytest.mark.parametrize(("snr_db", "sep_rayleigh"), [(40.0, 1.0), (30.0, 1.0), (15.0, 1.0), (20.0, 3.0)])
+@pytest.mark.parametrize(
+    ("snr_db", "sep_rayleigh"),
+    [pytest.param(40.0, 1.0, marks=pytest.mark.slow), pytest.param(30.0, 1.0, marks=pytest.mark.slow), (15.0, 1.0),
+     pytest.param(20.0, 3.0, marks=pytest.mark.slow)],
+)
 def test_no_local_optima_left_behind(snr_db: float, sep_rayleigh: float) -> None:
     """Three equal paths one Rayleigh width apart: every pixel lands at the global
     optimum (no error beyond 5 standard deviations), RMSE at the bound."""

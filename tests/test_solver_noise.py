@@ -120,6 +120,7 @@ def test_cost_follows_the_scene_with_the_noise_unknown(monkeypatch: pytest.Monke
     assert totals["mostly-one", None] < 1.5 * totals["mostly-one", 1.0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("k", "pixels"), [(25, 16), (38, 6)])
 def test_fits_up_to_every_path_the_frequencies_allow_stay_finite(k: int, pixels: int) -> None:
     """``noise_sigma=0`` fits up to K paths: even 38 paths on 77 samples (an

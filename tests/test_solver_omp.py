@@ -42,7 +42,7 @@ def reference_omp(
     return support, coef, float(np.sum(np.abs(residual) ** 2))
 
 
-@pytest.mark.parametrize("columns", [62832, 4096])
+@pytest.mark.parametrize("columns", [pytest.param(62832, marks=pytest.mark.slow), 4096])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_batched_omp_matches_the_reference(columns: int, seed: int) -> None:
     rng = np.random.default_rng(seed)

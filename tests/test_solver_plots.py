@@ -27,6 +27,7 @@ def is_png(path: Path) -> bool:
     return path.is_file() and path.read_bytes()[:8] == PNG
 
 
+@pytest.mark.slow
 def test_component_maps_into_a_directory(tmp_path: Path) -> None:
     depth, amplitude, count = maps()
     written = plots.plot_components(depth, amplitude, count, tmp_path / "figs")
@@ -41,6 +42,7 @@ def test_component_maps_into_a_file_even_without_any_path(tmp_path: Path) -> Non
     assert written == [tmp_path / "c.png"] and is_png(written[0])
 
 
+@pytest.mark.slow
 def test_mixed_view_and_histogram(tmp_path: Path) -> None:
     depth, _, _ = maps()
     rng = np.random.default_rng(1)

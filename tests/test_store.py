@@ -195,7 +195,7 @@ WRITER = textwrap.dedent(
 )
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 def test_kill_9_leaves_readable_file_and_resume_completes(tmp_path, seed):
     """A writer killed at a random moment leaves every flagged frame readable."""
     path = tmp_path / "killed.h5"

@@ -27,6 +27,10 @@ from mpitof.capture.store import SweepWriter
 from mpitof.capture.sweep import load_sweep
 from mpitof.errors import StorageError
 
+#: Subprocesses on a size-limited or full disk; test_store.py keeps a write error
+#: (frames kept, one clear error) in the fast subset.
+pytestmark = pytest.mark.slow
+
 URL = "emulator://paper?seed=2"
 
 

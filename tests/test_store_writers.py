@@ -82,6 +82,7 @@ HOLDER = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_a_writer_in_another_process_is_named_and_its_death_frees_the_file(tmp_path):
     path = tmp_path / "s.h5"
     holder = subprocess.Popen(
@@ -212,6 +213,7 @@ def interrupted_capture(path: Path, url: str, *, frames: int = 2, plan=range(1, 
             run_sweep(cam, list(plan), 1000.0, path=path, progress=progress, stop=stop)
 
 
+@pytest.mark.slow
 def test_resume_on_another_board_is_refused_unless_forced(tmp_path):
     path = tmp_path / "r.h5"
     interrupted_capture(path, "emulator://paper?seed=5&serial=EMU-AAAA")
@@ -273,6 +275,7 @@ def test_a_file_from_before_per_slot_devices_gains_them_on_resume(tmp_path):
 # ------------------------------------------------------------------ leftovers
 
 
+@pytest.mark.slow
 def test_resume_cleans_stale_temporary_copies_but_never_a_live_writers(tmp_path):
     path = tmp_path / "s.h5"
     interrupted_capture(path, "emulator://paper?seed=5")
@@ -297,6 +300,7 @@ def test_resume_cleans_stale_temporary_copies_but_never_a_live_writers(tmp_path)
         sleeper.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_an_empty_file_left_by_a_failed_create_is_replaced_and_nothing_else(tmp_path):
     empty = tmp_path / "e.h5"
     empty.touch()
@@ -399,6 +403,7 @@ KILLED_IN_REWRITE = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_a_rewrite_killed_before_its_rename_leaves_a_copy_the_next_resume_removes(tmp_path):
     path = tmp_path / "s.h5"
     interrupted_capture(path, "emulator://paper?seed=5")

@@ -89,6 +89,7 @@ COMMANDS = [["inspect"], ["solve", "-k", "3"], ["plot", "--figures", "fig2"]]
 
 
 @pytest.mark.timeout(2 * HANG_S)
+@pytest.mark.slow
 def test_truncated_files_are_one_line_exit_4_for_inspect_solve_plot(captures, tmp_path):
     paths = {}
     for kind, source in captures.items():
@@ -353,6 +354,7 @@ def test_plot_into_or_beside_a_read_only_directory_is_one_line(read_only, captur
     assert err == f"mpitof plot: error: cannot create output directory {read_only / 'figures'}: Read-only file system"
 
 
+@pytest.mark.slow
 def test_calibrate_into_a_read_only_directory_refuses_before_capturing(read_only, tmp_path):
     proc = run_mpitof("calibrate", "--distance", "2", "-o", str(read_only / "cal.h5"), cwd=tmp_path, timeout=HANG_S)
     assert proc.returncode == 4
@@ -386,6 +388,7 @@ def test_loaded_decomposition_has_the_axis_order_of_decompose(captures, tmp_path
         np.testing.assert_array_equal(np.moveaxis(group["depth"][...], 0, -1), loaded["depth"])
 
 
+@pytest.mark.slow
 def test_inspect_and_plot_read_the_loaded_axis_order(captures, tmp_path, capsys):
     path = tmp_path / "s.h5"
     shutil.copyfile(captures["complete"], path)

@@ -24,7 +24,9 @@ from mpitof.errors import BoardNotResponding, DeviceError, FrameLostError, Proto
 SCENE_OPTIONS = {"seed": "1"}
 INDICES = [2, 9, 33, 61, 77]
 INTEGRATION_US = 47_000.0
-PATHS = ["pty", "tcp", "usb"]
+#: TCP goes through the same SerialTransport as the pty, and pyserial sleeps 0.3 s in
+#: each socket:// close: its cases are slow (test_contract.py keeps TCP in the fast subset).
+PATHS = ["pty", pytest.param("tcp", marks=pytest.mark.slow), "usb"]
 #: Short reply timeout: a stalled reply costs one timeout of real time.
 TIMEOUT_S = 0.25
 #: Seed of the fault positions (the suite also passes with seeds 1, 2 and 3).
@@ -89,8 +91,15 @@ PACKET_FAULTS = {
 }
 
 
+#: Faults that wait out the reply timeout on every hit; tests/test_faults.py has each
+#: of them in process, and the fast subset keeps the others on every path.
+WAITING_FAULTS = ("drop:0.1", "stall:0.05", "drop_up:0.1")
+
+
 @pytest.mark.parametrize("path", PATHS)
-@pytest.mark.parametrize("faults", list(PACKET_FAULTS))
+@pytest.mark.parametrize(
+    "faults", [pytest.param(f, marks=pytest.mark.slow) if f in WAITING_FAULTS else f for f in PACKET_FAULTS]
+)
 def test_packet_faults_are_recovered_bit_identically(path, faults, reference):
     injected, camera_saw = PACKET_FAULTS[faults]
     camera, link = _open(path, faults)

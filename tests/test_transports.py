@@ -33,7 +33,9 @@ def _usb(link):
     return UsbTransport(0x1209, 0x0001, backend=EmulatedUsbBackend(link), reconnect_timeout_s=2.0)
 
 
-@pytest.fixture(params=[_pty, _tcp, _usb], ids=["pty", "tcp", "usb"])
+# TCP is the pty's SerialTransport over pyserial's socket://, whose close sleeps 0.3 s:
+# slow here, and kept in the fast subset by test_contract.py and test_serve.py.
+@pytest.fixture(params=[_pty, pytest.param(_tcp, marks=pytest.mark.slow), _usb], ids=["pty", "tcp", "usb"])
 def transport(request, loopback):
     opened = request.param(loopback)
     yield opened
