@@ -6,12 +6,14 @@ against each emulated transport path and, given the option, against ``URL`` too.
 Tests marked ``hardware`` are skipped without the option.
 
 ``-m "not slow"`` is the fast subset (under a minute on a quiet 2-core machine). A
-test is marked ``slow`` when it takes more than about half a second there *and* a
-faster test of the subset runs the same code path: the fault matrix of the daemon,
-every extra seed, parameter or transport after the first, CLI subprocesses whose
-check also runs in process. The subset still touches every part: driver, emulator,
-each transport (pty, TCP, USB backend), store, solver, a live daemon and the CLI.
-Mark a whole module with ``pytestmark = pytest.mark.slow`` and say why beside it.
+test is marked ``slow`` when it takes more than about half a second there and either
+a faster test of the subset runs the same code path (every seed, parameter or
+transport after the first; CLI subprocesses whose check also runs in process), or
+it is one of the multi-second end-to-end scenarios only the full suite runs (daemon
+crashes and restarts, floods, full disks, the demo). The subset still touches every
+part: driver, emulator, each transport (pty, TCP, USB backend), store, solver, a
+live daemon and the CLI. A module that is slow as a whole says so in
+``pytestmark = pytest.mark.slow``, with the reason beside it.
 """
 
 from __future__ import annotations

@@ -67,8 +67,9 @@ def resume(tmp_path, reference):
     return proc
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-@pytest.mark.slow
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)], ids=["SIGINT", "SIGTERM"]
+)
 def test_signal_finishes_frame_marks_aborted_and_resumes(tmp_path, reference, sig):
     with start_capture(tmp_path) as proc:
         wait_for_frames(tmp_path / "run.h5", 5)
