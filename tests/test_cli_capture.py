@@ -151,6 +151,7 @@ def test_bad_input_is_one_line(tmp_path, args, code, words):
     assert not (tmp_path / "captures").exists() or not list((tmp_path / "captures").iterdir())
 
 
+@pytest.mark.slow
 def test_bad_config_file(tmp_path):
     (tmp_path / "bad.toml").write_text("[sweep]\nintegration_time_us = 'long'\nfoo = 1\n")
     proc = mpitof("capture", "--config", "bad.toml", cwd=tmp_path)

@@ -152,7 +152,8 @@ def test_every_reply_garbled_is_a_protocol_error(path):
         _open(path, "flip:1.0", retries=2)
 
 
-@pytest.mark.parametrize("path", PATHS)
+# Each retry waits out the reply timeout: the USB path is the fast subset's case.
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) for p in ("pty", "tcp")] + ["usb"])
 def test_every_reply_truncated_is_one_clear_error(path):
     with pytest.raises((ProtocolError, BoardNotResponding)) as raised:
         _open(path, "drop:1.0", retries=2)

@@ -111,7 +111,7 @@ def test_close_runs_owned_cleanups_once(loopback):
     assert not server.running
 
 
-@pytest.mark.parametrize("make_server", [PtyServer, TcpServer], ids=["pty", "tcp"])
+@pytest.mark.parametrize("make_server", [PtyServer, pytest.param(TcpServer, marks=pytest.mark.slow)], ids=["pty", "tcp"])
 def test_serial_link_loss_is_a_transport_error(loopback, make_server):
     server = make_server(loopback)
     port = server.path if isinstance(server, PtyServer) else server.url
