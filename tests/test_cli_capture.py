@@ -109,6 +109,7 @@ def test_inspect(captures, tmp_path):
     assert info["frames_captured"] == len(INDICES) and info["missing_indices"] == []
 
 
+@pytest.mark.slow
 def test_info(tmp_path):
     proc = mpitof("info", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -141,7 +142,7 @@ def test_version_and_help(tmp_path):
         (["--device", "bogus://x"], 3, "scheme"),
         pytest.param(["--device", "serial:///dev/ttyMPITOF_NONE"], 3, "/dev/ttyMPITOF_NONE", marks=pytest.mark.slow),
         pytest.param(["--device", "emulator://nosuchscene"], 2, "nosuchscene", marks=pytest.mark.slow),
-        (["--config", "missing.toml"], 2, "config file not found"),
+        pytest.param(["--config", "missing.toml"], 2, "config file not found", marks=pytest.mark.slow),
     ],
 )
 def test_bad_input_is_one_line(tmp_path, args, code, words):

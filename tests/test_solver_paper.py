@@ -16,6 +16,11 @@ from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 from mpitof.solver import decompose, estimate_noise_sigma, phasors, saturation_mask
 
+#: Full-frame renders and solves of the paper scene, seconds each: the fast subset keeps
+#: the known-answer tests of test_solver_synthetic.py and the paper scene solved at 40 x 30
+#: by test_cli_plot.py.
+pytestmark = pytest.mark.slow
+
 INTEGRATION_US = 47_000.0
 FREQ = pll_frequencies()
 LAYERS_M = (0.30, 3.68, 8.07)
@@ -27,7 +32,7 @@ def render(model: SensorModel) -> np.ndarray:
     )
 
 
-@pytest.fixture(scope="module", params=[1, pytest.param(2, marks=pytest.mark.slow)], ids=["seed1", "seed2"])
+@pytest.fixture(scope="module", params=[1, 2], ids=["seed1", "seed2"])
 def paper(request):
     model = SensorModel(Scene.load("paper"), seed=request.param, response=SystemResponse.none())
     raw = render(model)
@@ -96,7 +101,6 @@ def test_noise_estimate_from_raw_counts_matches_the_physics(paper) -> None:
     np.testing.assert_allclose(res.noise_sigma, sigma)
 
 
-@pytest.mark.slow
 def test_estimated_from_residuals_gives_the_same_counts(paper) -> None:
     _, _, z, _, _ = paper
     res = decompose(z, FREQ, 3)
@@ -105,7 +109,6 @@ def test_estimated_from_residuals_gives_the_same_counts(paper) -> None:
     assert np.mean(right == 2) >= 0.99
 
 
-@pytest.mark.slow
 def test_calibration_with_the_true_response() -> None:
     response = SystemResponse()  # 18.56 m cable offset, roll-off, PLL phase errors
     model = SensorModel(Scene.load("paper"), seed=3, response=response)

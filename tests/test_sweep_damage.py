@@ -163,7 +163,7 @@ for path in sys.argv[1:]:
 
 
 @pytest.mark.timeout(2 * HANG_S)
-@pytest.mark.parametrize("kind", ["complete", "killed"])
+@pytest.mark.parametrize("kind", ["complete", pytest.param("killed", marks=pytest.mark.slow)])
 def test_a_file_cut_anywhere_is_refused_or_read_exactly(captures, kind, tmp_path):
     """30 random cut points: never a hang, never other frames than the intact file's."""
     import hashlib
