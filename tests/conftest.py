@@ -4,9 +4,24 @@
 ``--device-address`` idea): every test that takes the ``contract_url`` fixture runs
 against each emulated transport path and, given the option, against ``URL`` too.
 Tests marked ``hardware`` are skipped without the option.
+
+``-m "not slow"`` is the fast subset (under a minute on a quiet 2-core machine). A
+test is marked ``slow`` when it takes more than about half a second there and either
+a faster test of the subset runs the same code path (every seed, parameter or
+transport after the first; CLI subprocesses whose check also runs in process), or
+it is one of the multi-second end-to-end scenarios only the full suite runs (daemon
+crashes and restarts, floods, full disks, the demo). The subset still touches every
+part: driver, emulator, each transport (pty, TCP, USB backend), store, solver, a
+live daemon and the CLI. A module that is slow as a whole says so in
+``pytestmark = pytest.mark.slow``, with the reason beside it.
 """
 
 from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -46,6 +61,23 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     params.append(pytest.param(real, id="hardware", marks=pytest.mark.hardware))
     # Module scope: a module-scoped fixture (one camera per transport) may use it.
     metafunc.parametrize("contract_url", params, scope="module")
+
+
+@pytest.fixture
+def short_dir() -> Iterator[Path]:
+    """A directory with a short path (Unix socket paths are limited to 107 bytes).
+
+    Daemons that :func:`test_daemon.start_daemon` started in it and that still run
+    are killed at teardown.
+    """
+    path = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
+    try:
+        yield path
+    finally:
+        from test_daemon import reap_daemons  # the daemon harness, imported only where used
+
+        reap_daemons(path)
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

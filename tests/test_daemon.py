@@ -210,17 +210,6 @@ def running_daemon(directory: Path, **options: Any) -> Iterator[Daemon]:
             assert code == 0, daemon.log()
 
 
-@pytest.fixture
-def short_dir() -> Iterator[Path]:
-    """A directory with a short path (Unix socket paths are limited to 107 bytes)."""
-    path = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
-    try:
-        yield path
-    finally:
-        reap_daemons(path)
-        shutil.rmtree(path, ignore_errors=True)
-
-
 def wait_for(predicate: Callable[[], Any], what: str, timeout: float = WAIT_S, every: float = 0.05) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -404,6 +393,7 @@ def test_pause_full_queue_cancel_and_resume(daemon):
         assert "mpitof_sweeps_refused_total" in client.metrics()
 
 
+@pytest.mark.slow
 def test_cli_capture_goes_through_the_daemon(daemon):
     proc = run_cli("capture", "--config", str(daemon.config), "-o", str(daemon.data / "cli.h5"), "-q", "--max-components", "1", cwd=daemon.directory)
     assert proc.returncode == 0, proc.stderr
@@ -434,6 +424,7 @@ def test_cli_capture_through_the_daemon_shows_the_progress_of_a_direct_one(daemo
     assert proc.stdout.splitlines()[1].startswith("captured 8 frame(s)")
 
 
+@pytest.mark.slow
 def test_status_and_queue_without_a_daemon(short_dir):
     config = write_config(short_dir)
     proc = run_cli("status", "--config", str(config), cwd=short_dir)
@@ -444,6 +435,7 @@ def test_status_and_queue_without_a_daemon(short_dir):
     assert (short_dir / "direct.h5").exists()
 
 
+@pytest.mark.slow
 def test_queue_cli_pause_cancel_resume(daemon):
     def queue(*args: str):
         return run_cli("queue", "--config", str(daemon.config), *args, cwd=daemon.directory)

@@ -23,7 +23,6 @@ from clihelp import popen
 from test_daemon import (
     reference_raw,
     running_daemon,
-    short_dir,  # noqa: F401 - fixture
     start_daemon,
     wait_for,
     wait_sweep,
@@ -31,6 +30,10 @@ from test_daemon import (
 )
 
 from mpitof.capture.sweep import load_sweep
+
+#: Every test here runs real-time daemons through crashes and restarts (seconds each);
+#: test_daemon.py keeps a live daemon in the fast subset.
+pytestmark = pytest.mark.slow
 
 REALTIME = "emulator://paper?seed=3&realtime=1"
 PLAN = list(range(1, 31))
@@ -48,7 +51,7 @@ def frames_done(client, job_id: int) -> int:
 
 def check_frames(path: Path, reference: np.ndarray) -> int:
     sweep = load_sweep(path)
-    for raw, n in zip(sweep.raw, sweep.frequency_index):
+    for raw, n in zip(sweep.raw, sweep.frequency_index, strict=True):
         np.testing.assert_array_equal(raw, reference[n - 1])
     return len(sweep)
 

@@ -16,6 +16,11 @@ from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 from mpitof.solver import decompose, estimate_noise_sigma, phasors, saturation_mask
 
+#: Full-frame renders and solves of the paper scene, seconds each: the fast subset keeps
+#: the known-answer tests of test_solver_synthetic.py and the paper scene solved at 40 x 30
+#: by test_cli_plot.py.
+pytestmark = pytest.mark.slow
+
 INTEGRATION_US = 47_000.0
 FREQ = pll_frequencies()
 LAYERS_M = (0.30, 3.68, 8.07)

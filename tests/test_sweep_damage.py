@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from clihelp import cli_env, one_line_error
 from clihelp import mpitof as run_mpitof
-from test_daemon import running_daemon, short_dir, start_daemon, wait_for, wait_sweep, write_config  # noqa: F401
+from test_daemon import running_daemon, start_daemon, wait_for, wait_sweep, write_config
 
 import mpitof
 from mpitof.capture.decompose import decompose_file
@@ -89,6 +89,7 @@ COMMANDS = [["inspect"], ["solve", "-k", "3"], ["plot", "--figures", "fig2"]]
 
 
 @pytest.mark.timeout(2 * HANG_S)
+@pytest.mark.slow
 def test_truncated_files_are_one_line_exit_4_for_inspect_solve_plot(captures, tmp_path):
     paths = {}
     for kind, source in captures.items():
@@ -162,7 +163,7 @@ for path in sys.argv[1:]:
 
 
 @pytest.mark.timeout(2 * HANG_S)
-@pytest.mark.parametrize("kind", ["complete", "killed"])
+@pytest.mark.parametrize("kind", ["complete", pytest.param("killed", marks=pytest.mark.slow)])
 def test_a_file_cut_anywhere_is_refused_or_read_exactly(captures, kind, tmp_path):
     """30 random cut points: never a hang, never other frames than the intact file's."""
     import hashlib
@@ -179,7 +180,7 @@ def test_a_file_cut_anywhere_is_refused_or_read_exactly(captures, kind, tmp_path
     assert proc.returncode == 0, proc.stderr
     outcomes = proc.stdout.splitlines()
     assert len(outcomes) == len(paths)
-    assert set(outcomes) <= {"refused", expected}, [(int(s), o) for s, o in zip(sizes, outcomes) if o != "refused"]
+    assert set(outcomes) <= {"refused", expected}, [(int(s), o) for s, o in zip(sizes, outcomes, strict=True) if o != "refused"]
     print(f"{kind}: {outcomes.count('refused')} of {len(paths)} cuts refused, the rest read exactly")
 
 
@@ -247,7 +248,7 @@ def test_a_file_that_is_not_hdf5_is_not_given_to_swmr(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
-def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, short_dir):  # noqa: F811
+def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, short_dir):
     data = short_dir / "data"
     data.mkdir()
     bad = cut(captures["killed"], 512, data)
@@ -264,7 +265,7 @@ def test_daemon_with_a_truncated_file_in_its_data_root_becomes_ready(captures, s
 
 @pytest.mark.slow
 @pytest.mark.timeout(2 * HANG_S)
-def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):  # noqa: F811
+def test_daemon_restart_after_its_sweep_file_was_cut_fails_that_run_only(short_dir):
     config = write_config(short_dir, device="emulator://paper?seed=3&realtime=1", frequencies="1:30",
                           integration_time_us=20_000)
     daemon = start_daemon(short_dir, config)
@@ -353,6 +354,7 @@ def test_plot_into_or_beside_a_read_only_directory_is_one_line(read_only, captur
     assert err == f"mpitof plot: error: cannot create output directory {read_only / 'figures'}: Read-only file system"
 
 
+@pytest.mark.slow
 def test_calibrate_into_a_read_only_directory_refuses_before_capturing(read_only, tmp_path):
     proc = run_mpitof("calibrate", "--distance", "2", "-o", str(read_only / "cal.h5"), cwd=tmp_path, timeout=HANG_S)
     assert proc.returncode == 4
@@ -386,6 +388,7 @@ def test_loaded_decomposition_has_the_axis_order_of_decompose(captures, tmp_path
         np.testing.assert_array_equal(np.moveaxis(group["depth"][...], 0, -1), loaded["depth"])
 
 
+@pytest.mark.slow
 def test_inspect_and_plot_read_the_loaded_axis_order(captures, tmp_path, capsys):
     path = tmp_path / "s.h5"
     shutil.copyfile(captures["complete"], path)
