@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 from prometheus_client.openmetrics.parser import text_string_to_metric_families as openmetrics_families
 from prometheus_client.parser import text_string_to_metric_families
 from test_daemon import running_daemon, wait_sweep
@@ -186,6 +187,7 @@ def test_metrics_route_negotiates_on_the_real_app(tmp_path):
     assert "application/openmetrics-text" in content and "text/plain" in content
 
 
+@pytest.mark.slow  # a live daemon and two solves; the service-level histogram test runs in the subset
 def test_histogram_on_a_live_daemon_counts_every_solve():
     directory = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
     try:

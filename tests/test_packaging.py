@@ -110,7 +110,11 @@ def test_a_command_whose_extra_is_missing_says_which_to_install_in_one_line(tmp_
     assert not (tmp_path / "demo").exists()  # the demo says so before capturing
 
 
-@pytest.mark.parametrize("module", ["fastapi", "starlette", "prometheus_client"])
+@pytest.mark.parametrize(
+    "module",
+    # fastapi in the subset; the others take the same path (one subprocess each)
+    ["fastapi", pytest.param("starlette", marks=pytest.mark.slow), pytest.param("prometheus_client", marks=pytest.mark.slow)],
+)
 def test_each_missing_module_of_the_daemon_extra_is_named(tmp_path, module):
     result = without("daemon", cwd=tmp_path, blocked=(module,))
     assert result.stderr.splitlines() == [missing("daemon", module, "daemon")], result.stderr
@@ -164,6 +168,7 @@ def test_needs_passes_other_missing_modules_through():
 # --- the base commands without any extra --------------------------------------------
 
 
+@pytest.mark.slow  # one subprocess per command; the top-level --help runs in the subset (below)
 def test_help_of_every_command_works_without_extras(tmp_path):
     top = without("--help", cwd=tmp_path)
     assert top.returncode == 0, top.stderr
