@@ -17,7 +17,8 @@ examples:
   curl --unix-socket /run/mpitof/mpitof.sock http://localhost/v1/status
 
 exit codes: 0 stopped by SIGTERM/SIGINT, 2 bad config, 3 another daemon owns the
-device or the socket, 4 data root or state directory not writable.
+device or the socket, 4 data root or state directory not writable, 7 the [daemon]
+extra is not installed.
 """
 
 

@@ -16,7 +16,8 @@ examples:
   mpitof queue --resume              # start again (also after a full disk paused it)
 
 exit codes: 0 done, 2 bad flags or config, 3 no daemon answers, 6 the daemon refused
-(e.g. no such sweep: its error code is in the message).
+(e.g. no such sweep: its error code is in the message), 7 the [daemon] extra is not
+installed.
 """
 
 

@@ -15,7 +15,8 @@ examples:
   mpitof status --json               # the raw GET /v1/status answer
   mpitof status --socket /run/mpitof/mpitof.sock
 
-exit codes: 0 done, 2 bad config, 3 no daemon answers, 6 the daemon refused you.
+exit codes: 0 done, 2 bad config, 3 no daemon answers, 6 the daemon refused you,
+7 the [daemon] extra is not installed.
 """
 
 

@@ -6,7 +6,10 @@ The parts, one module each:
 
 - :mod:`~mpitof.daemon.server`: start-up and shut-down (lock, socket, uvicorn,
   signals, systemd notifications); ``mpitof daemon`` calls :func:`run_daemon`;
-- :mod:`~mpitof.daemon.app`: the FastAPI application (HTTP + JSON control API);
+  the listeners are bound by :mod:`~mpitof.daemon.sockets` and capped by
+  :mod:`~mpitof.daemon.connections`;
+- :mod:`~mpitof.daemon.app`: the FastAPI application (HTTP + JSON control API),
+  behind the guards of :mod:`~mpitof.daemon.middleware`;
 - :mod:`~mpitof.daemon.service`: the facade over the queue (:mod:`~mpitof.daemon.jobqueue`,
   :mod:`~mpitof.daemon.jobstate`), the device owner (:mod:`~mpitof.daemon.device`), the
   capture thread (:mod:`~mpitof.daemon.runner`) and the solver hand-off (:mod:`~mpitof.daemon.solving`);
