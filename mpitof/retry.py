@@ -41,7 +41,8 @@ class Backoff:
     """When to try again.
 
     The first wait is ``first_s``; each later one is ``factor`` times the last, at
-    most ``max_s``.  ``timeout_s`` is the time from the first attempt after which no
+    most ``max_s`` (a cap below ``first_s`` makes the later waits shorter than the
+    first: a configured first pause is honoured as given).  ``timeout_s`` is the time from the first attempt after which no
     new attempt starts (``None``: never give up; only a ``stop`` event ends it).
     """
 
@@ -55,8 +56,8 @@ class Backoff:
             raise ValueError(f"first_s must be a finite number >= 0, not {self.first_s!r}")
         if not self.factor >= 1:
             raise ValueError(f"factor must be >= 1, not {self.factor!r}")
-        if not self.max_s >= self.first_s:
-            raise ValueError(f"max_s ({self.max_s!r}) must be >= first_s ({self.first_s!r})")
+        if not self.max_s > 0:
+            raise ValueError(f"max_s must be > 0, not {self.max_s!r}")
         if self.timeout_s is not None and not self.timeout_s >= 0:
             raise ValueError(f"timeout_s must be >= 0 or None, not {self.timeout_s!r}")
 

@@ -191,8 +191,9 @@ def test_the_reopen_policy_doubles_up_to_its_cap():
     policy = reopen_policy(settings)
     delays = policy.delays()
     assert [next(delays) for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0] and policy.timeout_s is None
-    low = reopen_policy(settings.model_copy(update={"reopen_backoff_s": 5.0}))
-    assert (low.first_s, low.max_s) == (5.0, 5.0)
+    # A first pause above the cap is honoured once, then the cap holds (as before the policy).
+    low = reopen_policy(settings.model_copy(update={"reopen_backoff_s": 5.0})).delays()
+    assert [next(low) for _ in range(3)] == [5.0, 3.0, 3.0]
 
 
 #: No wait between attempts: the tests do not sleep.

@@ -59,6 +59,13 @@ def test_gives_up_when_the_next_attempt_would_start_after_the_deadline():
     assert clock.now <= 1.0
 
 
+def test_a_cap_below_the_first_wait_caps_the_later_ones():
+    clock = Clock()
+    attempt, _ = failing(3, OSError("gone"))
+    retry(attempt, Backoff(first_s=2.0, factor=2, max_s=0.5), retry_on=OSError, clock=clock, sleep=clock.sleep)
+    assert clock.waits == pytest.approx([2.0, 0.5, 0.5])
+
+
 def test_zero_timeout_still_tries_once():
     clock = Clock()
     attempt, calls = failing(1, OSError("x"))
@@ -118,7 +125,7 @@ def test_stop_already_set_makes_no_attempt():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(first_s=-1), dict(first_s=float("nan")), dict(first_s=1, factor=0.5), dict(first_s=1, max_s=0.5),
+    [dict(first_s=-1), dict(first_s=float("nan")), dict(first_s=1, factor=0.5), dict(first_s=1, max_s=0),
      dict(first_s=1, timeout_s=-1)],
 )
 def test_bad_policies_are_refused(kwargs):

@@ -28,10 +28,10 @@ CameraFactory = Callable[[], Any]
 def reopen_policy(settings: DaemonConfig) -> Backoff:
     """How the daemon waits for its device: ``reopen_backoff_s`` first, doubling each
     time up to ``reopen_max_backoff_s``, and never giving up (only the daemon's stop
-    ends the wait).  A ``reopen_max_backoff_s`` below ``reopen_backoff_s`` caps the
-    later pauses at the first one."""
-    first = settings.reopen_backoff_s
-    return Backoff(first_s=first, factor=2.0, max_s=max(first, settings.reopen_max_backoff_s), timeout_s=None)
+    ends the wait)."""
+    return Backoff(
+        first_s=settings.reopen_backoff_s, factor=2.0, max_s=settings.reopen_max_backoff_s, timeout_s=None
+    )
 
 
 class DeviceOwner:

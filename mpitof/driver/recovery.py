@@ -47,13 +47,10 @@ def link_reopen_policy(backoff_s: float, reconnect_timeout_s: float) -> Backoff:
 
     The first pause is the camera's ``backoff_s``; each later one doubles, up to
     :data:`MAX_BACKOFF_S` (1 s: a re-enumerating USB device or a re-opened port
-    is back within a second, and polling faster would only load the bus), or up
-    to ``backoff_s`` itself if that is longer.  No attempt starts after
-    ``reconnect_timeout_s``.
+    is back within a second, and polling faster would only load the bus).  No
+    attempt starts after ``reconnect_timeout_s``.
     """
-    return Backoff(
-        first_s=backoff_s, factor=2.0, max_s=max(MAX_BACKOFF_S, backoff_s), timeout_s=reconnect_timeout_s
-    )
+    return Backoff(first_s=backoff_s, factor=2.0, max_s=MAX_BACKOFF_S, timeout_s=reconnect_timeout_s)
 
 
 class Recovery:
