@@ -25,6 +25,15 @@ Options (all given as text, as in a URL query):
     ``none`` for an ideal camera (no cable offset, no roll-off, no PLL phase
     errors), ``default`` for the board's system response: the design cable offset
     (18.56 m) and roll-off, and PLL phase errors seeded by the serial number.
+``correlation``
+    ``sine`` (default: the ideal sinusoidal correlation) or ``square``: square
+    laser drive and reference, a triangle correlation whose odd harmonics the
+    board's band limit (two first-order stages, corner 50..70 MHz seeded by the
+    serial number) cuts as the frequency rises; every bucket samples them, so
+    each path brings aliased copies at -3x and +5x its phase
+    (:mod:`mpitof.emulator.waveform`).  The host never reads the coefficients;
+    benchmarks and tests take the truth from
+    ``CorrelationWaveform.for_board(serial, "square")``.
 ``chunk_bytes``
     frame bytes per READ_CHUNK reply, even, 1024..61428 (default 19200).
 ``firmware``
@@ -67,6 +76,7 @@ BOARD_OPTIONS = (
     "fault_seed",
     "serial",
     "response",
+    "correlation",
     "chunk_bytes",
     "firmware",
 )
@@ -106,6 +116,7 @@ def make_board(
     from mpitof.emulator.response import SystemResponse
     from mpitof.emulator.scene import Scene
     from mpitof.emulator.sensor import SensorModel
+    from mpitof.emulator.waveform import CORRELATIONS, CorrelationWaveform
 
     options = dict(options or {})
     ours = {key: options.pop(key) for key in BOARD_OPTIONS if key in options}
@@ -128,6 +139,7 @@ def make_board(
     chunk_bytes = _integer(ours, "chunk_bytes", 19_200)
     realtime = _choice(ours, "realtime", ("0", "1"), "0") == "1"
     response_choice = _choice(ours, "response", ("default", "none"), "default")
+    correlation = _choice(ours, "correlation", CORRELATIONS, "sine")
     firmware = _firmware(ours.get("firmware", "1.0.0"))
     serial = ours.get("serial", "EMU-00000001")
     # The hidden response is the board's (its serial number seeds the PLL errors),
@@ -135,7 +147,9 @@ def make_board(
     response = SystemResponse.none() if response_choice == "none" else SystemResponse.for_board(serial)
 
     try:
-        sensor = SensorModel(loaded, seed=seed, response=response)
+        # Like the response, the waveform (its band-limit corner) is the board's.
+        waveform = CorrelationWaveform.for_board(serial, correlation)
+        sensor = SensorModel(loaded, seed=seed, response=response, waveform=waveform)
         board = Board(
             sensor,
             clock=RealTimeClock() if realtime else SimulatedClock(),

@@ -31,6 +31,13 @@ The count is
 with ``o = offset_counts``, ``g = gain_e_per_count`` and ``sigma_r =
 read_noise_counts``.
 
+**Correlation waveform.**  The cosine is the ideal sinusoidal correlation (the
+default).  With a :class:`~mpitof.emulator.waveform.CorrelationWaveform` of
+``correlation="square"`` each bucket also samples the odd harmonics ``m`` of the
+band-limited triangle, ``c_m(f) cos(q m pi/2 + m psi_k)`` relative to the cosine;
+4-bucket sampling then folds 3, 7, ... into ``z`` as ``exp(-j m psi)`` and 5, 9, ...
+as ``exp(+j m psi)`` (Notes of :mod:`mpitof.emulator.waveform`).
+
 **Bucket phase sign.**  Write ``psi_k = 4 pi f d_k / c0 + phi_sys(f)`` and
 ``A_k = r t (s0^2/2) Gamma_k c(f)``.  With the ``+ q pi/2`` sign above,
 ``cos(0 + psi) = cos psi``, ``cos(pi/2 + psi) = -sin psi``, ``cos(pi + psi) = -cos psi``
@@ -71,13 +78,17 @@ import numpy as np
 
 from mpitof.constants import (
     BUCKETS,
-    MAX_INTEGRATION_TIME_US,
-    MIN_INTEGRATION_TIME_US,
     SPEED_OF_LIGHT_M_S,
 )
-from mpitof.emulator.response import MAX_RESPONSE_FREQUENCY_HZ, SystemResponse
+from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
-from mpitof.emulator.sensor_settings import SensorSettings
+from mpitof.emulator.sensor_settings import (
+    SensorSettings,
+    check_count,
+    check_frequency,
+    check_integration,
+)
+from mpitof.emulator.waveform import CorrelationWaveform, sample_buckets
 from mpitof.errors import SettingError
 
 __all__ = ["ADC_MAX_COUNTS", "SensorModel", "SensorSettings"]
@@ -104,6 +115,12 @@ class SensorModel:
     settings : SensorSettings, optional
         Photometric settings.  Defaults to the scene's ``sensor`` section, or else to
         ``SensorSettings()``.
+    waveform : CorrelationWaveform, optional
+        Shape of the correlation (a property of the board, like ``response``).
+        Defaults to the ideal sinusoid of the module Notes; the emulated board's
+        ``correlation=square`` passes ``CorrelationWaveform.for_board(serial,
+        "square")``, whose harmonics every bucket samples
+        (:mod:`mpitof.emulator.waveform`).
 
     Attributes
     ----------
@@ -112,6 +129,7 @@ class SensorModel:
     scene : Scene
     response : SystemResponse
     settings : SensorSettings
+    waveform : CorrelationWaveform
     depth_m : (K,) float64 ndarray
         Layer depths, ascending.
 
@@ -130,14 +148,16 @@ class SensorModel:
         seed: int = 0,
         response: SystemResponse | None = None,
         settings: SensorSettings | None = None,
+        waveform: CorrelationWaveform | None = None,
     ) -> None:
         if isinstance(scene, str):
             scene = Scene.load(scene)
-        _check_count("seed", seed)
+        check_count("seed", seed)
         self.scene: Scene = scene
         self.seed = int(seed)
         self.response: SystemResponse = response or SystemResponse()
         self.settings: SensorSettings = settings or scene.sensor or SensorSettings()
+        self.waveform: CorrelationWaveform = waveform or CorrelationWaveform()
         self.width = scene.width
         self.height = scene.height
         depth, gamma, covered = scene.layer_returns()
@@ -184,10 +204,10 @@ class SensorModel:
         SettingError
             If an argument is out of its range.
         """
-        _check_frequency(frequency_hz)
-        _check_integration(integration_time_us)
-        _check_count("frequency_index", frequency_index)
-        _check_count("exposure_number", exposure_number)
+        check_frequency(frequency_hz)
+        check_integration(integration_time_us)
+        check_count("frequency_index", frequency_index)
+        check_count("exposure_number", exposure_number)
         return self._render(
             float(frequency_hz),
             float(integration_time_us),
@@ -195,7 +215,9 @@ class SensorModel:
             int(exposure_number),
         )
 
-    def expected_counts(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
+    def expected_counts(
+        self, frequency_hz: float, integration_time_us: float, *, n_buckets: int = BUCKETS
+    ) -> np.ndarray:
         """Noise-free mean of :meth:`render`.
 
         Parameters
@@ -204,10 +226,14 @@ class SensorModel:
             Modulation frequency, Hz, in (0, 1e9].
         integration_time_us : float
             Integration time, microseconds, in [1, 1e6].
+        n_buckets : int, optional
+            Buckets per period, sampled at phase offsets ``2 pi q / N`` (default 4,
+            what the board sends; other N serve the study of aliasing,
+            :mod:`mpitof.emulator.waveform`).
 
         Returns
         -------
-        counts : (4, height, width) float64 ndarray
+        counts : (N, height, width) float64 ndarray
             ``offset + lambda_q / gain``, before rounding and before saturation (a
             value above 65535 shows how far over range the request is).
 
@@ -216,11 +242,11 @@ class SensorModel:
         SettingError
             If an argument is out of its range.
         """
-        _check_frequency(frequency_hz)
-        _check_integration(integration_time_us)
-        electrons = self._mean_electrons(float(frequency_hz), float(integration_time_us))
+        check_frequency(frequency_hz)
+        check_integration(integration_time_us)
+        electrons = self._mean_electrons(float(frequency_hz), float(integration_time_us), n_buckets)
         counts = self.settings.offset_counts + electrons / self.settings.gain_e_per_count
-        return counts.reshape(BUCKETS, self.height, self.width)
+        return counts.reshape(-1, self.height, self.width)
 
     def true_components(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground truth of every pixel: the depth and return amplitude of each layer.
@@ -247,7 +273,7 @@ class SensorModel:
         SettingError
             If the integration time is outside [1, 1e6] us.
         """
-        _check_integration(integration_time_us)
+        check_integration(integration_time_us)
         return self._phasor_scale(float(integration_time_us))
 
     def ideal_phasors(
@@ -284,8 +310,8 @@ class SensorModel:
         if f.ndim != 1:
             raise SettingError(f"frequency_hz must be a 1-D array, got shape {f.shape}")
         for value in f:
-            _check_frequency(value)
-        _check_integration(integration_time_us)
+            check_frequency(value)
+        check_integration(integration_time_us)
         steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(self.depth_m, f))
         z = self._gamma_flat.T @ steering  # (H*W, F)
         z *= self._phasor_scale(float(integration_time_us))
@@ -316,8 +342,8 @@ class SensorModel:
         SettingError
             If an argument is out of its range.
         """
-        _check_frequency(frequency_hz)
-        _check_integration(integration_time_us)
+        check_frequency(frequency_hz)
+        check_integration(integration_time_us)
         s = self.settings
         dc_e = self._dc_relative * s.signal_rate_e_per_s * float(integration_time_us) * 1e-6
         variance = 2.0 * dc_e / s.gain_e_per_count**2 + 2.0 * s.read_noise_counts**2 + 2.0 / 12.0
@@ -335,22 +361,28 @@ class SensorModel:
             / s.gain_e_per_count
         )
 
-    def _mean_electrons(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
-        """(4, H*W) float64 mean photo-electrons of each bucket."""
+    def _mean_electrons(
+        self, frequency_hz: float, integration_time_us: float, n_buckets: int = BUCKETS
+    ) -> np.ndarray:
+        """(N, H*W) float64 mean photo-electrons of each bucket."""
         s = self.settings
         scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
         phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_m
-        mixture = np.exp(1j * phase) @ self._gamma_flat  # (H*W,) complex
         h = complex(self.response.h(frequency_hz))
-        w = (0.5 * s.modulation_depth**2 * scale * h) * mixture
-        dc = scale * self._dc_relative
-        electrons = np.empty((BUCKETS, dc.size), dtype=np.float64)
-        # cos(q pi/2 + psi) for q = 0..3 is cos, -sin, -cos, sin (module Notes).
-        np.add(dc, w.real, out=electrons[0])
-        np.subtract(dc, w.imag, out=electrons[1])
-        np.subtract(dc, w.real, out=electrons[2])
-        np.add(dc, w.imag, out=electrons[3])
-        # |w| <= dc always (s0 <= 1, c(f) <= 1); guard the last ulp for Poisson.
+        base = 0.5 * s.modulation_depth**2 * scale
+        # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
+        # the sinusoid only m = 1, h * sum_k Gamma_k exp(j phase_k), is rendered.
+        terms = [(1, (base * h) * (np.exp(1j * phase) @ self._gamma_flat))]
+        orders = self.waveform.harmonics()
+        if orders.size > 1:
+            coefficients = self.waveform.coefficients(frequency_hz)
+            rotation = h / abs(h) if h != 0 else 1.0
+            for m, c in zip(orders[1:], coefficients[1:], strict=True):
+                gain = base * abs(h) * rotation ** int(m) * c
+                terms.append((int(m), gain * (np.exp(1j * m * phase) @ self._gamma_flat)))
+        electrons = sample_buckets(scale * self._dc_relative, terms, n_buckets)
+        # |sum of terms| < dc always (s0 <= 1, c(f) <= 1, a triangle's peak is
+        # pi^2/8 of its fundamental); guard the last ulp for Poisson.
         np.maximum(electrons, 0.0, out=electrons)
         return electrons
 
@@ -374,32 +406,3 @@ class SensorModel:
         np.clip(counts, 0.0, ADC_MAX_COUNTS, out=counts)
         return counts.astype(np.uint16).reshape(BUCKETS, self.height, self.width)
 
-
-def _check_frequency(frequency_hz: float) -> None:
-    try:
-        value = float(frequency_hz)
-    except (TypeError, ValueError):
-        raise SettingError(f"frequency_hz must be a number, got {frequency_hz!r}") from None
-    if not (math.isfinite(value) and 0.0 < value <= MAX_RESPONSE_FREQUENCY_HZ):
-        raise SettingError(
-            f"frequency_hz must be in (0, {MAX_RESPONSE_FREQUENCY_HZ:g}] Hz, got {frequency_hz!r}"
-        )
-
-
-def _check_integration(integration_time_us: float) -> None:
-    try:
-        value = float(integration_time_us)
-    except (TypeError, ValueError):
-        raise SettingError(
-            f"integration_time_us must be a number, got {integration_time_us!r}"
-        ) from None
-    if not (math.isfinite(value) and MIN_INTEGRATION_TIME_US <= value <= MAX_INTEGRATION_TIME_US):
-        raise SettingError(
-            f"integration_time_us must be in [{MIN_INTEGRATION_TIME_US:g}, "
-            f"{MAX_INTEGRATION_TIME_US:g}] us, got {integration_time_us!r}"
-        )
-
-
-def _check_count(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise SettingError(f"{name} must be an integer >= 0, got {value!r}")

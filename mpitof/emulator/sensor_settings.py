@@ -5,12 +5,21 @@
 :mod:`mpitof.emulator.scene` (which validates the table) and
 :mod:`mpitof.emulator.sensor` (which uses it), so the sensor imports the scene and
 never the other way round.  The model behind each setting and the reasons for the
-defaults are in the Notes of :mod:`mpitof.emulator.sensor`.
+defaults are in the Notes of :mod:`mpitof.emulator.sensor`.  The checks of the
+sensor's per-request arguments (frequency, integration time, counts) live here too,
+beside the settings they go with.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from mpitof.constants import MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
+from mpitof.emulator.response import MAX_RESPONSE_FREQUENCY_HZ
+from mpitof.errors import SettingError
 
 
 class SensorSettings(BaseModel):
@@ -32,3 +41,36 @@ class SensorSettings(BaseModel):
     """Black level added to every bucket, ADC counts."""
     read_noise_counts: float = Field(default=4.0, ge=0.0, le=1000.0)
     """Standard deviation of the Gaussian read noise, ADC counts."""
+
+
+def check_frequency(frequency_hz: float) -> None:
+    """Raise SettingError unless the frequency is a number in (0, 1e9] Hz."""
+    try:
+        value = float(frequency_hz)
+    except (TypeError, ValueError):
+        raise SettingError(f"frequency_hz must be a number, got {frequency_hz!r}") from None
+    if not (math.isfinite(value) and 0.0 < value <= MAX_RESPONSE_FREQUENCY_HZ):
+        raise SettingError(
+            f"frequency_hz must be in (0, {MAX_RESPONSE_FREQUENCY_HZ:g}] Hz, got {frequency_hz!r}"
+        )
+
+
+def check_integration(integration_time_us: float) -> None:
+    """Raise SettingError unless the integration time is a number in [1, 1e6] us."""
+    try:
+        value = float(integration_time_us)
+    except (TypeError, ValueError):
+        raise SettingError(
+            f"integration_time_us must be a number, got {integration_time_us!r}"
+        ) from None
+    if not (math.isfinite(value) and MIN_INTEGRATION_TIME_US <= value <= MAX_INTEGRATION_TIME_US):
+        raise SettingError(
+            f"integration_time_us must be in [{MIN_INTEGRATION_TIME_US:g}, "
+            f"{MAX_INTEGRATION_TIME_US:g}] us, got {integration_time_us!r}"
+        )
+
+
+def check_count(name: str, value: int) -> None:
+    """Raise SettingError unless ``value`` is an integer >= 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise SettingError(f"{name} must be an integer >= 0, got {value!r}")
