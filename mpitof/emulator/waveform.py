@@ -183,18 +183,31 @@ def sample_buckets(dc: np.ndarray, terms: list[tuple[int, np.ndarray]], n_bucket
         raise SettingError(f"n_buckets must be an integer >= 3, got {n_buckets!r}")
     out = np.empty((int(n_buckets), dc.size), dtype=np.float64)
     for q in range(int(n_buckets)):
-        row = dc.copy()
+        row = out[q]
+        started = False
         for m, a in terms:
             cos, sin = _unit(m * q, int(n_buckets))
             # Re(a (cos + j sin)) = Re a cos - Im a sin, with exact 0/1 signs.
             for value, part in ((cos, a.real), (-sin, a.imag)):
-                if value == 1.0:
+                if value == 0.0:
+                    continue
+                if not started:
+                    if value == 1.0:
+                        np.add(dc, part, out=row)
+                    elif value == -1.0:
+                        np.subtract(dc, part, out=row)
+                    else:
+                        np.multiply(part, value, out=row)
+                        row += dc
+                    started = True
+                elif value == 1.0:
                     row += part
                 elif value == -1.0:
                     row -= part
-                elif value != 0.0:
+                else:
                     row += value * part
-        out[q] = row
+        if not started:
+            row[:] = dc
     return out
 
 
