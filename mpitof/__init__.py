@@ -15,9 +15,9 @@ __version__ = "0.1.0"
 #: Public names and the modules that hold them, imported on first use so that
 #: ``import mpitof`` (and the ``mpitof`` command's start-up) stays light.
 _LAZY = {
-    "Sweep": "mpitof.capture.sweep",
+    "Sweep": "mpitof.capture.reader",
     "SweepProgress": "mpitof.capture.sweep",
-    "load_sweep": "mpitof.capture.sweep",
+    "load_sweep": "mpitof.capture.reader",
     "Camera": "mpitof.driver",
     "Frame": "mpitof.driver",
     "open_camera": "mpitof.driver",

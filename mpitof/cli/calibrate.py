@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.calibration import calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.output import check_can_create
-    from mpitof.capture.sweep import load_sweep
+    from mpitof.capture.reader import load_sweep
     from mpitof.errors import CalibrationError, ConfigError, StorageError
 
     distances = [float(d) for d in args.distance]

@@ -119,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
 def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str, Any]) -> int:
     import mpitof
     from mpitof.capture.output import resolve_output
-    from mpitof.capture.sweep import load_sweep, resume_sweep, run_sweep
+    from mpitof.capture.reader import load_sweep
+    from mpitof.capture.sweep import resume_sweep, run_sweep
 
     k = config.solver.max_components
     with mpitof.open_camera(
@@ -198,7 +199,7 @@ def _decompose(path: Path, config, k: int, calibration) -> None:
 
 
 def _has_decomposition(path: Path) -> bool:
-    from mpitof.capture.store import open_sweep_file
+    from mpitof.capture.layout import open_sweep_file
 
     try:
         with open_sweep_file(path) as h5:

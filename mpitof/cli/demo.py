@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.calibration.capture import capture_target, emulator_target_url
     from mpitof.capture.decompose import decompose_file
     from mpitof.capture.output import prepare_directory
-    from mpitof.capture.sweep import load_sweep
+    from mpitof.capture.reader import load_sweep
     from mpitof.cli.plot import plot_file
     from mpitof.config import parse_frequencies
     from mpitof.constants import DEFAULT_INTEGRATION_TIME_US

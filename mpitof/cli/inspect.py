@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def summary(path: str) -> dict:
     """The facts ``mpitof inspect`` prints, as a JSON-serialisable dict."""
     from mpitof.capture.decompose import summarise
-    from mpitof.capture.sweep import load_sweep
+    from mpitof.capture.reader import load_sweep
 
     sweep = load_sweep(path)
     meta = sweep.metadata

@@ -156,7 +156,7 @@ def _leave(code: int) -> int:
     After a failed write HDF5 holds metadata it cannot flush; freeing it at
     interpreter exit can crash.  Everything that could reach the disk is there.
     """
-    from mpitof.capture.store import damaged_handles
+    from mpitof.capture.files import damaged_handles
 
     if damaged_handles():
         for stream in (sys.stdout, sys.stderr):
@@ -239,7 +239,7 @@ def _main(argv: list[str] | None) -> int:
         _say(f"mpitof {args.command}: error: cannot write the output: {os.strerror(exc.errno)}")
         return _leave(exitcodes.STORAGE)
     except BaseException:
-        from mpitof.capture.store import damaged_handles
+        from mpitof.capture.files import damaged_handles
 
         if not damaged_handles():
             raise

@@ -97,7 +97,7 @@ def plot_file(
     """
     from mpitof import plots
     from mpitof.capture.output import prepare_directory
-    from mpitof.capture.sweep import load_sweep
+    from mpitof.capture.reader import load_sweep
     from mpitof.errors import ConfigError, SolverError
     from mpitof.solver import phasors
 

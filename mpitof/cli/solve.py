@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _frequency_count(path: str) -> int:
     """Planned frequencies of the sweep file (read before anything is computed)."""
-    from mpitof.capture.store import open_sweep_file
+    from mpitof.capture.layout import open_sweep_file
 
     with open_sweep_file(path) as h5:
         return int(h5["entry/sweep/frequency_index"].shape[0])

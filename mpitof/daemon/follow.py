@@ -125,7 +125,7 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
             time.sleep(POLL_S)
             run = _poll(client, job_id, run)["runs"][-1]
         after = client.status()["driver"]
-    from mpitof.capture.sweep import load_sweep
+    from mpitof.capture.reader import load_sweep
     from mpitof.driver.models import Stats
 
     stats = Stats(**{key: int(after.get(key, 0)) - int(before.get(key, 0)) for key in Stats.model_fields})

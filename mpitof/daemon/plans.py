@@ -28,7 +28,7 @@ def refuse(status: int, code: str, message: str) -> DaemonError:
 def file_status(path: Path) -> tuple[str, int, int] | None:
     """``(status, frames captured, frames planned)`` of a sweep file, or None if it is
     not a readable mpitof sweep."""
-    from mpitof.capture.store import open_sweep_file
+    from mpitof.capture.layout import open_sweep_file
 
     try:
         with open_sweep_file(path) as h5:
@@ -207,7 +207,7 @@ def _resolve_resume(
     status, captured, planned = found
     if status == "complete":
         raise refuse(409, "conflict", f"{request.resume} is already complete; nothing to resume")
-    from mpitof.capture.store import open_sweep_file
+    from mpitof.capture.layout import open_sweep_file
 
     with open_sweep_file(path) as h5:
         indices = [int(n) for n in h5["entry/sweep/frequency_index"][...]]

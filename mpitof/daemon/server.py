@@ -39,7 +39,7 @@ from mpitof.extras import needs
 with needs("daemon", "mpitof.daemon.server"):
     import uvicorn
 
-from mpitof.capture.store import damaged_handles
+from mpitof.capture.files import damaged_handles
 from mpitof.config import Config
 from mpitof.daemon import SOCKET_NAME
 from mpitof.daemon.app import create_app

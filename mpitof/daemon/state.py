@@ -25,7 +25,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from mpitof.capture.store import replace_synced
+from mpitof.capture.files import replace_synced
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.security import SWEEP_SUFFIXES
 from mpitof.errors import StorageError
@@ -286,7 +286,8 @@ def scan_incomplete(root: Path, *, skip: Path | None = None) -> list[tuple[Path,
         ``status`` is ``/entry@status``; ``missing`` counts planned frequencies not
         on disk.  Files that are not mpitof sweeps are left out.
     """
-    from mpitof.capture.store import STATUS_COMPLETE, open_sweep_file
+    from mpitof.capture.fileformat import STATUS_COMPLETE
+    from mpitof.capture.layout import open_sweep_file
 
     found = []
     for path in _sweep_files(Path(root), skip):

@@ -16,8 +16,8 @@ import os
 import shutil
 from pathlib import Path
 
+from mpitof.capture.files import replace_synced
 from mpitof.capture.lock import SweepLock
-from mpitof.capture.store import replace_synced
 
 
 def detach_file(path: Path) -> None:

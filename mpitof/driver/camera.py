@@ -33,7 +33,7 @@ from mpitof.driver.transports.base import Transport
 from mpitof.protocol import MAX_SEQ, PacketType, RegisterAddress, RegisterValue
 
 if TYPE_CHECKING:
-    from mpitof.capture.sweep import Sweep
+    from mpitof.capture.reader import Sweep
 
 #: Default time to wait for a reply, seconds (a long-polling STATUS adds its wait).
 DEFAULT_TIMEOUT_S = 1.0
