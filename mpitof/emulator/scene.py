@@ -20,7 +20,8 @@ A scene file looks like::
     depth_m = 2.0
     reflectance = 0.8
     transmittance = 0.0
-    coverage = "full"       # or "left_half", ..., or { x_min = 0.0, x_max = 0.5 }
+    coverage = "full"       # or "left_half", ..., or { x_min = 0.0, x_max = 0.5 };
+                            # add partial_pixels = true for mixed pixels on its border
 
     [layers.text]           # optional dark lettering on this layer
     text = "MIT"
@@ -64,7 +65,10 @@ class Region(BaseModel):
     """A rectangle in normalised image coordinates (0 = left/top edge, 1 = right/bottom).
 
     A pixel belongs to the region when its centre ``((x + 0.5) / W, (y + 0.5) / H)``
-    lies in ``[x_min, x_max) x [y_min, y_max)``.
+    lies in ``[x_min, x_max) x [y_min, y_max)``.  With ``partial_pixels`` a pixel
+    on the border sees the layer over the part of its area the rectangle covers
+    instead: a *mixed pixel*, whose one return is split between this layer and
+    what lies behind it, as at every depth edge of a real scene.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -77,6 +81,9 @@ class Region(BaseModel):
     """Top edge, fraction of the image height."""
     y_max: float = Field(default=1.0, ge=0.0, le=1.0)
     """Bottom edge, fraction of the image height."""
+    partial_pixels: bool = False
+    """Border pixels are covered by the fraction of their area inside the rectangle
+    (mixed pixels) instead of all or nothing by their centre."""
 
     @model_validator(mode="after")
     def _check_order(self) -> Region:
@@ -94,6 +101,24 @@ class Region(BaseModel):
         col = (xs >= self.x_min) & (xs < self.x_max)
         row = (ys >= self.y_min) & (ys < self.y_max)
         return row[:, None] & col[None, :]
+
+    def coverage(self, height: int, width: int) -> np.ndarray:
+        """(height, width) float64 ndarray: the fraction of each pixel the layer covers.
+
+        0 or 1 by the pixel's centre (:meth:`mask`), unless ``partial_pixels``: then
+        the area of the pixel inside the rectangle, in [0, 1].
+        """
+        if not self.partial_pixels:
+            return self.mask(height, width).astype(np.float64)
+        col = _overlap(width, self.x_min, self.x_max)
+        row = _overlap(height, self.y_min, self.y_max)
+        return row[:, None] * col[None, :]
+
+
+def _overlap(n: int, lo: float, hi: float) -> np.ndarray:
+    """The length of ``[i, i + 1) & [lo * n, hi * n)`` for each of the n pixels ``i``."""
+    edges = np.arange(n + 1, dtype=np.float64)
+    return np.clip(np.minimum(edges[1:], hi * n) - np.maximum(edges[:-1], lo * n), 0.0, 1.0)
 
 
 class TextPattern(BaseModel):
@@ -337,7 +362,7 @@ class Scene(BaseModel):
             Return amplitude ``Gamma_k(y, x)`` of each layer (see Notes of
             :class:`Scene`); 0 where the layer does not cover the pixel.
         covered : (K, height, width) bool ndarray
-            True where the layer covers the pixel.
+            True where the layer covers the pixel, or part of it.
         """
         order = sorted(range(len(self.layers)), key=lambda i: self.layers[i].depth_m)
         k_count = len(order)
@@ -348,11 +373,14 @@ class Scene(BaseModel):
         for k, index in enumerate(order):
             layer = self.layers[index]
             depth[k] = layer.depth_m
-            mask = layer.region().mask(self.height, self.width)
-            covered[k] = mask
+            # alpha: the fraction of each pixel the layer covers (0 or 1 but at the
+            # border of a region with partial_pixels).  The uncovered part passes
+            # all the light, the covered part the layer's transmittance.
+            alpha = layer.region().coverage(self.height, self.width)
+            covered[k] = alpha > 0
             refl = layer.reflectance_map(self.height, self.width)
             if self.falloff == "inverse_square":
                 refl = refl * (self.reference_distance_m / layer.depth_m) ** 2
-            gamma[k] = np.where(mask, refl * round_trip, 0.0)
-            round_trip = np.where(mask, round_trip * layer.transmittance**2, round_trip)
+            gamma[k] = alpha * (refl * round_trip)
+            round_trip = round_trip * ((1.0 - alpha) + alpha * layer.transmittance**2)
         return depth, gamma, covered
