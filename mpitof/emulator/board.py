@@ -83,7 +83,8 @@ class Board:
     sensor : Sensor
         Renders the frames: any object with ``width``, ``height`` and
         ``render(frequency_hz, integration_time_us, *, frequency_index,
-        exposure_number) -> (4, height, width) uint16``.
+        exposure_number, time_s) -> (4, height, width) uint16`` (``time_s``: the
+        board time of the exposure's middle, for scenes that move).
     clock : SimulatedClock or RealTimeClock, optional
         Times exposures; a new :class:`SimulatedClock` by default.
     seed : int, optional

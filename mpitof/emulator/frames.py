@@ -34,6 +34,7 @@ class Sensor(Protocol):
         *,
         frequency_index: int,
         exposure_number: int = 0,
+        time_s: float = 0.0,
     ) -> np.ndarray: ...
 
 
@@ -186,6 +187,7 @@ class FrameBuffer:
             integration_us,
             frequency_index=exposure.frequency_index,
             exposure_number=exposure.exposure_number,
+            time_s=self.board_time_us(exposure.start_s) * 1e-6 + integration_us * 0.5e-6,
         )
         expected = (constants.BUCKETS, self.sensor.height, self.sensor.width)
         if buckets.shape != expected or buckets.dtype != np.uint16:

@@ -156,7 +156,12 @@ class Layer(BaseModel):
     name: str = Field(default="", max_length=64)
     """Label of the layer, for messages and plots."""
     depth_m: float = Field(gt=0.0, le=1000.0)
-    """Distance from the camera, metres."""
+    """Distance from the camera, metres (at the board's power-on, if it moves)."""
+    velocity_m_s: float = Field(default=0.0, ge=-10.0, le=10.0)
+    """Speed along the line of sight, metres per second (positive: away from the
+    camera).  A moving layer is at ``depth_m + velocity_m_s * t`` at board time
+    ``t`` (the middle of each exposure), so a sweep sees it move from frame to
+    frame; its place among the layers (what it hides) stays that of power-on."""
     reflectance: float = Field(ge=0.0, le=1.0)
     """Fraction of the incident light returned to the camera."""
     transmittance: float = Field(default=0.0, ge=0.0, le=1.0)
@@ -350,6 +355,12 @@ class Scene(BaseModel):
         return Scene.scene_directory() / f"{text}.toml"
 
     # -- geometry ----------------------------------------------------------------
+
+    def layer_velocities(self) -> np.ndarray:
+        """(K,) float64 ndarray: each layer's speed, m/s, in the depth order of
+        :meth:`layer_returns`."""
+        order = sorted(range(len(self.layers)), key=lambda i: self.layers[i].depth_m)
+        return np.array([self.layers[i].velocity_m_s for i in order], dtype=np.float64)
 
     def layer_returns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-layer return amplitudes, layers sorted by depth.

@@ -162,6 +162,7 @@ class SensorModel:
         self.height = scene.height
         depth, gamma, covered = scene.layer_returns()
         self.depth_m = depth
+        self.velocity_m_s = scene.layer_velocities()
         self._gamma = gamma
         self._covered = covered
         k_count = depth.size
@@ -177,6 +178,7 @@ class SensorModel:
         *,
         frequency_index: int,
         exposure_number: int = 0,
+        time_s: float = 0.0,
     ) -> np.ndarray:
         """One raw frame: the four buckets at one modulation frequency.
 
@@ -191,6 +193,9 @@ class SensorModel:
         exposure_number : int, optional
             Count of earlier exposures at this request (>= 0); a re-triggered
             exposure passes a new number to get new noise.
+        time_s : float, optional
+            Board time of the middle of the exposure, seconds (>= 0): where the
+            scene's moving layers are (``Layer.velocity_m_s``).
 
         Returns
         -------
@@ -208,11 +213,14 @@ class SensorModel:
         check_integration(integration_time_us)
         check_count("frequency_index", frequency_index)
         check_count("exposure_number", exposure_number)
+        if not (math.isfinite(time_s) and time_s >= 0.0):
+            raise SettingError(f"time_s must be a finite number >= 0, got {time_s!r}")
         return self._render(
             float(frequency_hz),
             float(integration_time_us),
             int(frequency_index),
             int(exposure_number),
+            float(time_s),
         )
 
     def expected_counts(
@@ -361,13 +369,19 @@ class SensorModel:
             / s.gain_e_per_count
         )
 
+    def depth_at(self, time_s: float) -> np.ndarray:
+        """(K,) float64 ndarray: the layers' depths at board time ``time_s``, metres."""
+        if time_s == 0.0 or not self.velocity_m_s.any():
+            return self.depth_m
+        return self.depth_m + self.velocity_m_s * time_s
+
     def _mean_electrons(
-        self, frequency_hz: float, integration_time_us: float, n_buckets: int = BUCKETS
+        self, frequency_hz: float, integration_time_us: float, n_buckets: int = BUCKETS, *, time_s: float = 0.0
     ) -> np.ndarray:
         """(N, H*W) float64 mean photo-electrons of each bucket."""
         s = self.settings
         scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
-        phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_m
+        phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_at(time_s)
         h = complex(self.response.h(frequency_hz))
         base = 0.5 * s.modulation_depth**2 * scale
         # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
@@ -392,12 +406,13 @@ class SensorModel:
         integration_time_us: float,
         frequency_index: int,
         exposure_number: int,
+        time_s: float = 0.0,
     ) -> np.ndarray:
         s = self.settings
         rng = np.random.default_rng(
             [self.seed, frequency_index, exposure_number, round(integration_time_us * 1000)]
         )
-        electrons = rng.poisson(self._mean_electrons(frequency_hz, integration_time_us))
+        electrons = rng.poisson(self._mean_electrons(frequency_hz, integration_time_us, time_s=time_s))
         counts = electrons * (1.0 / s.gain_e_per_count)
         counts += s.offset_counts
         if s.read_noise_counts > 0.0:
