@@ -13,6 +13,13 @@ prints the fraction of pixels with more than one path for ``correlation=square``
 run, beside the board's hidden harmonic coefficients at a few frequencies, and
 the square wall sampled with 8 buckets (only 7, 9, ... alias; outside the wire
 protocol, so from the sensor's mean counts plus Gaussian noise).
+
+Scenes that are not K-sparse or not static (ideal sinusoid, full 160 x 120 frame,
+``max_components=3``, hidden h divided out): ``edges`` (mixed pixels on a box's
+outline: two returns each) and ``moving`` (a board walking away at 0.25 m/s over
+the right half).  It prints what the solver returns there, and the fraction of
+pixels whose residual exceeds the 99.9 % quantile of the noise alone (what a
+"no K-path model fits" flag would mark; the solver has no such flag yet).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from mpitof.calibration.capture import capture_target
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.emulator import make_board
 from mpitof.emulator.response import SystemResponse
+from mpitof.emulator.sensor import SensorModel
 from mpitof.emulator.waveform import CorrelationWaveform, bucket_phasor
 from mpitof.solver import decompose, phasors
 
@@ -89,6 +97,57 @@ def ghost_rate_eight_buckets(pixels: int, frequencies: int, seed: int) -> dict:
     return {"pixels": count.size, "ghost": float(np.mean(count > 1)), "histogram": np.bincount(count, minlength=6)[:6]}
 
 
+def scene_report(scene: str, seed: int, frequencies: int) -> dict:
+    """Capture ``scene`` through the driver (the board's clock moves moving layers),
+    decompose it with the hidden response divided out, and summarise by region."""
+    from scipy.stats import chi2
+
+    indices = list(range(1, frequencies + 1))
+    sweep = capture_target(f"emulator://{scene}?seed={seed}", indices, T_US)
+    z = phasors(sweep.raw)
+    sensor = SensorModel(scene, seed=seed)
+    sigma = math.sqrt(2.0) * sensor.noise_sigma(sweep.frequency_hz[0], T_US)
+    truth = SystemResponse.for_board(SERIAL).h(sweep.frequency_hz)
+    result = decompose(z, sweep.frequency_hz, max_components=3, noise_sigma=sigma, calibration=truth)
+    # Residual of a perfect fit: sigma^2 / 2 times chi-square with 2F degrees of freedom
+    # (E|n|^2 = sigma^2; the fit's own parameters only lower it, so the test is conservative).
+    dof = 2 * len(indices)
+    limit = chi2.ppf(0.999, dof) * sigma**2 / 2.0  # residuals are in the units of the raw z
+    misfit = np.asarray(result.residual) > limit
+    return {"result": result, "misfit": misfit, "sensor": sensor, "sweep": sweep}
+
+
+def print_scenes(seed: int, frequencies: int) -> None:
+    print(f"\nscenes that are not K-sparse or not static: sine, 160 x 120, {frequencies} frequencies, K <= 3")
+    r = scene_report("edges", seed, frequencies)
+    res, sensor = r["result"], r["sensor"]
+    _, gamma = sensor.true_components()
+    mixed = (gamma > 0).sum(axis=-1) == 2
+    count = np.asarray(res.count)
+    depth = np.asarray(res.depth)
+    two_right = mixed & (count == 2) & (np.abs(depth[..., 0] - 1.2) < 0.01) & (np.abs(depth[..., 1] - 3.0) < 0.01)
+    print(
+        f"edges: {int(mixed.sum())} mixed pixels; {100 * np.mean(count[mixed] == 2):.1f}% get 2 paths, "
+        f"{100 * np.mean(two_right[mixed]):.1f}% both within 1 cm (box 1.20 m, wall 3.00 m); "
+        f"pure pixels with 1 path: {100 * np.mean(count[~mixed] == 1):.1f}%; "
+        f"misfit (residual past the noise's 99.9%): mixed {100 * np.mean(r['misfit'][mixed]):.1f}%, "
+        f"pure {100 * np.mean(r['misfit'][~mixed]):.1f}%"
+    )
+    r = scene_report("moving", seed, frequencies)
+    res, sweep = r["result"], r["sweep"]
+    count = np.asarray(res.count)
+    near = np.asarray(res.depth)[..., 0]
+    right = np.zeros(count.shape, dtype=bool)
+    right[:, count.shape[1] // 2 :] = True
+    times = np.asarray(sweep.timestamp_s) if hasattr(sweep, "timestamp_s") else None
+    span = "" if times is None else f" (board moves {0.25 * (times.max() - times.min()):.2f} m during the sweep)"
+    hist = np.bincount(count[right].ravel(), minlength=4)[:4].tolist()
+    print(
+        f"moving: right half paths 0..3 {hist}, nearest depth median {np.nanmedian(near[right]):.3f} m{span}; "
+        f"misfit: right {100 * np.mean(r['misfit'][right]):.1f}%, still left half {100 * np.mean(r['misfit'][~right]):.1f}%"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pixels", type=int, default=2000)
@@ -120,6 +179,7 @@ def main() -> None:
     r = ghost_rate_eight_buckets(args.pixels, args.frequencies, args.seed)
     hist = " ".join(f"{v:4d}" for v in r["histogram"])
     print(f"square, 8 buckets (mean counts + Gaussian noise): {100 * r['ghost']:.1f}%  {hist}")
+    print_scenes(args.seed, args.frequencies)
 
 
 if __name__ == "__main__":
