@@ -43,7 +43,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 import mpitof
-from mpitof.constants import SENSOR_HEIGHT, SENSOR_WIDTH
+from mpitof.constants import SENSOR_HEIGHT, SENSOR_WIDTH, SPEED_OF_LIGHT_M_S
 from mpitof.emulator.overrides import describe, set_path
 from mpitof.emulator.sensor_settings import SensorSettings
 from mpitof.emulator.textmap import SUPPORTED_CHARACTERS, text_mask
@@ -172,6 +172,13 @@ class Layer(BaseModel):
     """The part of the field the layer covers: a named region or a :class:`Region`."""
     text: TextPattern | None = None
     """Optional lettering whose ink changes the reflectance inside the glyphs."""
+    interreflection: float = Field(default=0.0, ge=0.0, le=1.0)
+    """Light that reaches the camera from this layer after bouncing off the scene
+    around it (a concave corner's walls), as a fraction of the direct return.  It
+    arrives as a continuous spread of longer paths, not as one more depth."""
+    interreflection_length_m: float = Field(default=0.0, ge=0.0, le=100.0)
+    """Mean extra path of the interreflected light, metres: its density over the
+    extra path s is ``exp(-s / L) / L``."""
 
     @model_validator(mode="after")
     def _check_energy(self) -> Layer:
@@ -355,6 +362,23 @@ class Scene(BaseModel):
         return Scene.scene_directory() / f"{text}.toml"
 
     # -- geometry ----------------------------------------------------------------
+
+    def layer_spread(self, frequency_hz: np.ndarray) -> np.ndarray | None:
+        """(K, F) complex128 factor of each layer's return at each frequency, in the
+        depth order of :meth:`layer_returns`, or None when no layer interreflects.
+
+        A layer at depth d returns ``Gamma (exp(j w d) + beta * integral of
+        exp(-s/L)/L exp(j w (d + s)) ds)`` with ``w = 4 pi f / c``: the direct path
+        times ``1 + beta / (1 - j w L)`` (``beta``: ``interreflection``, ``L``:
+        ``interreflection_length_m``).
+        """
+        order = sorted(range(len(self.layers)), key=lambda i: self.layers[i].depth_m)
+        beta = np.array([self.layers[i].interreflection for i in order], dtype=np.float64)
+        if not beta.any():
+            return None
+        length = np.array([self.layers[i].interreflection_length_m for i in order], dtype=np.float64)
+        w = (4.0 * np.pi / SPEED_OF_LIGHT_M_S) * np.atleast_1d(np.asarray(frequency_hz, dtype=np.float64))
+        return 1.0 + beta[:, None] / (1.0 - 1j * np.outer(length, w))
 
     def layer_velocities(self) -> np.ndarray:
         """(K,) float64 ndarray: each layer's speed, m/s, in the depth order of

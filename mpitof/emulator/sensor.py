@@ -167,7 +167,11 @@ class SensorModel:
         self._covered = covered
         k_count = depth.size
         self._gamma_flat = np.ascontiguousarray(gamma.reshape(k_count, -1))
-        self._dc_relative = gamma.sum(axis=0).reshape(-1) + scene.ambient
+        spread = scene.layer_spread(np.zeros(1))
+        if spread is None:
+            self._dc_relative = gamma.sum(axis=0).reshape(-1) + scene.ambient
+        else:  # interreflected light adds to the level: 1 + beta of each return
+            self._dc_relative = np.tensordot(spread[:, 0].real, gamma, axes=1).reshape(-1) + scene.ambient
 
     # -- public API ----------------------------------------------------------------
 
@@ -321,6 +325,9 @@ class SensorModel:
             check_frequency(value)
         check_integration(integration_time_us)
         steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(self.depth_m, f))
+        spread = self.scene.layer_spread(f)
+        if spread is not None:
+            steering *= spread
         z = self._gamma_flat.T @ steering  # (H*W, F)
         z *= self._phasor_scale(float(integration_time_us))
         if with_response:
@@ -375,6 +382,12 @@ class SensorModel:
             return self.depth_m
         return self.depth_m + self.velocity_m_s * time_s
 
+    def _returns(self, phase: np.ndarray, frequency_hz: float) -> np.ndarray:
+        """(K,) complex phasor of each layer's unit return at ``frequency_hz``."""
+        steering = np.exp(1j * phase)
+        spread = self.scene.layer_spread(np.array([frequency_hz]))
+        return steering if spread is None else steering * spread[:, 0]
+
     def _mean_electrons(
         self, frequency_hz: float, integration_time_us: float, n_buckets: int = BUCKETS, *, time_s: float = 0.0
     ) -> np.ndarray:
@@ -386,14 +399,14 @@ class SensorModel:
         base = 0.5 * s.modulation_depth**2 * scale
         # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
         # the sinusoid only m = 1, h * sum_k Gamma_k exp(j phase_k), is rendered.
-        terms = [(1, (base * h) * (np.exp(1j * phase) @ self._gamma_flat))]
+        terms = [(1, (base * h) * (self._returns(phase, frequency_hz) @ self._gamma_flat))]
         orders = self.waveform.harmonics()
         if orders.size > 1:
             coefficients = self.waveform.coefficients(frequency_hz)
             rotation = h / abs(h) if h != 0 else 1.0
             for m, c in zip(orders[1:], coefficients[1:], strict=True):
                 gain = base * abs(h) * rotation ** int(m) * c
-                terms.append((int(m), gain * (np.exp(1j * m * phase) @ self._gamma_flat)))
+                terms.append((int(m), gain * (self._returns(m * phase, m * frequency_hz) @ self._gamma_flat)))
         electrons = sample_buckets(scale * self._dc_relative, terms, n_buckets)
         # |sum of terms| < dc always (s0 <= 1, c(f) <= 1, a triangle's peak is
         # pi^2/8 of its fundamental); guard the last ulp for Poisson.
