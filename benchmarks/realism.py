@@ -16,8 +16,9 @@ protocol, so from the sensor's mean counts plus Gaussian noise).
 
 Scenes that are not K-sparse or not static (ideal sinusoid, full 160 x 120 frame,
 ``max_components=3``, hidden h divided out): ``edges`` (mixed pixels on a box's
-outline: two returns each) and ``moving`` (a board walking away at 0.25 m/s over
-the right half).  It prints what the solver returns there, and the fraction of
+outline: two returns each), ``moving`` (a board walking away at 0.25 m/s over
+the right half) and ``corner`` (each pixel's direct return plus a continuous
+spread of interreflections).  It prints what the solver returns there, and the fraction of
 pixels whose residual exceeds the 99.9 % quantile of the noise alone (what a
 "no K-path model fits" flag would mark; the solver has no such flag yet).
 """
@@ -145,6 +146,21 @@ def print_scenes(seed: int, frequencies: int) -> None:
     print(
         f"moving: right half paths 0..3 {hist}, nearest depth median {np.nanmedian(near[right]):.3f} m{span}; "
         f"misfit: right {100 * np.mean(r['misfit'][right]):.1f}%, still left half {100 * np.mean(r['misfit'][~right]):.1f}%"
+    )
+    r = scene_report("corner", seed, frequencies)
+    res, sensor = r["result"], r["sensor"]
+    direct, _ = sensor.true_components()
+    direct = np.nanmin(direct, axis=-1)
+    count = np.asarray(res.count)
+    near = np.asarray(res.depth)[..., 0]
+    err = np.abs(near - direct)
+    middle = np.zeros(count.shape, dtype=bool)
+    middle[:, 60:100] = True  # the strips nearest the edge (interreflection 0.27-0.36)
+    hist = np.bincount(count.ravel(), minlength=4)[:4].tolist()
+    print(
+        f"corner: paths 0..3 {hist}; nearest path within 1 cm of the direct return: "
+        f"{100 * np.mean(err < 0.01):.1f}% (near the edge {100 * np.mean(err[middle] < 0.01):.1f}%), "
+        f"median error {1000 * np.nanmedian(err):.1f} mm; misfit {100 * np.mean(r['misfit']):.1f}%"
     )
 
 
