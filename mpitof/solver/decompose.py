@@ -309,6 +309,9 @@ class _Output:
         depth = grid.depth_from_theta(theta)
         var = inverse_diagonal(res.hessian)  # (K, A), of theta
         std = np.sqrt(0.5 * res.sigma2[None, :] * var) * grid.metres_per_radian
+        # An ill-posed path's std is huge, not infinite: it stays finite in the
+        # output dtype too.
+        std = np.minimum(std, np.finfo(self.dtype).max)
         depth = np.where(present, depth, np.nan)
         order = np.argsort(np.where(present, depth, np.inf), axis=0, kind="stable")
         cols = np.arange(theta.shape[1])[None, :]

@@ -52,8 +52,10 @@ def strongest_peak(
     mid = np.sqrt(power[rix, peak])
     right = np.sqrt(power[rix, (peak + 1) % length])
     curv = left - 2.0 * mid + right
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = np.where(curv < 0.0, 0.5 * (left - right) / curv, 0.0)
+    # The parabola's vertex where it opens downwards; a flat or upward top
+    # (ties, a zero residual) stays on the peak bin.
+    down = curv < 0.0
+    offset = np.where(down, 0.5 * (left - right) / np.where(down, curv, -1.0), 0.0)
     offset = np.clip(offset, -0.5, 0.5)
     phi = (2.0 * math.pi / length) * (peak + offset)
     theta: NDArray[np.float64] = np.mod(phi, 2.0 * math.pi) / model.grid.step

@@ -44,6 +44,9 @@ ALIAS_MARGIN_RAYLEIGH = 0.05
 _LAMBDA_START = 1e-3
 _LAMBDA_MIN = 1e-9
 _LAMBDA_GIVE_UP = 1e8
+#: Bound on the entries of a solve for a step (radians; any step is then
+#: capped to MAX_STEP_RAYLEIGH): keeps a singular system's solve finite.
+_STEP_LIMIT = 1e150
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,10 +197,11 @@ def refine(
         damped = hess.copy()
         for i in range(k):
             damped[i, i] += lam * np.maximum(np.abs(diag[i]), floor)
-        # With as many paths as the samples allow the system can be so
-        # ill-posed that the solve overflows: such a pixel stops (see ``wild``).
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            step = solve_hermitian(damped, grad)
+        # With as many paths as the samples allow the system can be singular to
+        # working precision: the solve is held finite (a step is capped below
+        # and only taken if it lowers the residual), and a pixel whose step is
+        # still not finite (non-finite normal equations) stops (see ``wild``).
+        step = solve_hermitian(damped, grad, limit=_STEP_LIMIT)
         lost = ~np.all(np.isfinite(step), axis=0)
         step[:, lost] = 0.0
         big = np.max(np.abs(step), axis=0)

@@ -14,6 +14,9 @@ import numpy as np
 
 #: Relative floor of a Cholesky pivot (relative to the largest diagonal entry).
 PIVOT_RTOL = 1e-13
+#: Largest magnitude of an entry of an inverse factor (its square, summed over
+#: up to 255 rows, stays inside the float range).
+INVERSE_ENTRY_CAP = 1e150
 
 
 def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
@@ -68,7 +71,7 @@ def cholesky(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
     return low
 
 
-def cho_solve(low: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cho_solve(low: np.ndarray, b: np.ndarray, *, limit: float | None = None) -> np.ndarray:
     """Solve ``(l l^H) x = b`` for a stack of Cholesky factors.
 
     Parameters
@@ -77,6 +80,12 @@ def cho_solve(low: np.ndarray, b: np.ndarray) -> np.ndarray:
         Factors from :func:`cholesky`.
     b : (K, P) or (K, R, P) ndarray
         Right-hand sides.
+    limit : float, optional
+        Hold every intermediate and final entry to ``|x| <= limit``.  For a
+        search direction (the caller bounds the step and only accepts one that
+        lowers its objective): the solve of a system that is singular to
+        working precision then stays finite, where the substitutions would
+        otherwise grow past the float range.  None (default): exact.
 
     Returns
     -------
@@ -91,17 +100,31 @@ def cho_solve(low: np.ndarray, b: np.ndarray) -> np.ndarray:
         t = rhs[i].astype(dtype, copy=True)
         for m in range(i):
             t -= low[i, m] * y[m]
-        y[i] = t / low[i, i]
+        y[i] = _held(t / low[i, i], limit)
     x = np.empty_like(y)
     for i in range(k - 1, -1, -1):
         t = y[i].copy()
         for m in range(i + 1, k):
             t -= np.conj(low[m, i]) * x[m]
-        x[i] = t / low[i, i].real
+        x[i] = _held(t / low[i, i].real, limit)
     return x[:, 0, :] if vec else x
 
 
-def solve_hermitian(a: np.ndarray, b: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
+def _held(t: np.ndarray, limit: float | None) -> np.ndarray:
+    """``t`` with every entry's magnitude held to ``limit`` (phase kept)."""
+    if limit is None:
+        return t
+    mag = np.abs(t)
+    over = mag > limit
+    if not np.any(over):
+        return t
+    held: np.ndarray = np.where(over, t * (limit / np.where(over, mag, 1.0)), t)
+    return held
+
+
+def solve_hermitian(
+    a: np.ndarray, b: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL, limit: float | None = None
+) -> np.ndarray:
     """Solve ``a x = b`` for a stack of Hermitian positive semi-definite matrices.
 
     Parameters
@@ -110,12 +133,14 @@ def solve_hermitian(a: np.ndarray, b: np.ndarray, *, pivot_rtol: float = PIVOT_R
     b : (K, P) or (K, R, P) ndarray
     pivot_rtol : float, optional
         See :func:`cholesky`.
+    limit : float, optional
+        See :func:`cho_solve`.
 
     Returns
     -------
     x : ndarray, shape of ``b``
     """
-    return cho_solve(cholesky(a, pivot_rtol=pivot_rtol), b)
+    return cho_solve(cholesky(a, pivot_rtol=pivot_rtol), b, limit=limit)
 
 
 def inverse_diagonal(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.ndarray:
@@ -131,14 +156,32 @@ def inverse_diagonal(a: np.ndarray, *, pivot_rtol: float = PIVOT_RTOL) -> np.nda
     -------
     d : (K, P) float64 ndarray
         ``(a^-1)[i, i]``, >= 0 and finite: a nearly singular matrix (as many
-        paths as the samples allow) gives at most the float range's largest value.
+        paths as the samples allow) gives a huge value, at most
+        ``K * INVERSE_ENTRY_CAP**2``, never inf or NaN.
+
+    Notes
+    -----
+    With ``a = l l^H``, ``(a^-1)[i, i] = sum_j |(l^-1)[j, i]|^2``: the columns of
+    ``l^-1`` come from one forward substitution, no back substitution and no
+    full inverse.  Each entry of ``l^-1`` is held to ``INVERSE_ENTRY_CAP`` so
+    that neither the substitution nor the sum of squares leaves the float range
+    (the factors' pivots are floored, so only a matrix that is singular to
+    working precision gets there).
     """
     k = a.shape[0]
     low = cholesky(a, pivot_rtol=pivot_rtol)
-    eye = np.zeros((k, k, a.shape[2]), dtype=a.dtype)
+    # Row i of l^-1 (pixel-last): inv[i][j] for j <= i.
+    inv: list[list[np.ndarray]] = []
     for i in range(k):
-        eye[i, i] = 1.0
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        inv = cho_solve(low, eye)
-    big = np.finfo(np.float64).max
-    return np.stack([np.nan_to_num(np.abs(inv[i, i].real), nan=big, posinf=big) for i in range(k)])
+        row = []
+        for j in range(i + 1):
+            t = np.where(i == j, 1.0, 0.0) - sum(
+                (low[i, m] * inv[m][j] for m in range(j, i)), np.zeros(a.shape[2], dtype=low.dtype)
+            )
+            row.append(_held(t / low[i, i].real, INVERSE_ENTRY_CAP))
+        inv.append(row)
+    out = np.zeros((k, a.shape[2]))
+    for i in range(k):
+        for j in range(i, k):
+            out[i] += np.abs(inv[j][i]) ** 2
+    return out
