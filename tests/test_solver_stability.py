@@ -162,3 +162,18 @@ def test_random_small_scenes_keep_every_promise(
     else:
         z = paths(depths, amps, 8) + noise((8, F.size), rng, sigma)
     check(decompose(z, F, k, noise_sigma=sigma if known else None), k)
+
+
+@pytest.mark.parametrize("k", [1, 3, 8])
+def test_noise_far_below_the_signal_is_estimated_not_rounded_away(k: int) -> None:
+    """Noise 1e-9 of the signal: the residual ``||z||^2 - b^H a`` is all rounding
+    there; the solver sums it directly, so the noise estimate and depth_std are
+    the data's, not 0.  (With K > 1 some pixels take a spurious path at this
+    SNR: the refinement's own steps work at the rounding of the energy.)"""
+    rng = np.random.default_rng(k)
+    z = paths([3.0], [1.0], 30) + noise((30, F.size), rng, 1e-9)
+    res = decompose(z, F, k, noise_sigma=None)
+    check(res, k)
+    assert np.all(res.noise_sigma > 0.0)
+    if k == 1:
+        np.testing.assert_allclose(np.median(res.noise_sigma), 1e-9, rtol=0.2)

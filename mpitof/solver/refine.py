@@ -47,6 +47,9 @@ _LAMBDA_GIVE_UP = 1e8
 #: Bound on the entries of a solve for a step (radians; any step is then
 #: capped to MAX_STEP_RAYLEIGH): keeps a singular system's solve finite.
 _STEP_LIMIT = 1e150
+#: Below this fraction of the pixel's energy the residual ``||z||^2 - b^H a``
+#: has lost most of its digits to cancellation: it is summed directly.
+RESIDUAL_RECOMPUTE = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,7 +267,7 @@ def refine(
     result = Refined(
         theta=out_theta,
         a=out_a,
-        residual=out_res,
+        residual=_exact_residual(model, block, out_theta, out_a, out_res),
         hessian=out_h,
         gram=out_gram,
         iterations=out_iter,
@@ -274,6 +277,27 @@ def refine(
     if aliases and not model.grid.exact_aliases:
         result = _settle_aliases(model, block, result, noise, max_iter)
     return result
+
+
+def _exact_residual(
+    model: SweepModel, block: Block, theta: np.ndarray, a: np.ndarray, residual: np.ndarray
+) -> np.ndarray:
+    """``residual`` with the pixels whose value is within ``RESIDUAL_RECOMPUTE`` of
+    their energy summed directly as ``sum w2 |z - E a|^2``.
+
+    The fit's residual is the difference ``||z||^2 - b^H a``, exact to about
+    1e-16 of the energy: at a high SNR (noise 1e-9 of the signal) that is
+    rounding, even negative, and a noise level estimated from it would be 0.
+    """
+    low = np.flatnonzero(residual < RESIDUAL_RECOMPUTE * block.energy)
+    if low.size == 0:
+        return residual
+    r = model.residual_vectors(block.take(low), theta[:, low], a[:, low])
+    out = residual.copy()
+    out[low] = np.einsum("wa,wa,w->a", r.real, r.real, model.w2) + np.einsum(
+        "wa,wa,w->a", r.imag, r.imag, model.w2
+    )
+    return out
 
 
 def _settle_aliases(
