@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mpitof.constants import BASE_FREQUENCY_HZ, SPEED_OF_LIGHT_M_S
-from mpitof.solver import Decomposition, decompose
+from mpitof.solver import Decomposition, FrequencyGrid, decompose
+from mpitof.solver.model import SweepModel
 from mpitof.solver.smallsolve import inverse_diagonal, solve_hermitian
 
 F = np.arange(1, 78) * BASE_FREQUENCY_HZ
@@ -177,3 +178,20 @@ def test_noise_far_below_the_signal_is_estimated_not_rounded_away(k: int) -> Non
     assert np.all(res.noise_sigma > 0.0)
     if k == 1:
         np.testing.assert_allclose(np.median(res.noise_sigma), 1e-9, rtol=0.2)
+
+
+def test_gram_lookup_of_no_pixels_is_empty() -> None:
+    """A stage at which every pixel stopped asks the Gram table about no pixel."""
+    model = SweepModel(FrequencyGrid.from_frequencies(F))
+    assert model.gram_pairs(np.zeros((3, 0))).shape == (3, 3, 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", [2, 5, 8])
+def test_omp_baseline_on_harmonic_ghosts(k: int) -> None:
+    """``method="omp"`` with the noise unknown: a stage at which every pixel stops
+    left a zero-pixel Gram lookup, which raised instead of returning nothing."""
+    rng = np.random.default_rng(30 + k)
+    z = ghosts([0.30, 3.68, 8.07], [1.0, 0.7, 0.5], 40, rng)
+    for sigma in (0.1, None):
+        check(decompose(z, F, k, method="omp", noise_sigma=sigma), k)

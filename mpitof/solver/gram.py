@@ -64,7 +64,8 @@ class GramTable:
         pos = (diff - start) / spacing
         node = np.rint(pos)
         last = moments.shape[1] - 1
-        if np.any(~np.isfinite(node)) or node.min() < 0 or node.max() > last:
+        # initial=: a chunk with no pixel left (all stopped) is a valid, empty call.
+        if np.any(~np.isfinite(node)) or node.min(initial=0) < 0 or node.max(initial=0) > last:
             return None
         eps = (pos - node) * spacing
         idx = node.astype(np.intp)
