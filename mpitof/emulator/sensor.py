@@ -84,6 +84,7 @@ from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor_settings import (
     SensorSettings,
+    check_buckets,
     check_count,
     check_frequency,
     check_integration,
@@ -183,8 +184,10 @@ class SensorModel:
         frequency_index: int,
         exposure_number: int = 0,
         time_s: float = 0.0,
+        phase_shift_rad: float = 0.0,
+        n_buckets: int = BUCKETS,
     ) -> np.ndarray:
-        """One raw frame: the four buckets at one modulation frequency.
+        """One raw frame: the N buckets at one modulation frequency.
 
         Parameters
         ----------
@@ -200,10 +203,18 @@ class SensorModel:
         time_s : float, optional
             Board time of the middle of the exposure, seconds (>= 0): where the
             scene's moving layers are (``Layer.velocity_m_s``).
+        phase_shift_rad : float, optional
+            Delay of the illumination against the reference, as a phase of the
+            fundamental (finite): it adds to every path's phase as a longer path
+            would, ``m`` times to harmonic ``m``.  The board sets it in steps of
+            its PLL's VCO (``docs/protocol.md``); 0 by default.
+        n_buckets : int, optional
+            Buckets per period, sampled at ``2 pi q / N`` (4 by default, the
+            board's ``N``; see :mod:`mpitof.emulator.waveform`).
 
         Returns
         -------
-        buckets : (4, height, width) uint16 ndarray
+        buckets : (N, height, width) uint16 ndarray
             Counts ``m_q``, saturating at 65535 (see module Notes).  The noise is
             drawn from ``default_rng([seed, frequency_index, exposure_number,
             round(integration_time_us * 1000)])``.
@@ -219,12 +230,17 @@ class SensorModel:
         check_count("exposure_number", exposure_number)
         if not (math.isfinite(time_s) and time_s >= 0.0):
             raise SettingError(f"time_s must be a finite number >= 0, got {time_s!r}")
+        if not math.isfinite(phase_shift_rad):
+            raise SettingError(f"phase_shift_rad must be a finite number, got {phase_shift_rad!r}")
+        check_buckets(n_buckets)
         return self._render(
             float(frequency_hz),
             float(integration_time_us),
             int(frequency_index),
             int(exposure_number),
             float(time_s),
+            phase_shift_rad=float(phase_shift_rad),
+            n_buckets=int(n_buckets),
         )
 
     def expected_counts(
@@ -389,12 +405,20 @@ class SensorModel:
         return steering if spread is None else steering * spread[:, 0]
 
     def _mean_electrons(
-        self, frequency_hz: float, integration_time_us: float, n_buckets: int = BUCKETS, *, time_s: float = 0.0
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        n_buckets: int = BUCKETS,
+        *,
+        time_s: float = 0.0,
+        phase_shift_rad: float = 0.0,
     ) -> np.ndarray:
         """(N, H*W) float64 mean photo-electrons of each bucket."""
         s = self.settings
         scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
         phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_at(time_s)
+        if phase_shift_rad != 0.0:
+            phase = phase + phase_shift_rad
         h = complex(self.response.h(frequency_hz))
         base = 0.5 * s.modulation_depth**2 * scale
         # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
@@ -420,17 +444,23 @@ class SensorModel:
         frequency_index: int,
         exposure_number: int,
         time_s: float = 0.0,
+        *,
+        phase_shift_rad: float = 0.0,
+        n_buckets: int = BUCKETS,
     ) -> np.ndarray:
         s = self.settings
         rng = np.random.default_rng(
             [self.seed, frequency_index, exposure_number, round(integration_time_us * 1000)]
         )
-        electrons = rng.poisson(self._mean_electrons(frequency_hz, integration_time_us, time_s=time_s))
+        mean = self._mean_electrons(
+            frequency_hz, integration_time_us, n_buckets, time_s=time_s, phase_shift_rad=phase_shift_rad
+        )
+        electrons = rng.poisson(mean)
         counts = electrons * (1.0 / s.gain_e_per_count)
         counts += s.offset_counts
         if s.read_noise_counts > 0.0:
             counts += rng.normal(0.0, s.read_noise_counts, size=counts.shape)
         np.rint(counts, out=counts)
         np.clip(counts, 0.0, ADC_MAX_COUNTS, out=counts)
-        return counts.astype(np.uint16).reshape(BUCKETS, self.height, self.width)
+        return counts.astype(np.uint16).reshape(n_buckets, self.height, self.width)
 

@@ -74,3 +74,9 @@ def check_count(name: str, value: int) -> None:
     """Raise SettingError unless ``value`` is an integer >= 0."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         raise SettingError(f"{name} must be an integer >= 0, got {value!r}")
+
+
+def check_buckets(n_buckets: int) -> None:
+    """Raise SettingError unless ``n_buckets`` is an integer >= 3 (the sampling needs three)."""
+    if isinstance(n_buckets, bool) or not isinstance(n_buckets, (int, np.integer)) or n_buckets < 3:
+        raise SettingError(f"n_buckets must be an integer >= 3, got {n_buckets!r}")
