@@ -31,75 +31,54 @@ The count is
 with ``o = offset_counts``, ``g = gain_e_per_count`` and ``sigma_r =
 read_noise_counts``.
 
-**Correlation waveform.**  The cosine is the ideal sinusoidal correlation (the
-default).  With a :class:`~mpitof.emulator.waveform.CorrelationWaveform` of
-``correlation="square"`` each bucket also samples the odd harmonics ``m`` of the
-band-limited triangle, ``c_m(f) cos(q m pi/2 + m psi_k)`` relative to the cosine;
-4-bucket sampling then folds 3, 7, ... into ``z`` as ``exp(-j m psi)`` and 5, 9, ...
-as ``exp(+j m psi)`` (Notes of :mod:`mpitof.emulator.waveform`).
+**Correlation waveform.**  The cosine is the ideal sinusoid (the default).  With a
+square :class:`~mpitof.emulator.waveform.CorrelationWaveform` each bucket also
+samples the odd harmonics ``m``, ``c_m(f) cos(q m pi/2 + m psi_k)`` relative to the
+cosine, which N-bucket sampling folds into ``z`` (:mod:`mpitof.emulator.waveform`).
 
-**Bucket phase sign.**  Write ``psi_k = 4 pi f d_k / c0 + phi_sys(f)`` and
-``A_k = r t (s0^2/2) Gamma_k c(f)``.  With the ``+ q pi/2`` sign above,
-``cos(0 + psi) = cos psi``, ``cos(pi/2 + psi) = -sin psi``, ``cos(pi + psi) = -cos psi``
-and ``cos(3pi/2 + psi) = sin psi``, so the DC cancels in the differences and
+**The phasor.**  The ``+ q pi/2`` sign makes the mean phasor in counts
+``z = (m0 - m2) + j (m3 - m1) = kappa h(f) sum_k Gamma_k exp(+j 4 pi f d_k / c0)``,
+with ``kappa = r t s0^2 / g`` (:meth:`SensorModel.phasor_scale`): the project's
+phasor convention (paper eq. 4 and 8).  The derivation, and that of its noise
+(:meth:`SensorModel.noise_sigma`), are in the Notes of :mod:`mpitof.emulator.render`.
 
-.. math::
+**The real board.**  A :class:`~mpitof.emulator.fixed_pattern.FixedPattern` adds
+each pixel's delay (and its drift with the board temperature), gain, offset and tap
+mismatch (the formulas, and the tap leak they put in ``z``, are in its module
+Notes); an :class:`~mpitof.emulator.adc.AdcCurve` bends the counts above
+:data:`ADC_LINEAR_LIMIT_COUNTS` before rounding.  Without them (the defaults) every
+frame is as described above, bit for bit.
 
-    (\\lambda_0 - \\lambda_2) + j(\\lambda_3 - \\lambda_1)
-      = \\sum_k 2 A_k (\\cos\\psi_k + j \\sin\\psi_k)
-      = r\\,t\\,s_0^2\\; h(f) \\sum_k \\Gamma_k\\, e^{+j 4\\pi f d_k / c_0}.
-
-In counts the mean phasor ``z = (m0 - m2) + j (m3 - m1)`` is therefore
-``kappa h(f) sum_k Gamma_k exp(+j 4 pi f d_k / c0)`` with the positive scale
-``kappa = r t s0^2 / g`` (:meth:`SensorModel.phasor_scale`), exactly the project's
-phasor convention (paper eq. 4 and 8).  A ``- q pi/2`` sign would conjugate it.
-
-**Noise of the phasor.**  ``m0 - m2`` and ``m3 - m1`` use disjoint buckets, so their
-noises are independent, with equal variance
-``(lambda_0 + lambda_2) / g^2 + 2 sigma_r^2 + 2/12`` counts², where
-``lambda_0 + lambda_2 = 2 r t (sum_k Gamma_k + b)`` does not depend on the
-frequency and ``1/12`` is the rounding variance of each bucket.
-
-**Defaults.**  ``signal_rate_e_per_s = 5.6e6``, ``gain_e_per_count = 6``,
-``offset_counts = 1000``, ``read_noise_counts = 4``, ``modulation_depth = 1``.  At the
-paper's 47 ms the brightest pixel of the paper scene peaks near 47,000 counts (about
-72 % of the range, nothing saturates) and its weakest return, the wall's lettering
-seen through both sheets, keeps a per-frequency SNR ``|a|^2 / E|n|^2`` above 26 dB
-at 61 MHz.  The ADC range (65535 counts x 6 e-/count = 393,000 e-) is taken to be
-below the pixel's full well, so the ADC is what saturates: from about 1.4 times the
-paper's integration time (66 ms) the brightest buckets of the paper scene reach 65535.
+**Defaults** and the reasons for them: :class:`~mpitof.emulator.sensor_settings.SensorSettings`.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from mpitof.constants import (
-    BUCKETS,
-    SPEED_OF_LIGHT_M_S,
-)
+from mpitof.constants import BUCKETS
+from mpitof.emulator.adc import ADC_LINEAR_LIMIT_COUNTS, ADC_MAX_COUNTS, AdcCurve
+from mpitof.emulator.fixed_pattern import FixedPattern
+from mpitof.emulator.render import SceneReturns, digitize, mean_electrons, phasor_noise_variance, scene_phasors
 from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor_settings import (
     SensorSettings,
-    check_buckets,
     check_count,
+    check_exposure,
     check_frequency,
     check_integration,
+    check_request,
+    check_temperature,
 )
-from mpitof.emulator.waveform import CorrelationWaveform, sample_buckets
+from mpitof.emulator.waveform import CorrelationWaveform
 from mpitof.errors import SettingError
 
-__all__ = ["ADC_MAX_COUNTS", "SensorModel", "SensorSettings"]
-
-#: Largest value of the 16-bit ADC.
-ADC_MAX_COUNTS = 65535
+__all__ = ["ADC_LINEAR_LIMIT_COUNTS", "ADC_MAX_COUNTS", "SensorModel", "SensorSettings"]
 
 
 class SensorModel:
-    """Turns a scene into raw 4-bucket frames of 16-bit counts.
+    """Turns a scene into raw N-bucket frames of 16-bit counts.
 
     Parameters
     ----------
@@ -122,6 +101,13 @@ class SensorModel:
         ``correlation=square`` passes ``CorrelationWaveform.for_board(serial,
         "square")``, whose harmonics every bucket samples
         (:mod:`mpitof.emulator.waveform`).
+    fixed_pattern : FixedPattern, optional
+        Per-pixel delay, gain, offset and tap mismatch and the delay's thermal
+        drift (the board's, like ``response``); ``FixedPattern.none()`` by default.
+        The real board passes ``FixedPattern.for_board(serial, height, width)``.
+    adc : AdcCurve, optional
+        Non-linearity of the ADC near full scale; None (default) for a linear ADC.
+        The real board passes ``AdcCurve.for_board(serial)``.
 
     Attributes
     ----------
@@ -131,13 +117,16 @@ class SensorModel:
     response : SystemResponse
     settings : SensorSettings
     waveform : CorrelationWaveform
+    fixed_pattern : FixedPattern
+    adc : AdcCurve or None
     depth_m : (K,) float64 ndarray
         Layer depths, ascending.
 
     Raises
     ------
     SettingError
-        If ``seed`` is negative or not an integer.
+        If ``seed`` is negative or not an integer, or the fixed pattern's maps do
+        not match the frame.
     ConfigError
         If ``scene`` names a scene file that cannot be loaded.
     """
@@ -150,6 +139,8 @@ class SensorModel:
         response: SystemResponse | None = None,
         settings: SensorSettings | None = None,
         waveform: CorrelationWaveform | None = None,
+        fixed_pattern: FixedPattern | None = None,
+        adc: AdcCurve | None = None,
     ) -> None:
         if isinstance(scene, str):
             scene = Scene.load(scene)
@@ -159,20 +150,14 @@ class SensorModel:
         self.response: SystemResponse = response or SystemResponse()
         self.settings: SensorSettings = settings or scene.sensor or SensorSettings()
         self.waveform: CorrelationWaveform = waveform or CorrelationWaveform()
+        self.fixed_pattern: FixedPattern = fixed_pattern or FixedPattern.none()
+        self.fixed_pattern.check_shape(scene.height, scene.width)
+        self.adc: AdcCurve | None = None if adc is None or adc.linear else adc
         self.width = scene.width
         self.height = scene.height
-        depth, gamma, covered = scene.layer_returns()
-        self.depth_m = depth
-        self.velocity_m_s = scene.layer_velocities()
-        self._gamma = gamma
-        self._covered = covered
-        k_count = depth.size
-        self._gamma_flat = np.ascontiguousarray(gamma.reshape(k_count, -1))
-        spread = scene.layer_spread(np.zeros(1))
-        if spread is None:
-            self._dc_relative = gamma.sum(axis=0).reshape(-1) + scene.ambient
-        else:  # interreflected light adds to the level: 1 + beta of each return
-            self._dc_relative = np.tensordot(spread[:, 0].real, gamma, axes=1).reshape(-1) + scene.ambient
+        self._returns = SceneReturns.of(scene)
+        self.depth_m = self._returns.depth_m
+        self.velocity_m_s = self._returns.velocity_m_s
 
     # -- public API ----------------------------------------------------------------
 
@@ -186,6 +171,7 @@ class SensorModel:
         time_s: float = 0.0,
         phase_shift_rad: float = 0.0,
         n_buckets: int = BUCKETS,
+        temperature_c: float | None = None,
     ) -> np.ndarray:
         """One raw frame: the N buckets at one modulation frequency.
 
@@ -211,6 +197,10 @@ class SensorModel:
         n_buckets : int, optional
             Buckets per period, sampled at ``2 pi q / N`` (4 by default, the
             board's ``N``; see :mod:`mpitof.emulator.waveform`).
+        temperature_c : float, optional
+            Board temperature during the exposure, degrees C in [-60, 150]: the
+            fixed pattern's delay drifts by ``alpha (T - 30)``.  None (default)
+            is 30 C, no drift; without a fixed pattern it changes nothing.
 
         Returns
         -------
@@ -224,27 +214,30 @@ class SensorModel:
         SettingError
             If an argument is out of its range.
         """
-        check_frequency(frequency_hz)
-        check_integration(integration_time_us)
-        check_count("frequency_index", frequency_index)
-        check_count("exposure_number", exposure_number)
-        if not (math.isfinite(time_s) and time_s >= 0.0):
-            raise SettingError(f"time_s must be a finite number >= 0, got {time_s!r}")
-        if not math.isfinite(phase_shift_rad):
-            raise SettingError(f"phase_shift_rad must be a finite number, got {phase_shift_rad!r}")
-        check_buckets(n_buckets)
-        return self._render(
-            float(frequency_hz),
-            float(integration_time_us),
-            int(frequency_index),
-            int(exposure_number),
-            float(time_s),
-            phase_shift_rad=float(phase_shift_rad),
-            n_buckets=int(n_buckets),
+        check_request(frequency_hz, integration_time_us, n_buckets, temperature_c)
+        check_exposure(frequency_index, exposure_number, time_s, phase_shift_rad)
+        integration_us = float(integration_time_us)
+        rng = np.random.default_rng(
+            [self.seed, int(frequency_index), int(exposure_number), round(integration_us * 1000)]
         )
+        mean = self._mean_electrons(
+            float(frequency_hz),
+            integration_us,
+            int(n_buckets),
+            time_s=float(time_s),
+            phase_shift_rad=float(phase_shift_rad),
+            temperature_c=None if temperature_c is None else float(temperature_c),
+        )
+        counts = digitize(rng, mean, self.settings, self.fixed_pattern, self.adc)
+        return counts.astype(np.uint16).reshape(int(n_buckets), self.height, self.width)
 
     def expected_counts(
-        self, frequency_hz: float, integration_time_us: float, *, n_buckets: int = BUCKETS
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        *,
+        n_buckets: int = BUCKETS,
+        temperature_c: float | None = None,
     ) -> np.ndarray:
         """Noise-free mean of :meth:`render`.
 
@@ -258,22 +251,32 @@ class SensorModel:
             Buckets per period, sampled at phase offsets ``2 pi q / N`` (default 4,
             what the board sends; other N serve the study of aliasing,
             :mod:`mpitof.emulator.waveform`).
+        temperature_c : float, optional
+            Board temperature, degrees C in [-60, 150] (None: 30 C), as in
+            :meth:`render`.
 
         Returns
         -------
         counts : (N, height, width) float64 ndarray
-            ``offset + lambda_q / gain``, before rounding and before saturation (a
-            value above 65535 shows how far over range the request is).
+            ``offset + lambda_q / gain``, with everything the board adds: the
+            fixed pattern (its delay, gain, offset and tap mismatch) and the ADC
+            curve, taken at the noise-free level (the curvature moves the mean of
+            a noisy bucket by well under a count).  Before rounding and before
+            saturation: a value above 65535 shows how far over range the request is.
 
         Raises
         ------
         SettingError
             If an argument is out of its range.
         """
-        check_frequency(frequency_hz)
-        check_integration(integration_time_us)
-        electrons = self._mean_electrons(float(frequency_hz), float(integration_time_us), n_buckets)
+        check_request(frequency_hz, integration_time_us, n_buckets, temperature_c)
+        electrons = self._mean_electrons(
+            float(frequency_hz), float(integration_time_us), int(n_buckets), temperature_c=temperature_c
+        )
         counts = self.settings.offset_counts + electrons / self.settings.gain_e_per_count
+        self.fixed_pattern.apply_offsets(counts)
+        if self.adc is not None:
+            self.adc.compress(counts)
         return counts.reshape(-1, self.height, self.width)
 
     def true_components(self) -> tuple[np.ndarray, np.ndarray]:
@@ -286,10 +289,11 @@ class SensorModel:
         amplitude : (height, width, K) float64 ndarray
             Return amplitude ``Gamma_k`` (dimensionless), 0 where it does not cover.
             In counts the phasor of component k is ``phasor_scale(t) * Gamma_k`` times
-            ``h(f)``.
+            ``h(f)``.  The fixed pattern is not in them: its truth is
+            :attr:`fixed_pattern`.
         """
-        depth = np.where(self._covered, self.depth_m[:, None, None], np.nan)
-        return np.moveaxis(depth, 0, -1).copy(), np.moveaxis(self._gamma, 0, -1).copy()
+        depth = np.where(self._returns.covered, self.depth_m[:, None, None], np.nan)
+        return np.moveaxis(depth, 0, -1).copy(), np.moveaxis(self._returns.gamma, 0, -1).copy()
 
     def phasor_scale(self, integration_time_us: float) -> float:
         """Counts of phasor magnitude per unit of ``Gamma`` (with ``h = 1``).
@@ -310,8 +314,10 @@ class SensorModel:
         integration_time_us: float,
         *,
         with_response: bool = True,
+        fixed_pattern: bool = False,
+        temperature_c: float | None = None,
     ) -> np.ndarray:
-        """Noise-free phasors ``(m0 - m2) + 1j (m3 - m1)`` the solver should see.
+        """Noise-free phasors ``(m0 - m2) + 1j (m3 - m1)`` of the sinusoidal model.
 
         Parameters
         ----------
@@ -322,12 +328,22 @@ class SensorModel:
         with_response : bool, optional
             Apply the system response ``h(f)`` (the raw camera's view, default) or
             not (the view after a perfect calibration).
+        fixed_pattern : bool, optional
+            Also apply each pixel's multiplicative fixed pattern,
+            ``G_p (1 + tau_p)/2 exp(j 4 pi f delta_p(T) / c)`` (gain, tap scale
+            and delay, :mod:`mpitof.emulator.fixed_pattern`).  False by default:
+            the scene's phasors as a perfect per-pixel calibration sees them.
+        temperature_c : float, optional
+            Board temperature for the delay's drift (None: 30 C); used only with
+            ``fixed_pattern``.
 
         Returns
         -------
         z : (height, width, F) complex128 ndarray
             ``kappa * h(f) * sum_k Gamma_k exp(+1j 4 pi f d_k / c)`` in counts
-            (module Notes); saturation is not modelled here.
+            (module Notes): the fundamental only.  The correlation's harmonics, the
+            tap leak, the ADC curve and saturation are not modelled here;
+            :meth:`expected_counts` has them all.
 
         Raises
         ------
@@ -340,14 +356,13 @@ class SensorModel:
         for value in f:
             check_frequency(value)
         check_integration(integration_time_us)
-        steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(self.depth_m, f))
-        spread = self.scene.layer_spread(f)
-        if spread is not None:
-            steering *= spread
-        z = self._gamma_flat.T @ steering  # (H*W, F)
-        z *= self._phasor_scale(float(integration_time_us))
+        check_temperature(temperature_c)
+        z = scene_phasors(self._returns, f, self._phasor_scale(float(integration_time_us)))
         if with_response:
             z *= self.response.h(f)[None, :]
+        pixel = self.fixed_pattern.phasor_gain(f, temperature_c) if fixed_pattern else None
+        if pixel is not None:
+            z *= pixel
         return z.reshape(self.height, self.width, f.size)
 
     def noise_sigma(self, frequency_hz: float, integration_time_us: float) -> np.ndarray:
@@ -366,7 +381,9 @@ class SensorModel:
         -------
         sigma : (height, width) float64 ndarray
             ``sqrt(2 r t (sum_k Gamma_k + b) / g^2 + 2 sigma_r^2 + 2/12)`` counts: shot,
-            read and rounding noise (module Notes); valid below saturation.
+            read and rounding noise (module Notes); valid below saturation and
+            below the ADC's knee.  With a fixed pattern the shot term is scaled by
+            the pixel's mean collection over its taps, ``G_p (1 + tau_p) / 2``.
 
         Raises
         ------
@@ -375,92 +392,33 @@ class SensorModel:
         """
         check_frequency(frequency_hz)
         check_integration(integration_time_us)
-        s = self.settings
-        dc_e = self._dc_relative * s.signal_rate_e_per_s * float(integration_time_us) * 1e-6
-        variance = 2.0 * dc_e / s.gain_e_per_count**2 + 2.0 * s.read_noise_counts**2 + 2.0 / 12.0
+        variance = phasor_noise_variance(
+            self._returns, self.settings, self.fixed_pattern, float(integration_time_us)
+        )
         return np.sqrt(variance).reshape(self.height, self.width)
+
+    def depth_at(self, time_s: float) -> np.ndarray:
+        """(K,) float64 ndarray: the layers' depths at board time ``time_s``, metres."""
+        return self._returns.depth_at(time_s)
 
     # -- private: act without checking ------------------------------------------------
 
     def _phasor_scale(self, integration_time_us: float) -> float:
         s = self.settings
-        return (
-            s.signal_rate_e_per_s
-            * integration_time_us
-            * 1e-6
-            * s.modulation_depth**2
-            / s.gain_e_per_count
-        )
-
-    def depth_at(self, time_s: float) -> np.ndarray:
-        """(K,) float64 ndarray: the layers' depths at board time ``time_s``, metres."""
-        if time_s == 0.0 or not self.velocity_m_s.any():
-            return self.depth_m
-        return self.depth_m + self.velocity_m_s * time_s
-
-    def _returns(self, phase: np.ndarray, frequency_hz: float) -> np.ndarray:
-        """(K,) complex phasor of each layer's unit return at ``frequency_hz``."""
-        steering = np.exp(1j * phase)
-        spread = self.scene.layer_spread(np.array([frequency_hz]))
-        return steering if spread is None else steering * spread[:, 0]
+        return s.signal_rate_e_per_s * integration_time_us * 1e-6 * s.modulation_depth**2 / s.gain_e_per_count
 
     def _mean_electrons(
-        self,
-        frequency_hz: float,
-        integration_time_us: float,
-        n_buckets: int = BUCKETS,
-        *,
-        time_s: float = 0.0,
-        phase_shift_rad: float = 0.0,
+        self, frequency_hz: float, integration_time_us: float, n_buckets: int, **where: float | None
     ) -> np.ndarray:
-        """(N, H*W) float64 mean photo-electrons of each bucket."""
-        s = self.settings
-        scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
-        phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_at(time_s)
-        if phase_shift_rad != 0.0:
-            phase = phase + phase_shift_rad
-        h = complex(self.response.h(frequency_hz))
-        base = 0.5 * s.modulation_depth**2 * scale
-        # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
-        # the sinusoid only m = 1, h * sum_k Gamma_k exp(j phase_k), is rendered.
-        terms = [(1, (base * h) * (self._returns(phase, frequency_hz) @ self._gamma_flat))]
-        orders = self.waveform.harmonics()
-        if orders.size > 1:
-            coefficients = self.waveform.coefficients(frequency_hz)
-            rotation = h / abs(h) if h != 0 else 1.0
-            for m, c in zip(orders[1:], coefficients[1:], strict=True):
-                gain = base * abs(h) * rotation ** int(m) * c
-                terms.append((int(m), gain * (self._returns(m * phase, m * frequency_hz) @ self._gamma_flat)))
-        electrons = sample_buckets(scale * self._dc_relative, terms, n_buckets)
-        # |sum of terms| < dc always (s0 <= 1, c(f) <= 1, a triangle's peak is
-        # pi^2/8 of its fundamental); guard the last ulp for Poisson.
-        np.maximum(electrons, 0.0, out=electrons)
-        return electrons
-
-    def _render(
-        self,
-        frequency_hz: float,
-        integration_time_us: float,
-        frequency_index: int,
-        exposure_number: int,
-        time_s: float = 0.0,
-        *,
-        phase_shift_rad: float = 0.0,
-        n_buckets: int = BUCKETS,
-    ) -> np.ndarray:
-        s = self.settings
-        rng = np.random.default_rng(
-            [self.seed, frequency_index, exposure_number, round(integration_time_us * 1000)]
+        """(N, H*W) float64 mean photo-electrons; ``where``: time_s, phase_shift_rad, temperature_c."""
+        return mean_electrons(
+            self._returns,
+            settings=self.settings,
+            response=self.response,
+            waveform=self.waveform,
+            pattern=self.fixed_pattern,
+            frequency_hz=frequency_hz,
+            integration_time_us=integration_time_us,
+            n_buckets=n_buckets,
+            **where,  # type: ignore[arg-type]
         )
-        mean = self._mean_electrons(
-            frequency_hz, integration_time_us, n_buckets, time_s=time_s, phase_shift_rad=phase_shift_rad
-        )
-        electrons = rng.poisson(mean)
-        counts = electrons * (1.0 / s.gain_e_per_count)
-        counts += s.offset_counts
-        if s.read_noise_counts > 0.0:
-            counts += rng.normal(0.0, s.read_noise_counts, size=counts.shape)
-        np.rint(counts, out=counts)
-        np.clip(counts, 0.0, ADC_MAX_COUNTS, out=counts)
-        return counts.astype(np.uint16).reshape(n_buckets, self.height, self.width)
-
