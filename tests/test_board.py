@@ -49,7 +49,8 @@ class TinySensor:
     def __init__(self):
         self.calls: list[tuple[float, float, int, int]] = []
 
-    def render(self, frequency_hz, integration_time_us, *, frequency_index, exposure_number=0, time_s=0.0):
+    def render(self, frequency_hz, integration_time_us, *, frequency_index, exposure_number=0, time_s=0.0,
+               temperature_c=None):
         self.calls.append((frequency_hz, integration_time_us, frequency_index, exposure_number))
         q, y, x = np.indices((4, self.height, self.width))
         return (1000 * q + 100 * y + 10 * x + frequency_index + exposure_number).astype(np.uint16)

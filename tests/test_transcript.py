@@ -36,7 +36,8 @@ class TinySensor:
 
     width, height = 4, 2
 
-    def render(self, frequency_hz, integration_time_us, *, frequency_index, exposure_number=0, time_s=0.0):
+    def render(self, frequency_hz, integration_time_us, *, frequency_index, exposure_number=0, time_s=0.0,
+               temperature_c=None):
         q, y, x = np.indices((4, self.height, self.width))
         return (1000 * q + 100 * y + 10 * x + frequency_index + exposure_number).astype(np.uint16)
 

@@ -25,8 +25,15 @@ Options (all given as text, as in a URL query):
     ``none`` for an ideal camera (no cable offset, no roll-off, no PLL phase
     errors), ``default`` for the board's system response: the design cable offset
     (18.56 m) and roll-off, and PLL phase errors seeded by the serial number.
+``model``
+    ``ideal`` or ``real`` (default: ``DEFAULT_BOARD_MODEL`` of
+    :mod:`mpitof.emulator.board_model`, ``ideal`` for now).  ``ideal`` is the
+    sinusoidal correlation, no fixed pattern, no thermal drift and a linear ADC,
+    bit-identical to earlier releases; ``real`` is ``correlation=square``,
+    ``fixed_pattern=on`` and ``adc=real``.  The three options below override the
+    model's piece by piece.
 ``correlation``
-    ``sine`` (default: the ideal sinusoidal correlation) or ``square``: square
+    ``sine`` (the ideal sinusoidal correlation) or ``square``: square
     laser drive and reference, a triangle correlation whose odd harmonics the
     board's band limit (two first-order stages, corner 50..70 MHz seeded by the
     serial number) cuts as the frequency rises; every bucket samples them, so
@@ -34,6 +41,23 @@ Options (all given as text, as in a URL query):
     (:mod:`mpitof.emulator.waveform`).  The host never reads the coefficients;
     benchmarks and tests take the truth from
     ``CorrelationWaveform.for_board(serial, "square")``.
+``fixed_pattern``
+    ``on`` or ``off``: each pixel's delay (a tilt and bowl of 1..3 cm across the
+    array plus 1 mm of white), gain (1 % rms), offset (3 counts rms) and tap
+    mismatch (1 % rms), and the drift of the delay with the board temperature
+    (1.5..3 mm per degree C from 30 C, at the temperature the frame header
+    reports), all seeded by the serial number (:mod:`mpitof.emulator.fixed_pattern`;
+    the truth is ``FixedPattern.for_board(serial, height, width)`` and
+    ``board.sensor.fixed_pattern``).
+``adc``
+    ``linear`` or ``real``: from ``ADC_LINEAR_LIMIT_COUNTS`` (54000, exported by
+    :mod:`mpitof.emulator.sensor`) the ADC bends smoothly so that full scale
+    reads 1..2 % low (:mod:`mpitof.emulator.adc`).
+``warmup_s``
+    a number of seconds > 0 (default 900): the time constant of the board's
+    warm-up from 30 to 36 degrees C after power-on, which the frame headers
+    report and the fixed pattern's delay follows.  A small value (e.g.
+    ``warmup_s=2``) spans the warm-up within a short simulated run.
 ``chunk_bytes``
     frame bytes per READ_CHUNK reply, even, 1024..61428 (default 19200).
 ``firmware``
@@ -50,7 +74,7 @@ from __future__ import annotations
 
 import secrets
 
-from mpitof.config import ascii_int
+from mpitof.config import ascii_float, ascii_int
 from mpitof.emulator.board import Board
 from mpitof.emulator.clock import RealTimeClock, SimulatedClock
 from mpitof.emulator.faults import FaultPlan, FaultyLink
@@ -76,7 +100,11 @@ BOARD_OPTIONS = (
     "fault_seed",
     "serial",
     "response",
+    "model",
     "correlation",
+    "fixed_pattern",
+    "adc",
+    "warmup_s",
     "chunk_bytes",
     "firmware",
 )
@@ -113,10 +141,12 @@ def make_board(
         value is malformed or out of range, the scene cannot be loaded, or a
         disconnect fault is asked for without ``disconnect_capable``.
     """
+    from mpitof.emulator.board_model import ADC_MODELS, BOARD_MODELS, DEFAULT_BOARD_MODEL, SWITCHES, BoardPhysics
+    from mpitof.emulator.core import WARMUP_TIME_CONSTANT_S
     from mpitof.emulator.response import SystemResponse
     from mpitof.emulator.scene import Scene
     from mpitof.emulator.sensor import SensorModel
-    from mpitof.emulator.waveform import CORRELATIONS, CorrelationWaveform
+    from mpitof.emulator.waveform import CORRELATIONS
 
     options = dict(options or {})
     ours = {key: options.pop(key) for key in BOARD_OPTIONS if key in options}
@@ -139,7 +169,13 @@ def make_board(
     chunk_bytes = _integer(ours, "chunk_bytes", 19_200)
     realtime = _choice(ours, "realtime", ("0", "1"), "0") == "1"
     response_choice = _choice(ours, "response", ("default", "none"), "default")
-    correlation = _choice(ours, "correlation", CORRELATIONS, "sine")
+    model = BoardPhysics.of_model(_choice(ours, "model", BOARD_MODELS, DEFAULT_BOARD_MODEL))
+    physics = BoardPhysics(
+        correlation=_choice(ours, "correlation", CORRELATIONS, model.correlation),  # type: ignore[arg-type]
+        fixed_pattern=_choice(ours, "fixed_pattern", SWITCHES, "on" if model.fixed_pattern else "off") == "on",
+        adc=_choice(ours, "adc", ADC_MODELS, model.adc),  # type: ignore[arg-type]
+    )
+    warmup_s = _positive(ours, "warmup_s", WARMUP_TIME_CONSTANT_S)
     firmware = _firmware(ours.get("firmware", "1.0.0"))
     serial = ours.get("serial", "EMU-00000001")
     # The hidden response is the board's (its serial number seeds the PLL errors),
@@ -147,9 +183,9 @@ def make_board(
     response = SystemResponse.none() if response_choice == "none" else SystemResponse.for_board(serial)
 
     try:
-        # Like the response, the waveform (its band-limit corner) is the board's.
-        waveform = CorrelationWaveform.for_board(serial, correlation)
-        sensor = SensorModel(loaded, seed=seed, response=response, waveform=waveform)
+        # Like the response, the waveform, the fixed pattern and the ADC are the board's.
+        parts = physics.parts(serial, loaded.height, loaded.width)
+        sensor = SensorModel(loaded, seed=seed, response=response, **parts)
         board = Board(
             sensor,
             clock=RealTimeClock() if realtime else SimulatedClock(),
@@ -157,6 +193,7 @@ def make_board(
             serial_number=serial,
             firmware_version=firmware,
             chunk_size_bytes=chunk_bytes,
+            warmup_time_constant_s=warmup_s,
         )
     except SettingError as exc:
         raise ConfigError(f"emulator options: {exc}") from exc
@@ -198,6 +235,19 @@ def _integer(options: dict[str, str], key: str, default: int | None) -> int | No
         raise ConfigError(f"emulator option {key}={text!r}: expected an integer") from None
     if value < 0:
         raise ConfigError(f"emulator option {key}={value}: must be >= 0")
+    return value
+
+
+def _positive(options: dict[str, str], key: str, default: float) -> float:
+    if key not in options:
+        return default
+    text = options[key].strip()
+    try:
+        value = ascii_float(text)
+    except ValueError:
+        raise ConfigError(f"emulator option {key}={text!r}: expected a number") from None
+    if not 0.0 < value <= 1.0e6:
+        raise ConfigError(f"emulator option {key}={text!r}: must be > 0 and <= 1e6")
     return value
 
 

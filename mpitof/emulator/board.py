@@ -22,7 +22,7 @@ from collections import Counter
 from typing import Any
 
 from mpitof.emulator.clock import Clock, SimulatedClock
-from mpitof.emulator.core import BoardCore, Refusal
+from mpitof.emulator.core import WARMUP_TIME_CONSTANT_S, BoardCore, Refusal
 from mpitof.emulator.frames import Sensor
 from mpitof.errors import SettingError
 from mpitof.protocol import (
@@ -83,8 +83,9 @@ class Board:
     sensor : Sensor
         Renders the frames: any object with ``width``, ``height`` and
         ``render(frequency_hz, integration_time_us, *, frequency_index,
-        exposure_number, time_s) -> (4, height, width) uint16`` (``time_s``: the
-        board time of the exposure's middle, for scenes that move).
+        exposure_number, time_s, temperature_c) -> (4, height, width) uint16``
+        (``time_s``: the board time of the exposure's middle, for scenes that
+        move; ``temperature_c``: the temperature its frame header reports).
     clock : SimulatedClock or RealTimeClock, optional
         Times exposures; a new :class:`SimulatedClock` by default.
     seed : int, optional
@@ -102,6 +103,8 @@ class Board:
     emulator : bool, optional
         Set the EMULATOR flag in IDENTIFY (True; only a hardware-in-the-loop stand-in
         would clear it).
+    warmup_time_constant_s : float, optional
+        Time constant of the sensor's warm-up from 30 to 36 C, seconds (900).
 
     Notes
     -----
@@ -126,6 +129,7 @@ class Board:
         chunk_size_bytes: int = CHUNK_SIZE_BYTES,
         frame_buffer_depth: int = FRAME_BUFFER_DEPTH,
         emulator: bool = True,
+        warmup_time_constant_s: float = WARMUP_TIME_CONSTANT_S,
     ):
         if not (serial_number.isascii() and 1 <= len(serial_number) <= SERIAL_NUMBER_BYTES):
             raise SettingError(
@@ -146,6 +150,7 @@ class Board:
             chunk_size_bytes=chunk_size_bytes,
             frame_buffer_depth=frame_buffer_depth,
             counters=self.counters,
+            warmup_time_constant_s=warmup_time_constant_s,
         )
         self.sensor = sensor
         self.seed = seed

@@ -35,6 +35,8 @@ from mpitof.protocol import (
 
 #: Temperature above which STATUS sets OVER_TEMPERATURE, milli-degrees C.
 OVER_TEMPERATURE_MC = 70_000
+#: Default time constant of the board's warm-up from 30 to 36 degrees C, seconds.
+WARMUP_TIME_CONSTANT_S = 900.0
 
 
 class Refusal(Exception):
@@ -67,6 +69,8 @@ class BoardCore:
         Completed frames kept, 1..16.
     counters : collections.Counter
         The board's counters (the frame buffer adds ``frames_rendered``).
+    warmup_time_constant_s : float, optional
+        Time constant of the warm-up (:meth:`temperature_mc`), seconds, > 0.
 
     Raises
     ------
@@ -91,7 +95,11 @@ class BoardCore:
         chunk_size_bytes: int,
         frame_buffer_depth: int,
         counters: Counter[str],
+        warmup_time_constant_s: float = WARMUP_TIME_CONSTANT_S,
     ):
+        if not (math.isfinite(warmup_time_constant_s) and warmup_time_constant_s > 0.0):
+            raise SettingError(f"warm-up time constant {warmup_time_constant_s!r} s must be > 0")
+        self.warmup_time_constant_s = float(warmup_time_constant_s)
         if len(firmware_version) != 3 or not all(0 <= v <= 255 for v in firmware_version):
             raise SettingError(f"firmware version {firmware_version} must be 3 numbers in 0..255")
         if not 5_000_000 <= reference_clock_hz <= 1_000_000_000:
@@ -157,11 +165,12 @@ class BoardCore:
     def temperature_mc(self) -> int:
         """Current sensor temperature, milli-degrees Celsius.
 
-        It drifts slowly as the board warms up: ``30 + 6 (1 - exp(-u / 900 s))``
-        degrees after ``u`` seconds of uptime, plus a 0.1 degree ripple.
+        It drifts slowly as the board warms up: ``30 + 6 (1 - exp(-u / w))``
+        degrees after ``u`` seconds of uptime (``w = warmup_time_constant_s``,
+        900 s by default), plus a 0.1 degree ripple.
         """
         u = max(0.0, self.uptime_s())
-        celsius = 30.0 + 6.0 * (1.0 - math.exp(-u / 900.0)) + 0.1 * math.sin(2 * math.pi * u / 37.0)
+        celsius = 30.0 + 6.0 * (1.0 - math.exp(-u / self.warmup_time_constant_s)) + 0.1 * math.sin(2 * math.pi * u / 37.0)
         return round(celsius * 1000.0)
 
     # -- registers ---------------------------------------------------------------------

@@ -35,6 +35,7 @@ class Sensor(Protocol):
         frequency_index: int,
         exposure_number: int = 0,
         time_s: float = 0.0,
+        temperature_c: float | None = None,
     ) -> np.ndarray: ...
 
 
@@ -188,6 +189,7 @@ class FrameBuffer:
             frequency_index=exposure.frequency_index,
             exposure_number=exposure.exposure_number,
             time_s=self.board_time_us(exposure.start_s) * 1e-6 + integration_us * 0.5e-6,
+            temperature_c=stored.temperature_mc / 1000.0,  # as the header reports it
         )
         expected = (constants.BUCKETS, self.sensor.height, self.sensor.width)
         if buckets.shape != expected or buckets.dtype != np.uint16:
