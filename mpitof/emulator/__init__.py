@@ -123,7 +123,10 @@ def make_board(
     scene : str
         Name of a shipped scene (``configs/scenes/<name>.toml``) or a path to one.
     options : dict of str to str, optional
-        The options of the module docstring.
+        The options of the module docstring: among them ``model=ideal|real``
+        (default ``DEFAULT_BOARD_MODEL``) and its overrides ``correlation``,
+        ``fixed_pattern`` and ``adc``, and ``warmup_s``, the time constant of the
+        board's warm-up (900 s; a small value spans it in a short simulated run).
     disconnect_capable : bool, optional
         True when the caller's transport sets ``on_disconnect`` on the returned
         link (the emulator+usb path); only then is a ``disconnect_at`` fault allowed.
