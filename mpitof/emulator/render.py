@@ -9,15 +9,16 @@ pixel's fixed-pattern delay), samples them at the N buckets and applies the
 pixel's gain and tap mismatch.  :func:`digitize` turns the means into the counts of
 one exposure (noise, offsets, the ADC), and :func:`scene_phasors` and
 :func:`phasor_noise_variance` are the analytic phasors and their noise.
-:class:`~mpitof.emulator.sensor.SensorModel` is the public face; the model in math is in the Notes of
-:mod:`mpitof.emulator.sensor`, :mod:`mpitof.emulator.waveform` and
-:mod:`mpitof.emulator.fixed_pattern`.  Nothing here checks its arguments: the
-sensor's public methods do.
+:class:`~mpitof.emulator.sensor.SensorModel` is the public face.  The model in
+math is in the Notes of :mod:`mpitof.emulator.sensor` (with the two derivations
+below), :mod:`mpitof.emulator.waveform` and :mod:`mpitof.emulator.fixed_pattern`.
+Nothing here checks its arguments: the sensor's public methods do.
 
 Notes
 -----
 **Bucket phase sign.**  Write ``psi_k = 4 pi f d_k / c0 + phi_sys(f)`` and
-``A_k = r t (s0^2/2) Gamma_k c(f)``.  With the ``+ q pi/2`` sign above,
+``A_k = r t (s0^2/2) Gamma_k c(f)``.  With the ``+ q pi/2`` sign of the sensor's
+``lambda_q``,
 ``cos(0 + psi) = cos psi``, ``cos(pi/2 + psi) = -sin psi``, ``cos(pi + psi) = -cos psi``
 and ``cos(3pi/2 + psi) = sin psi``, so the DC cancels in the differences and
 
@@ -29,7 +30,7 @@ and ``cos(3pi/2 + psi) = sin psi``, so the DC cancels in the differences and
 
 In counts the mean phasor ``z = (m0 - m2) + j (m3 - m1)`` is therefore
 ``kappa h(f) sum_k Gamma_k exp(+j 4 pi f d_k / c0)`` with the positive scale
-``kappa = r t s0^2 / g`` (:meth:`SensorModel.phasor_scale`), exactly the project's
+``kappa = r t s0^2 / g`` (``SensorModel.phasor_scale``), exactly the project's
 phasor convention (paper eq. 4 and 8).  A ``- q pi/2`` sign would conjugate it.
 
 **Noise of the phasor.**  ``m0 - m2`` and ``m3 - m1`` use disjoint buckets, so their

@@ -106,8 +106,8 @@ class SensorModel:
         drift (the board's, like ``response``); ``FixedPattern.none()`` by default.
         The real board passes ``FixedPattern.for_board(serial, height, width)``.
     adc : AdcCurve, optional
-        Non-linearity of the ADC near full scale; None (default) for a linear ADC.
-        The real board passes ``AdcCurve.for_board(serial)``.
+        Non-linearity of the ADC near full scale; None (default): linear.  The real
+        board passes ``AdcCurve.for_board(serial)``.
 
     Attributes
     ----------
@@ -252,8 +252,7 @@ class SensorModel:
             what the board sends; other N serve the study of aliasing,
             :mod:`mpitof.emulator.waveform`).
         temperature_c : float, optional
-            Board temperature, degrees C in [-60, 150] (None: 30 C), as in
-            :meth:`render`.
+            Board temperature, degrees C (None: 30 C), as in :meth:`render`.
 
         Returns
         -------
@@ -289,8 +288,7 @@ class SensorModel:
         amplitude : (height, width, K) float64 ndarray
             Return amplitude ``Gamma_k`` (dimensionless), 0 where it does not cover.
             In counts the phasor of component k is ``phasor_scale(t) * Gamma_k`` times
-            ``h(f)``.  The fixed pattern is not in them: its truth is
-            :attr:`fixed_pattern`.
+            ``h(f)``.  The fixed pattern's truth is :attr:`fixed_pattern`.
         """
         depth = np.where(self._returns.covered, self.depth_m[:, None, None], np.nan)
         return np.moveaxis(depth, 0, -1).copy(), np.moveaxis(self._returns.gamma, 0, -1).copy()
@@ -334,8 +332,7 @@ class SensorModel:
             and delay, :mod:`mpitof.emulator.fixed_pattern`).  False by default:
             the scene's phasors as a perfect per-pixel calibration sees them.
         temperature_c : float, optional
-            Board temperature for the delay's drift (None: 30 C); used only with
-            ``fixed_pattern``.
+            Board temperature for the delay's drift (None: 30 C), with ``fixed_pattern``.
 
         Returns
         -------
