@@ -146,18 +146,24 @@ def mean_electrons(
     # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
     # the sinusoid only m = 1, h * sum_k Gamma_k exp(j phase_k), is rendered.
     first = (base * h) * (returns.returns(phase, frequency_hz) @ returns.gamma_flat)
-    if pixel_phase is not None:
-        first *= np.exp(1j * pixel_phase)
+    turn = None if pixel_phase is None else np.exp(1j * pixel_phase)  # exp(j m psi_p), m = 1
+    if turn is not None:
+        first *= turn
+        step = turn * turn
     terms = [(1, first)]
     orders = waveform.harmonics()
     if orders.size > 1:
         coefficients = waveform.coefficients(frequency_hz)
         rotation = h / abs(h) if h != 0 else 1.0
+        previous = 1
         for m, c in zip(orders[1:], coefficients[1:], strict=True):
             gain = base * abs(h) * rotation ** int(m) * c
             term = gain * (returns.returns(m * phase, m * frequency_hz) @ returns.gamma_flat)
-            if pixel_phase is not None:
-                term *= np.exp(1j * (m * pixel_phase))
+            if turn is not None and pixel_phase is not None:
+                # The next odd order's turn is one product away from the last one's.
+                turn = turn * step if m == previous + 2 else np.exp(1j * (m * pixel_phase))
+                previous = int(m)
+                term *= turn
             terms.append((int(m), term))
     electrons = sample_buckets(scale * returns.dc_relative, terms, n_buckets)
     pattern.apply_gains(electrons)
