@@ -170,7 +170,8 @@ class BoardCore:
         900 s by default), plus a 0.1 degree ripple.
         """
         u = max(0.0, self.uptime_s())
-        celsius = 30.0 + 6.0 * (1.0 - math.exp(-u / self.warmup_time_constant_s)) + 0.1 * math.sin(2 * math.pi * u / 37.0)
+        warm = 6.0 * (1.0 - math.exp(-u / self.warmup_time_constant_s))
+        celsius = 30.0 + warm + 0.1 * math.sin(2 * math.pi * u / 37.0)
         return round(celsius * 1000.0)
 
     # -- registers ---------------------------------------------------------------------
