@@ -108,8 +108,9 @@ def test_none_changes_nothing_and_bad_maps_are_refused():
 # -- the delay map is depth ------------------------------------------------------------
 
 
-def test_delay_map_shows_up_as_depth_in_the_phase():
-    pattern = without_taps(FixedPattern.for_board(SERIAL, 12, 16))
+@pytest.mark.parametrize("serial", SERIALS[:3])
+def test_delay_map_shows_up_as_depth_in_the_phase(serial):
+    pattern = without_taps(FixedPattern.for_board(serial, 12, 16))
     model = SensorModel(flat(), seed=1, response=SystemResponse.none(), fixed_pattern=pattern)
     f = np.arange(1, 78, 2) * BASE_FREQUENCY_HZ
     z = np.stack([bucket_phasor(model.expected_counts(fk, T_US)) for fk in f], axis=-1)
@@ -121,12 +122,13 @@ def test_delay_map_shows_up_as_depth_in_the_phase():
     np.testing.assert_allclose(z, model.ideal_phasors(f, T_US, fixed_pattern=True), rtol=1e-9)
 
 
+@pytest.mark.parametrize("serial", SERIALS[:2])
 @pytest.mark.parametrize("n_buckets", [4, 8])
 @pytest.mark.parametrize("correlation", ["sine", "square"])
-def test_tap_leak_formula(n_buckets, correlation):
-    pattern = FixedPattern.for_board(SERIAL, 12, 16)
-    waveform = CorrelationWaveform.for_board(SERIAL, correlation)
-    response = SystemResponse.for_board(SERIAL)
+def test_tap_leak_formula(n_buckets, correlation, serial):
+    pattern = FixedPattern.for_board(serial, 12, 16)
+    waveform = CorrelationWaveform.for_board(serial, correlation)
+    response = SystemResponse.for_board(serial)
     real = SensorModel(flat(), response=response, waveform=waveform, fixed_pattern=pattern)
     even = SensorModel(flat(), response=response, waveform=waveform, fixed_pattern=without_taps(pattern))
     f = 23 * BASE_FREQUENCY_HZ
@@ -170,11 +172,25 @@ def test_mean_of_real_renders_is_expected_counts():
     assert np.all(np.abs(frames.mean(axis=0) - expected) < 5 * sigma / math.sqrt(n) + 0.5 / math.sqrt(n))
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_noise_of_real_renders_matches_noise_sigma(seed):
+    board = BoardPhysics.of_model("real").parts(SERIAL, 3, 4)
+    model = SensorModel(flat(3, 4), seed=seed, **board)
+    f, n = 20 * BASE_FREQUENCY_HZ, 400
+    z = np.stack([bucket_phasor(model.render(f, T_US, frequency_index=3, exposure_number=e).astype(float))
+                  for e in range(n)])
+    sigma = model.noise_sigma(f, T_US)
+    for part in (z.real, z.imag):
+        ratio = part.var(axis=0, ddof=1) / sigma**2
+        assert abs(ratio.mean() - 1.0) < 0.08  # 4800 samples: about 2 % standard error
+
+
 # -- thermal drift -----------------------------------------------------------------
 
 
-def test_thermal_drift_turns_the_phase():
-    pattern = without_taps(FixedPattern.for_board(SERIAL, 12, 16))
+@pytest.mark.parametrize("serial", SERIALS[:3])
+def test_thermal_drift_turns_the_phase(serial):
+    pattern = without_taps(FixedPattern.for_board(serial, 12, 16))
     alpha = pattern.delay_temperature_coefficient_m_per_c
     model = SensorModel(flat(), fixed_pattern=pattern)
     f = 77 * BASE_FREQUENCY_HZ
