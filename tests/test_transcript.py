@@ -106,11 +106,12 @@ def h(text: str) -> bytes:
 
 # The session of docs/protocol.md, section 13: Camera(...), set_integration_time(47000),
 # set_frequency(3), capture_frame(3), write_register(SCRATCH, 0xDEADBEEF),
-# read_register(SCRATCH), read_register(0x0999), status(); then two raw requests.
+# read_register(SCRATCH), read_register(0x0999), status(); then five raw requests (the
+# last three: protocol 1.1's BUCKETS and phase-shift registers).
 TRANSCRIPT = {
     "identify": (
         "a5 5a 01 01 01 00 00 00 f5 7f d1 c3 77 43",
-        "a5 5a 01 81 01 00 40 00 e9 50 01 00 01 00 00 00 01 00 45 4d 55 2d 30 30 30 30 30 30 30 31 00 00 00 00 04 00 02 00 04 10 01 00 4d 00 00 00 64 1c 0c 00 80 f0 fa 02 01 00 00 00 40 42 0f 00 00 4b 00 00 5a da 7f 89 02 00 00 00 c3 e5 6e 0a",
+        "a5 5a 01 81 01 00 40 00 e9 50 01 01 07 00 00 01 01 00 45 4d 55 2d 30 30 30 30 30 30 30 31 00 00 00 00 04 00 02 00 04 10 01 00 4d 00 88 00 64 1c 0c 00 80 f0 fa 02 01 00 00 00 40 42 0f 00 00 4b 00 00 5a da 7f 89 02 00 00 00 df 35 de 38",
     ),
     "set_integration": (
         "a5 5a 01 05 02 00 04 00 eb a1 c0 29 cd 02 0c e9 d8 a2",
@@ -163,6 +164,18 @@ TRANSCRIPT = {
     "read_chunk_no_such_frame": (
         "a5 5a 01 09 0e 00 08 00 9f 20 09 00 00 00 00 00 00 00 a7 3c 64 b0",
         "a5 5a 01 ff 0e 00 31 00 41 6d 06 09 00 00 66 72 61 6d 65 20 39 20 69 73 20 6e 6f 74 20 69 6e 20 74 68 65 20 62 75 66 66 65 72 20 28 66 72 61 6d 65 73 20 68 65 6c 64 3a 20 31 29 77 aa a9 52",
+    ),
+    "write_reg_buckets": (
+        "a5 5a 01 03 0f 00 08 00 85 10 31 00 00 00 08 00 00 00 13 11 45 c7",
+        "a5 5a 01 83 0f 00 08 00 55 32 31 00 00 00 08 00 00 00 c4 c4 d4 7a",
+    ),
+    "read_reg_phase_steps": (
+        "a5 5a 01 02 10 00 04 00 f0 30 25 00 00 00 e8 55 a8 6b",
+        "a5 5a 01 82 10 00 08 00 4d 57 25 00 00 00 e0 07 00 00 c2 d2 f1 3f",
+    ),
+    "write_reg_phase_shift_out_of_range": (
+        "a5 5a 01 03 11 00 08 00 78 a9 24 00 00 00 88 13 00 00 4d 9d 7b ac",
+        "a5 5a 01 ff 11 00 57 00 84 03 04 03 00 00 70 68 61 73 65 20 73 68 69 66 74 20 35 30 30 30 20 73 74 65 70 73 20 69 73 20 62 65 79 6f 6e 64 20 74 68 65 20 50 4c 4c 27 73 20 72 65 61 63 68 20 61 74 20 6e 3d 33 20 28 30 2e 2e 32 30 31 35 20 73 74 65 70 73 20 6f 66 20 32 70 69 2f 32 30 31 36 29 91 4c ca 2b",
     ),
 }
 CAMERA_SESSION = list(TRANSCRIPT)[:12]
@@ -335,7 +348,7 @@ def test_a_board_reporting_another_major_version_in_identify_is_refused():
     payload = bytearray(h(TRANSCRIPT["identify"][1])[10:-4])
     payload[0] = 2
     peer = ScriptedTransport([_identify_pair(encode_packet(PacketType.IDENTIFY_REPLY, 1, bytes(payload)))])
-    with pytest.raises(IncompatibleFirmware, match="protocol 2.0; this driver speaks 1.x"):
+    with pytest.raises(IncompatibleFirmware, match="protocol 2.1; this driver speaks 1.x"):
         Camera(peer)
 
 

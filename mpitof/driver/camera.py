@@ -8,25 +8,34 @@ garbage, re-opens a link that failed, notices a board that reset, and re-takes
 frames the board lost, so that every frame it hands out is intact and no frame is
 silently dropped.
 
-It composes four parts, each in its own module: :mod:`.session` (requests and
+It composes five parts, each in its own module: :mod:`.session` (requests and
 replies: sequence numbers, retransmission, resync, refusals), :mod:`.settings` (the
 board's identity and settings, and the checks of every value it reads back),
+:mod:`.sampling` (bucket count and phase shift, protocol 1.1),
 :mod:`.readout` (exposures, chunks, frame CRCs) and :mod:`.recovery` (re-opening a
 failed link, recovering from a board reset; its docstring lists the recovery steps
-in the order they are tried).  The camera itself only checks arguments and state.
+in the order they are tried).  The camera itself only checks arguments
+(:mod:`.checks`) and state.
 """
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Generator, Iterable
 from typing import TYPE_CHECKING, Any
 
 from mpitof import errors
+from mpitof.driver.checks import (
+    check_buckets,
+    check_index,
+    check_integration,
+    check_number,
+    check_phase_steps,
+    check_uint,
+)
 from mpitof.driver.models import BoardStatus, CameraInfo, Frame, Stats
 from mpitof.driver.readout import Readout
 from mpitof.driver.recovery import Recovery, link_reopen_policy
+from mpitof.driver.sampling import Sampling
 from mpitof.driver.session import Session
 from mpitof.driver.settings import Settings
 from mpitof.driver.transports.base import Transport
@@ -94,20 +103,23 @@ class Camera:
         backoff_s: float = DEFAULT_BACKOFF_S,
         first_seq: int = 1,
     ) -> None:
-        _check_number("timeout_s", timeout_s, 0.0, 60.0, low_open=True)
-        _check_number("reconnect_timeout_s", reconnect_timeout_s, 0.0, 600.0)
-        _check_number("backoff_s", backoff_s, 0.0, 10.0, low_open=True)
-        _check_uint("retries", retries, 100)
-        _check_uint("first_seq", first_seq, MAX_SEQ)
+        check_number("timeout_s", timeout_s, 0.0, 60.0, low_open=True)
+        check_number("reconnect_timeout_s", reconnect_timeout_s, 0.0, 600.0)
+        check_number("backoff_s", backoff_s, 0.0, 10.0, low_open=True)
+        check_uint("retries", retries, 100)
+        check_uint("first_seq", first_seq, MAX_SEQ)
         self._closed: bool = False
         session = Session(transport, timeout_s=float(timeout_s), retries=int(retries), first_seq=int(first_seq))
         settings = Settings(session)
-        recovery = Recovery(session, settings, link_reopen_policy(float(backoff_s), float(reconnect_timeout_s)))
+        sampling = Sampling(settings)
+        policy = link_reopen_policy(float(backoff_s), float(reconnect_timeout_s))
+        recovery = Recovery(session, settings, sampling, policy)
         session.link_recovery = recovery  # a link that fails inside a request is re-opened through it
         self._session: Session = session
         self._settings: Settings = settings
+        self._sampling: Sampling = sampling
         self._recovery: Recovery = recovery
-        self._readout: Readout = Readout(session, settings)
+        self._readout: Readout = Readout(session, settings, sampling)
         settings.adopt(settings.identify())
 
     # -- identity, counters, life cycle ------------------------------------------------
@@ -133,26 +145,9 @@ class Camera:
         return self._session.transport
 
     def device_metadata(self) -> dict[str, Any]:
-        """What a sweep file records about the device.
-
-        Returns
-        -------
-        dict
-            ``url``, ``serial_number``, ``firmware_version``, ``protocol_version``,
-            ``source`` (``"emulator"`` or ``"hardware"``, from IDENTIFY's EMULATOR
-            flag), ``base_frequency_hz``, ``reference_clock_hz``, ``boot_id``.
-        """
-        info = self._settings.info
-        return {
-            "url": self.url,
-            "serial_number": info.serial_number,
-            "firmware_version": info.firmware_version,
-            "protocol_version": info.protocol_version,
-            "source": "emulator" if info.is_emulator else "hardware",
-            "base_frequency_hz": info.base_frequency_hz,
-            "reference_clock_hz": info.reference_clock_hz,
-            "boot_id": self._settings.boot_id,
-        }
+        """What a sweep file records about the device (the keys:
+        :meth:`~mpitof.driver.settings.Settings.device_metadata`)."""
+        return self._settings.device_metadata()
 
     def close(self) -> None:
         """Close the transport.  Idempotent."""
@@ -184,7 +179,9 @@ class Camera:
         Returns
         -------
         float
-            The frequency the board synthesized, Hz (slightly off ``n * f0``).
+            The frequency the board synthesized, Hz (slightly off ``n * f0``).  The
+            board resets its phase shift with each frequency; a shift set through
+            :meth:`set_phase_shift` is written again.
 
         Raises
         ------
@@ -194,8 +191,8 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        n = self._check_index(index)
-        return self._recovery.run(lambda: self._settings.apply_frequency(n))
+        n = check_index(self.info, index)
+        return self._recovery.run(lambda: self._sampling.program_frequency(n))
 
     def set_integration_time(self, us: float) -> float:
         """Program the integration time.
@@ -219,8 +216,65 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        t = self._check_integration(us)
+        t = check_integration(self.info, us)
         return self._recovery.run(lambda: self._settings.apply_integration(t))
+
+    def set_buckets(self, n: int) -> int:
+        """Sample ``n`` buckets per frame: 4 (power-on) or, on a 1.1 board, 8.
+
+        Eight reject the correlation's 3rd and 5th harmonics at twice the exposure
+        time (a frame takes ``n / 4`` integration times).
+
+        Raises
+        ------
+        SettingError
+            If the board does not sample ``n`` buckets (the message lists what it
+            does, or says that its firmware speaks protocol 1.0).
+        DeviceError
+            If the board cannot be reached or refuses.
+        """
+        self._check_open()
+        count = check_buckets(self.info, n)
+        return self._recovery.run(lambda: self._sampling.apply_buckets(count))
+
+    @property
+    def buckets(self) -> int:
+        """Buckets per frame the board samples now."""
+        return self._sampling.buckets
+
+    def set_phase_shift(self, steps: int) -> tuple[int, float]:
+        """Delay the illumination against the reference by ``steps`` PLL steps.
+
+        A step is ``2 pi / (8 C)`` of the period (:attr:`phase_steps_per_period` a
+        period at the current frequency).  The shift holds for every frequency
+        programmed from now on; ``set_phase_shift(0)`` ends it.
+
+        Returns
+        -------
+        (int, float)
+            The steps, and the phase of the fundamental they shift at the current
+            frequency, radians (NaN while none is set; each frame carries its own).
+
+        Raises
+        ------
+        SettingError
+            If ``steps`` is not an integer >= 0, is beyond the PLL's reach at the
+            current frequency (0..8C-1), or the firmware speaks protocol 1.0.
+        DeviceError
+            If the board cannot be reached or refuses.
+        """
+        self._check_open()
+        k = check_phase_steps(self.info, steps)
+        self._recovery.run(lambda: self._sampling.apply_phase_shift(k))
+        if self._settings.frequency_index is None:
+            return k, 0.0 if k == 0 else float("nan")
+        return k, self._sampling.radians(k)
+
+    @property
+    def phase_steps_per_period(self) -> int:
+        """PLL phase steps per modulation period at the current frequency, ``8 C``
+        (0 before a frequency is set, or on a board without phase shift)."""
+        return self._sampling.steps_per_period
 
     def reprogram(self) -> None:
         """Identify the board again and re-apply the settings made through this camera.
@@ -304,8 +358,8 @@ class Camera:
             If the board refuses a request outright.
         """
         self._check_open()
-        plan = [self._check_index(n) for n in indices]
-        t = None if integration_time_us is None else self._check_integration(integration_time_us)
+        plan = [check_index(self.info, n) for n in indices]
+        t = None if integration_time_us is None else check_integration(self.info, integration_time_us)
         return self._frame_stream(plan, t)
 
     def sweep(self, frequencies: Any = 77, integration_time_us: float | None = None, **kwargs: Any) -> Sweep:
@@ -338,7 +392,7 @@ class Camera:
             If the board has no such register.
         """
         self._check_open()
-        _check_uint("register address", address, 0xFFFF)
+        check_uint("register address", address, 0xFFFF)
         payload = RegisterAddress(address).pack()
         reply = self._recovery.run(lambda: self._session.transact(PacketType.READ_REG, payload, RegisterValue))
         return reply.value
@@ -357,37 +411,15 @@ class Camera:
             If the register does not exist, is read-only or refuses the value.
         """
         self._check_open()
-        _check_uint("register address", address, 0xFFFF)
-        _check_uint("register value", value, 0xFFFFFFFF)
+        check_uint("register address", address, 0xFFFF)
+        check_uint("register value", value, 0xFFFFFFFF)
         payload = RegisterValue(address, value).pack()
         reply = self._recovery.run(lambda: self._settings.command(PacketType.WRITE_REG, payload, RegisterValue))
         return reply.value
 
-    # -- validation (public side) --------------------------------------------------------
-
     def _check_open(self) -> None:
         if self._closed:
             raise errors.DeviceError(f"{self.url}: the camera is closed")
-
-    def _check_index(self, index: Any) -> int:
-        if isinstance(index, bool) or not isinstance(index, numbers.Integral):
-            raise errors.SettingError(f"frequency index must be an integer, got {index!r}")
-        lo, hi = self.info.min_frequency_index, self.info.max_frequency_index
-        n = int(index)
-        if not lo <= n <= hi:
-            raise errors.SettingError(f"frequency index {n} is outside the board's range {lo}..{hi}")
-        return n
-
-    def _check_integration(self, us: Any) -> float:
-        if isinstance(us, bool) or not isinstance(us, numbers.Real):
-            raise errors.SettingError(f"integration time must be a number of microseconds, got {us!r}")
-        lo, hi = self.info.min_integration_time_us, self.info.max_integration_time_us
-        value = float(us)
-        if not (math.isfinite(value) and lo <= value <= hi):
-            raise errors.SettingError(
-                f"integration time {value:g} us is outside the board's range {lo:g}..{hi:g} us"
-            )
-        return value
 
     # -- frames (private side) -----------------------------------------------------------
 
@@ -396,17 +428,3 @@ class Camera:
         if integration_us is not None:
             self._recovery.run(lambda: self._settings.apply_integration(integration_us))
         yield from self._readout.stream(plan, self._recovery.recover)
-
-
-def _check_number(name: str, value: Any, lo: float, hi: float, *, low_open: bool = False) -> None:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (lo < value if low_open else lo <= value) and value <= hi
-    if not ok:
-        bracket = "(" if low_open else "["
-        raise errors.SettingError(f"{name} must be a number in {bracket}{lo:g}, {hi:g}], got {value!r}")
-
-
-def _check_uint(name: str, value: Any, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= int(value) <= hi:
-        raise errors.SettingError(f"{name} must be an integer in 0..{hi}, got {value!r}")

@@ -47,6 +47,12 @@ class CameraInfo(BaseModel):
     """Completed frames the board keeps for readout."""
     boot_id: int = Field(ge=0)
     """Identifier of the board's current power-on."""
+    phase_shift: bool = False
+    """The board shifts the illumination against the reference (protocol 1.1's PHASE_SHIFT flag)."""
+    buckets_settable: bool = False
+    """The board has the BUCKETS register (protocol 1.1's BUCKETS flag)."""
+    bucket_counts: tuple[int, ...] = (4,)
+    """Bucket counts N the board samples (IDENTIFY's ``bucket_counts``; 4 only on a 1.0 board)."""
 
 
 class BoardStatus(BaseModel):
@@ -109,12 +115,13 @@ class Stats(BaseModel):
 
 @dataclass(frozen=True, eq=False)
 class Frame:
-    """One raw frame: the four correlation buckets at one modulation frequency.
+    """One raw frame: the N correlation buckets at one modulation frequency.
 
     Attributes
     ----------
-    buckets : (4, H, W) uint16 ndarray
-        Bucket ``q`` holds the correlation sample at ``omega * tau_q = q * pi / 2``.
+    buckets : (N, H, W) uint16 ndarray
+        Bucket ``q`` holds the correlation sample at ``omega * tau_q = 2 pi q / N``
+        (N = 4 unless the camera was set to 8).
     frequency_index : int
         Frequency index n.
     frequency_hz : float
@@ -127,6 +134,10 @@ class Frame:
         Board time at the start of the exposure, seconds since power-on.
     temperature_c : float
         Sensor temperature at the end of the exposure, degrees Celsius.
+    phase_shift_steps : int
+        Delay of the illumination against the reference, PLL steps (read back; 0: none).
+    phase_shift_rad : float
+        The same as a phase of the fundamental, ``2 pi steps / (8 C)``, radians.
     """
 
     buckets: np.ndarray
@@ -136,10 +147,13 @@ class Frame:
     frame_counter: int
     timestamp_s: float
     temperature_c: float
+    phase_shift_steps: int = 0
+    phase_shift_rad: float = 0.0
 
     def __repr__(self) -> str:
         return (
             f"Frame(n={self.frequency_index}, {self.frequency_hz:.3f} Hz, "
             f"{self.integration_time_us:g} us, counter {self.frame_counter}, "
+            f"shift {self.phase_shift_steps} steps, "
             f"buckets {self.buckets.dtype}{self.buckets.shape})"
         )

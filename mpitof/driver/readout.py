@@ -4,8 +4,9 @@
 it needs), STATUS long-polls until the exposure completes, READ_FRAME_HEADER and
 one READ_CHUNK per chunk, the reassembly of the chunks and the frame's CRC-32
 (a frame that fails it is read out again), and the check of every header field
-against the exposure it belongs to.  While frame ``k`` is read out the board
-already exposes frame ``k + 1``.
+against the exposure it belongs to (its bucket count and phase shift included:
+each shot programs its frequency and phase shift through :mod:`.sampling`).
+While frame ``k`` is read out the board already exposes frame ``k + 1``.
 
 A frame the board no longer holds raises :class:`FrameGone`, a board that reset
 raises :class:`~mpitof.driver.settings.BoardReset`; :meth:`Readout.stream` then
@@ -25,9 +26,11 @@ import numpy as np
 
 from mpitof import errors
 from mpitof.driver.models import Frame
+from mpitof.driver.sampling import Sampling
 from mpitof.driver.session import Session
 from mpitof.driver.settings import BoardReset, Settings
 from mpitof.protocol import (
+    DEFAULT_BUCKETS,
     ChunkReply,
     ChunkRequest,
     ErrorCode,
@@ -36,6 +39,7 @@ from mpitof.protocol import (
     FrameRequest,
     PacketType,
     TriggerReply,
+    phase_shift_rad,
 )
 
 
@@ -57,6 +61,9 @@ class Shot:
     exposure_us: float
     frequency_hz: float
     start_time_us: int
+    buckets: int = DEFAULT_BUCKETS
+    phase_shift_steps: int = 0
+    steps_per_period: int = 0
 
 
 class Readout:
@@ -69,12 +76,16 @@ class Readout:
         re-reads and of losses in a row, and its counters get ``frames``,
         ``crc_errors``, ``retries`` and ``retriggers``.
     settings : Settings
-        The board's identity and settings (each shot programs its frequency).
+        The board's identity and settings.
+    sampling : Sampling
+        Its bucket count and phase shift (each shot programs its frequency and
+        phase shift through it).
     """
 
-    def __init__(self, session: Session, settings: Settings):
+    def __init__(self, session: Session, settings: Settings, sampling: Sampling):
         self._session = session
         self._settings = settings
+        self._sampling = sampling
 
     @property
     def url(self) -> str:
@@ -141,9 +152,10 @@ class Readout:
             yield frame
 
     def shoot(self, index: int) -> Shot:
-        """Program frequency ``index`` and start an exposure."""
+        """Program frequency ``index`` (and the phase shift) and start an exposure."""
         settings = self._settings
-        settings.apply_frequency(index)
+        sampling = self._sampling
+        sampling.program_frequency(index)
         try:
             reply = settings.command(PacketType.TRIGGER, b"", TriggerReply)
         except errors.BoardError as exc:
@@ -161,10 +173,12 @@ class Readout:
                 f"{self.url}: the board exposes {reply.integration_cycles} cycles, "
                 f"the driver set {settings.integration_cycles}"
             )
+        # N buckets take N / 4 integration times (docs/protocol.md, section 8).
         exposure_us = reply.integration_cycles * 1e6 / settings.info.reference_clock_hz
+        exposure_us *= sampling.buckets / DEFAULT_BUCKETS
         return Shot(
             index, reply.frame_counter, reply.integration_cycles, exposure_us, settings.frequency_hz,
-            reply.start_time_us,
+            reply.start_time_us, sampling.buckets, sampling.applied_steps, sampling.steps_per_period,
         )
 
     def wait_complete(self, shot: Shot) -> None:
@@ -232,12 +246,17 @@ class Readout:
             frame_counter=fc,
             timestamp_s=header.timestamp_us * 1e-6,
             temperature_c=header.temperature_mc / 1000.0,  # checked with the header
+            phase_shift_steps=header.phase_shift_steps,
+            phase_shift_rad=phase_shift_rad(header.phase_shift_steps, shot.steps_per_period),
         )
 
     def _check_header(self, shot: Shot, header: FrameHeader) -> None:
         settings = self._settings
         info = settings.info
-        expected = (shot.frame_counter, shot.index, shot.integration_cycles, info.width, info.height, info.buckets, 2)
+        expected = (
+            shot.frame_counter, shot.index, shot.integration_cycles, info.width, info.height, shot.buckets, 2,
+            shot.phase_shift_steps,
+        )
         got = (
             header.frame_counter,
             header.frequency_index,
@@ -246,11 +265,12 @@ class Readout:
             header.height,
             header.buckets,
             header.bytes_per_sample,
+            header.phase_shift_steps,
         )
         if got != expected:
             raise errors.ProtocolError(
                 f"{self.url}: frame header (counter, index, cycles, width, height, buckets, "
-                f"bytes/sample) = {got}, expected {expected}"
+                f"bytes/sample, phase steps) = {got}, expected {expected}"
             )
         # The values stored with the frame: each must be the one the board reported
         # when the exposure was set up.

@@ -15,7 +15,7 @@ session's, :mod:`.session`; the others are owned here, by :class:`Recovery`):
    and whether it reset while the link was down;
 4. a board that reset (new boot identifier, ``NO_SUCH_FRAME``, ``NOT_CONFIGURED``):
    :meth:`Recovery.recover` identifies it again and re-programs the integration
-   time; a command is then run again (:meth:`Recovery.run`), and :mod:`.readout`
+   time and the bucket count (the phase shift follows each frequency); a command is then run again (:meth:`Recovery.run`), and :mod:`.readout`
    takes every exposure not yet read again;
 5. nothing works within the budget: a typed error that says what was lost.
 
@@ -32,6 +32,7 @@ from typing import TypeVar
 
 from mpitof import errors
 from mpitof.driver.readout import FrameGone, Lost
+from mpitof.driver.sampling import Sampling
 from mpitof.driver.session import Session
 from mpitof.driver.settings import BoardReset, Settings
 from mpitof.retry import Backoff, retry
@@ -62,13 +63,16 @@ class Recovery:
         Its transport is re-opened; its counters get ``reconnects`` and ``board_resets``.
     settings : Settings
         What is re-identified and re-programmed.
+    sampling : Sampling
+        The bucket count and phase shift, re-programmed with the settings.
     policy : Backoff
         How a failed link is re-opened (see :func:`link_reopen_policy`).
     """
 
-    def __init__(self, session: Session, settings: Settings, policy: Backoff):
+    def __init__(self, session: Session, settings: Settings, sampling: Sampling, policy: Backoff):
         self._session = session
         self._settings = settings
+        self._sampling = sampling
         self.policy = policy
 
     @property
@@ -147,18 +151,21 @@ class Recovery:
         raise errors.DeviceError(f"{self.url}: the board kept resetting ({lost})")
 
     def recover(self, lost: Lost) -> None:
-        """After a reset: identify the board again and re-program the integration time.
+        """After a reset: identify the board again and re-program the integration time
+        and the bucket count.
 
-        The frequency is forgotten: each exposure programs its own.  A frame that
-        left the buffer without a reset needs nothing here.
+        The frequency is forgotten: each exposure programs its own, and its phase
+        shift with it.  A frame that left the buffer without a reset needs nothing here.
         """
         if isinstance(lost, BoardReset):
             settings = self._settings
             self._session.counts["board_resets"] += 1
             settings.frequency_index = None
+            settings.steps_per_period = 0
             settings.adopt(settings.identify())
             if settings.integration_us is not None:
                 settings.apply_integration(settings.integration_us)
+            self._sampling.reapply()
 
     def reprogram(self) -> None:
         """Identify the board again and re-apply every setting made through the camera.
@@ -177,5 +184,6 @@ class Recovery:
         settings.adopt(info)
         if settings.integration_us is not None:
             settings.apply_integration(settings.integration_us)
+        self._sampling.reapply(always=True)
         if settings.frequency_index is not None:
-            settings.apply_frequency(settings.frequency_index)
+            self._sampling.program_frequency(settings.frequency_index)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from pydantic import ValidationError
 
@@ -38,6 +38,8 @@ from mpitof.protocol import (
     StatusFlag,
     StatusReply,
     StatusRequest,
+    bucket_counts,
+    steps_per_period,
 )
 
 #: A read-back modulation frequency further than this from n * f0 is refused,
@@ -77,6 +79,8 @@ class Settings:
         after a board reset.
     frequency_hz : float
         The frequency the board synthesized for it, Hz (NaN until one is set).
+    steps_per_period : int
+        Phase steps per modulation period at that frequency, ``8 C`` (0 until one is set).
     """
 
     def __init__(self, session: Session):
@@ -87,6 +91,7 @@ class Settings:
         self.integration_cycles: int | None = None
         self.frequency_index: int | None = None
         self.frequency_hz = math.nan
+        self.steps_per_period = 0
 
     @property
     def url(self) -> str:
@@ -108,6 +113,28 @@ class Settings:
         """Take ``info`` as the board's identity, and its boot identifier as current."""
         self._info = info
         self.boot_id = info.boot_id
+
+    def device_metadata(self) -> dict[str, Any]:
+        """What a sweep file records about the device.
+
+        Returns
+        -------
+        dict
+            ``url``, ``serial_number``, ``firmware_version``, ``protocol_version``,
+            ``source`` (``"emulator"`` or ``"hardware"``, from IDENTIFY's EMULATOR
+            flag), ``base_frequency_hz``, ``reference_clock_hz``, ``boot_id``.
+        """
+        info = self.info
+        return {
+            "url": self.url,
+            "serial_number": info.serial_number,
+            "firmware_version": info.firmware_version,
+            "protocol_version": info.protocol_version,
+            "source": "emulator" if info.is_emulator else "hardware",
+            "base_frequency_hz": info.base_frequency_hz,
+            "reference_clock_hz": info.reference_clock_hz,
+            "boot_id": self.boot_id,
+        }
 
     # -- protocol steps --------------------------------------------------------------
 
@@ -147,6 +174,10 @@ class Settings:
                 chunk_size_bytes=reply.chunk_size_bytes,
                 frame_buffer_depth=reply.frame_buffer_depth,
                 boot_id=reply.boot_id,
+                phase_shift=bool(reply.flags & BoardFlag.PHASE_SHIFT),
+                buckets_settable=bool(reply.flags & BoardFlag.BUCKETS),
+                bucket_counts=bucket_counts(reply.bucket_counts if reply.flags & BoardFlag.BUCKETS else 0,
+                                            reply.buckets),
             )
         except ValidationError as exc:
             raise errors.ImplausibleReply(
@@ -190,6 +221,7 @@ class Settings:
             )
         self.frequency_index = index
         self.frequency_hz = reply.frequency_hz
+        self.steps_per_period = steps_per_period(reply.pll_c)
         return reply.frequency_hz
 
     def apply_integration(self, us: float) -> float:

@@ -53,8 +53,9 @@ from mpitof.protocol import (
 )
 from mpitof.protocol.messages import SERIAL_NUMBER_BYTES
 
-#: Default firmware version of the emulated board, (major, minor, patch).
-FIRMWARE_VERSION = (1, 0, 0)
+#: Default firmware version of the emulated board, (major, minor, patch): it speaks
+#: protocol 1.1 (a firmware 1.0.x board speaks 1.0, :mod:`mpitof.emulator.core`).
+FIRMWARE_VERSION = (1, 1, 0)
 #: Default PLL and integration-timer reference clock, Hz.
 REFERENCE_CLOCK_HZ = 50_000_000
 #: Default frame bytes per READ_CHUNK reply: 60 rows of one bucket, 8 chunks a frame.
@@ -85,7 +86,8 @@ class Board:
         ``render(frequency_hz, integration_time_us, *, frequency_index,
         exposure_number, time_s, temperature_c) -> (4, height, width) uint16``
         (``time_s``: the board time of the exposure's middle, for scenes that
-        move; ``temperature_c``: the temperature its frame header reports).
+        move; ``temperature_c``: the temperature its frame header reports), and,
+        for a shifted or 8-bucket exposure, ``phase_shift_rad`` and ``n_buckets``.
     clock : SimulatedClock or RealTimeClock, optional
         Times exposures; a new :class:`SimulatedClock` by default.
     seed : int, optional
@@ -93,7 +95,7 @@ class Board:
     serial_number : str, optional
         ASCII, at most 16 characters.  Emulator serial numbers start with ``EMU``.
     firmware_version : tuple of int, optional
-        (major, minor, patch), each 0..255.
+        (major, minor, patch), each 0..255; 1.0.x makes a protocol 1.0 board.
     reference_clock_hz : int, optional
         PLL and integration-timer reference, Hz.
     chunk_size_bytes : int, optional

@@ -6,6 +6,10 @@ integration settings, the status flags, the integration timer and the frame buff
 :class:`~mpitof.emulator.board.Board` decodes a request, calls one method here and
 packs the reply.  A request the board refuses raises :class:`Refusal`, which the
 board turns into an ERROR reply.
+
+The firmware version decides the protocol minor version the board speaks: 1.0.x
+is a protocol 1.0 board (no phase shift, 4 buckets: the 1.1 registers answer
+BAD_ADDRESS), 1.1.0 and later speak 1.1.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from mpitof.emulator.frames import Exposure, FrameBuffer, Sensor, StoredFrame
 from mpitof.emulator.pll import PllSetting, best_setting
 from mpitof.errors import SettingError
 from mpitof.protocol import (
+    DEFAULT_BUCKETS,
+    MINOR_1_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     WRITABLE_REGISTERS,
@@ -31,12 +37,16 @@ from mpitof.protocol import (
     Register,
     StatusFlag,
     StatusReply,
+    bucket_mask,
+    steps_per_period,
 )
 
 #: Temperature above which STATUS sets OVER_TEMPERATURE, milli-degrees C.
 OVER_TEMPERATURE_MC = 70_000
 #: Default time constant of the board's warm-up from 30 to 36 degrees C, seconds.
 WARMUP_TIME_CONSTANT_S = 900.0
+#: Bucket counts a protocol 1.1 board samples (8 rejects the 3rd and 5th harmonics).
+BUCKET_CHOICES = (4, 8)
 
 
 class Refusal(Exception):
@@ -131,6 +141,9 @@ class BoardCore:
         self.default_integration_cycles = self.cycles_for_ns(round(constants.DEFAULT_INTEGRATION_TIME_US * 1000))
         #: Exposures started since the board was built, across power-ons.
         self.exposures_started = 0
+        #: Protocol minor version: 0 for firmware 1.0.x, else 1.
+        self.protocol_minor = PROTOCOL_MINOR_VERSION if self.firmware_version[:2] >= (1, 1) else 0
+        self.bucket_choices = BUCKET_CHOICES if self.protocol_minor else (DEFAULT_BUCKETS,)
 
     def power_on(self, boot_id: int) -> None:
         """Start power-on ``boot_id``: settings to defaults, frame buffer emptied."""
@@ -142,6 +155,8 @@ class BoardCore:
         self.pll: PllSetting | None = None
         self.integration_cycles = self.default_integration_cycles
         self.scratch = 0
+        self.phase_shift_steps = 0
+        self.buckets = DEFAULT_BUCKETS
         self.flags = StatusFlag.POWER_ON
         self.frames = FrameBuffer(
             self.sensor,
@@ -179,13 +194,15 @@ class BoardCore:
     def register(self, address: int) -> int:
         """The value of the register at ``address`` (BAD_ADDRESS if there is none)."""
         pll = self.pll
+        if address in MINOR_1_REGISTERS and not self.protocol_minor:
+            raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
         if address == Register.FIRMWARE_VERSION:
             major, minor, patch = self.firmware_version
             return (major << 16) | (minor << 8) | patch
         if address == Register.PROTOCOL_VERSION:
-            return (PROTOCOL_VERSION << 8) | PROTOCOL_MINOR_VERSION
+            return (PROTOCOL_VERSION << 8) | self.protocol_minor
         if address == Register.BOARD_FLAGS:
-            return int(BoardFlag.EMULATOR) if self.emulator else 0
+            return self.board_flags()
         if address == Register.BOOT_ID:
             return self.boot_id
         if address == Register.CONTROL:
@@ -207,8 +224,14 @@ class BoardCore:
             return pll.n if pll else 0
         if address == Register.PLL_C:
             return pll.c if pll else 0
+        if address == Register.PHASE_SHIFT_STEPS:
+            return self.phase_shift_steps
+        if address == Register.PHASE_STEPS_PER_PERIOD:
+            return steps_per_period(pll.c) if pll else 0
         if address == Register.INTEGRATION_CYCLES:
             return self.integration_cycles
+        if address == Register.BUCKETS:
+            return self.buckets
         if address == Register.SCRATCH:
             return self.scratch
         raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
@@ -222,6 +245,14 @@ class BoardCore:
             self._write_control(value)
         elif address == Register.FREQUENCY_INDEX:
             self.program_frequency(value)
+        elif address == Register.PHASE_SHIFT_STEPS:
+            self._set_phase_shift(value)
+        elif address == Register.BUCKETS:
+            self._check_idle("change the bucket count")
+            if value not in self.bucket_choices:
+                allowed = ", ".join(str(n) for n in self.bucket_choices)
+                raise Refusal(ErrorCode.OUT_OF_RANGE, f"{value} buckets not allowed (allowed: {allowed})")
+            self.buckets = value
         elif address == Register.INTEGRATION_CYCLES:
             self._check_idle("write INTEGRATION_CYCLES")
             lo = self.cycles_for_ns(self.min_integration_time_us * 1000)
@@ -231,6 +262,19 @@ class BoardCore:
             self.integration_cycles = value
         else:
             self.scratch = value
+
+    def _set_phase_shift(self, steps: int) -> None:
+        self._check_idle("change the phase shift")
+        per = steps_per_period(self.pll.c) if self.pll else 0
+        if steps and not steps < per:
+            if self.pll is None:
+                raise Refusal(ErrorCode.OUT_OF_RANGE, f"phase shift {steps} steps: no frequency set (0 only)")
+            raise Refusal(
+                ErrorCode.OUT_OF_RANGE,
+                f"phase shift {steps} steps is beyond the PLL's reach at n={self.frequency_index} "
+                f"(0..{per - 1} steps of 2pi/{per})",
+            )
+        self.phase_shift_steps = steps
 
     def _write_control(self, value: int) -> None:
         known = int(Control.TRIGGER | Control.CLEAR_FLAGS | Control.SOFT_RESET)
@@ -264,6 +308,7 @@ class BoardCore:
         pll = best_setting(index * self.base_frequency_hz, self.reference_clock_hz)
         self.frequency_index = index
         self.pll = pll
+        self.phase_shift_steps = 0  # its range is the new C's; the host writes it again
         return pll
 
     def set_integration_ns(self, ns: int) -> int:
@@ -284,7 +329,10 @@ class BoardCore:
         self._check_idle("TRIGGER")
         if self.pll is None:
             raise Refusal(ErrorCode.NOT_CONFIGURED, "no frequency set since power-on; send SET_FREQUENCY first")
-        exposure = self.frames.start(self.frequency_index, self.pll, self.integration_cycles, self.clock.now())
+        exposure = self.frames.start(
+            self.frequency_index, self.pll, self.integration_cycles, self.clock.now(),
+            buckets=self.buckets, phase_shift_steps=self.phase_shift_steps,
+        )
         self.exposures_started += 1
         return exposure
 
@@ -308,13 +356,20 @@ class BoardCore:
 
     # -- replies that report the state -------------------------------------------------
 
+    def board_flags(self) -> int:
+        """IDENTIFY's flags: EMULATOR, and the 1.1 features of a 1.1 board."""
+        flags = BoardFlag.EMULATOR if self.emulator else BoardFlag(0)
+        if self.protocol_minor:
+            flags |= BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS
+        return int(flags)
+
     def identify(self, serial_number: str) -> IdentifyReply:
         """The IDENTIFY reply of a board with this serial number."""
         major, minor, patch = self.firmware_version
         return IdentifyReply(
             protocol_major=PROTOCOL_VERSION,
-            protocol_minor=PROTOCOL_MINOR_VERSION,
-            flags=int(BoardFlag.EMULATOR) if self.emulator else 0,
+            protocol_minor=self.protocol_minor,
+            flags=self.board_flags(),
             firmware_version=(major << 16) | (minor << 8) | patch,
             serial_number=serial_number,
             sensor_width=self.sensor.width,
@@ -323,6 +378,7 @@ class BoardCore:
             adc_bits=constants.ADC_BITS,
             min_frequency_index=self.min_frequency_index,
             max_frequency_index=self.max_frequency_index,
+            bucket_counts=bucket_mask(self.bucket_choices) if self.protocol_minor else 0,
             base_frequency_hz=self.base_frequency_hz,
             reference_clock_hz=self.reference_clock_hz,
             min_integration_time_us=self.min_integration_time_us,

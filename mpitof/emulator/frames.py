@@ -5,6 +5,10 @@ buffer of completed frames when its time is up (evicting the oldest beyond the
 buffer's depth), and renders a stored frame with the sensor the first time the host
 reads it.  It knows nothing of packets: :class:`~mpitof.emulator.core.BoardCore`
 decides when an exposure may start and what the host is told.
+
+An exposure of N buckets lasts ``N / 4`` integration times (each pair of taps
+takes one integration time per half of its buckets: 8 buckets are two more
+sub-exposures than 4), and its phase shift is ``2 pi steps / (8 C)``.
 """
 
 from __future__ import annotations
@@ -16,13 +20,17 @@ from typing import Protocol
 
 import numpy as np
 
-from mpitof import constants
 from mpitof.emulator.pll import PllSetting
-from mpitof.protocol import FrameHeader, chunk_count
+from mpitof.protocol import DEFAULT_BUCKETS, FrameHeader, chunk_count, phase_shift_rad, steps_per_period
 
 
 class Sensor(Protocol):
-    """What the board needs from a sensor model (:class:`~mpitof.emulator.sensor.SensorModel`)."""
+    """What the board needs from a sensor model (:class:`~mpitof.emulator.sensor.SensorModel`).
+
+    The board passes ``phase_shift_rad`` and ``n_buckets`` only for a shifted or
+    non-4-bucket exposure, so a sensor that renders 4 unshifted buckets (a 1.0
+    board's) need not take them.
+    """
 
     width: int
     height: int
@@ -35,6 +43,8 @@ class Sensor(Protocol):
         frequency_index: int,
         exposure_number: int = 0,
         time_s: float = 0.0,
+        phase_shift_rad: float = 0.0,
+        n_buckets: int = DEFAULT_BUCKETS,
         temperature_c: float | None = None,
     ) -> np.ndarray: ...
 
@@ -50,6 +60,8 @@ class Exposure:
     start_s: float
     end_s: float
     exposure_number: int
+    buckets: int = DEFAULT_BUCKETS
+    phase_shift_steps: int = 0
 
 
 @dataclass
@@ -126,11 +138,21 @@ class FrameBuffer:
         """Counter of the newest completed frame held, 0 if none."""
         return next(reversed(self._frames)) if self._frames else 0
 
-    def start(self, frequency_index: int, pll: PllSetting, integration_cycles: int, now_s: float) -> Exposure:
+    def start(
+        self,
+        frequency_index: int,
+        pll: PllSetting,
+        integration_cycles: int,
+        now_s: float,
+        *,
+        buckets: int = DEFAULT_BUCKETS,
+        phase_shift_steps: int = 0,
+    ) -> Exposure:
         """Start the next exposure at ``now_s`` (the caller checked that none is in flight).
 
         Its exposure number counts the earlier exposures of the same frequency and
         integration since power-on, so that a re-triggered frame gets fresh noise.
+        It lasts ``buckets / 4`` integration times.
         """
         key = (frequency_index, integration_cycles)
         number = self._exposure_numbers[key]
@@ -141,8 +163,10 @@ class FrameBuffer:
             pll=pll,
             integration_cycles=integration_cycles,
             start_s=now_s,
-            end_s=now_s + integration_cycles / self.reference_clock_hz,
+            end_s=now_s + integration_cycles * buckets / (DEFAULT_BUCKETS * self.reference_clock_hz),
             exposure_number=number,
+            buckets=buckets,
+            phase_shift_steps=phase_shift_steps,
         )
         self.next_frame_counter += 1
         self.exposing = exposure
@@ -183,15 +207,22 @@ class FrameBuffer:
         """Render a stored exposure's frame and header (once)."""
         exposure = stored.exposure
         integration_us = self.integration_us(exposure.integration_cycles)
+        n = exposure.buckets
+        extra: dict[str, float | int] = {}
+        if exposure.phase_shift_steps:
+            extra["phase_shift_rad"] = phase_shift_rad(exposure.phase_shift_steps, steps_per_period(exposure.pll.c))
+        if n != DEFAULT_BUCKETS:
+            extra["n_buckets"] = n
         buckets = self.sensor.render(
             exposure.pll.frequency_hz,
             integration_us,
             frequency_index=exposure.frequency_index,
             exposure_number=exposure.exposure_number,
-            time_s=self.board_time_us(exposure.start_s) * 1e-6 + integration_us * 0.5e-6,
+            time_s=self.board_time_us(exposure.start_s) * 1e-6 + integration_us * n / DEFAULT_BUCKETS * 0.5e-6,
             temperature_c=stored.temperature_mc / 1000.0,  # as the header reports it
+            **extra,
         )
-        expected = (constants.BUCKETS, self.sensor.height, self.sensor.width)
+        expected = (n, self.sensor.height, self.sensor.width)
         if buckets.shape != expected or buckets.dtype != np.uint16:
             raise TypeError(
                 f"sensor rendered {buckets.dtype} {buckets.shape}, expected uint16 {expected}"
@@ -213,7 +244,8 @@ class FrameBuffer:
             integration_time_us=integration_us,
             width=self.sensor.width,
             height=self.sensor.height,
-            buckets=constants.BUCKETS,
+            buckets=n,
             bytes_per_sample=2,
+            phase_shift_steps=exposure.phase_shift_steps,
         )
         stored.header, stored.data = header, data

@@ -9,11 +9,13 @@ the bytes on the wire, documented in ``docs/protocol.md``.
 - :mod:`.messages`: the fixed-size payload layouts and the payload class of each
   packet type;
 - :mod:`.variable`: the variable-length payloads (READ_CHUNK and ERROR replies);
-- :mod:`.chunks`: cutting a frame into chunks and reassembling it.
+- :mod:`.chunks`: cutting a frame into chunks and reassembling it;
+- :mod:`.sampling`: the phase-step and bucket-count arithmetic of protocol 1.1.
 """
 
 from mpitof.protocol.chunks import FrameAssembler, chunk_bounds, chunk_count, split_frame
 from mpitof.protocol.codes import (
+    MINOR_1_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     REPLY_BIT,
@@ -64,6 +66,14 @@ from mpitof.protocol.messages import (
     StatusRequest,
     TriggerReply,
 )
+from mpitof.protocol.sampling import (
+    DEFAULT_BUCKETS,
+    PHASE_STEPS_PER_VCO_PERIOD,
+    bucket_counts,
+    bucket_mask,
+    phase_shift_rad,
+    steps_per_period,
+)
 from mpitof.protocol.variable import MAX_ERROR_MESSAGE_BYTES, ChunkReply, ErrorReply
 
 __all__ = [
@@ -72,6 +82,7 @@ __all__ = [
     "ChunkReply",
     "ChunkRequest",
     "Control",
+    "DEFAULT_BUCKETS",
     "DamagedPacket",
     "Decoder",
     "ErrorCode",
@@ -86,6 +97,8 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MAX_SEQ",
     "MAX_STATUS_WAIT_US",
+    "MINOR_1_REGISTERS",
+    "PHASE_STEPS_PER_VCO_PERIOD",
     "PROTOCOL_MINOR_VERSION",
     "PROTOCOL_VERSION",
     "Packet",
@@ -111,12 +124,16 @@ __all__ = [
     "TRAILER_SIZE",
     "TriggerReply",
     "WRITABLE_REGISTERS",
+    "bucket_counts",
+    "bucket_mask",
     "chunk_bounds",
     "chunk_count",
     "crc16_ccitt",
     "crc32",
     "encode_packet",
     "parse_header",
+    "phase_shift_rad",
     "reply_type",
     "split_frame",
+    "steps_per_period",
 ]

@@ -12,8 +12,9 @@ import enum
 #: whose major version differs from its own.
 PROTOCOL_VERSION = 1
 #: Minor protocol version, reported by IDENTIFY.  Minor versions only add things a
-#: host of the same major version may ignore.
-PROTOCOL_MINOR_VERSION = 0
+#: host of the same major version may ignore.  1.1 added the phase shift
+#: (PHASE_SHIFT_STEPS, PHASE_STEPS_PER_PERIOD) and N-bucket sampling (BUCKETS).
+PROTOCOL_MINOR_VERSION = 1
 
 #: Bit set in a packet type to mark the reply to the request of the same low bits.
 REPLY_BIT = 0x80
@@ -134,6 +135,10 @@ class BoardFlag(enum.IntFlag):
 
     EMULATOR = 0x0001
     """The board is the software emulator, not hardware."""
+    PHASE_SHIFT = 0x0002
+    """The board has PHASE_SHIFT_STEPS and PHASE_STEPS_PER_PERIOD (protocol 1.1)."""
+    BUCKETS = 0x0004
+    """The board has the BUCKETS register; IDENTIFY's ``bucket_counts`` lists what it takes (1.1)."""
 
 
 class Register(enum.IntEnum):
@@ -152,14 +157,27 @@ class Register(enum.IntEnum):
     PLL_M = 0x0021
     PLL_N = 0x0022
     PLL_C = 0x0023
+    PHASE_SHIFT_STEPS = 0x0024
+    PHASE_STEPS_PER_PERIOD = 0x0025
     INTEGRATION_CYCLES = 0x0030
+    BUCKETS = 0x0031
     SCRATCH = 0x0040
 
 
 #: Registers a host may write; all others are read-only.
 WRITABLE_REGISTERS = frozenset(
-    {Register.CONTROL, Register.FREQUENCY_INDEX, Register.INTEGRATION_CYCLES, Register.SCRATCH}
+    {
+        Register.CONTROL,
+        Register.FREQUENCY_INDEX,
+        Register.PHASE_SHIFT_STEPS,
+        Register.INTEGRATION_CYCLES,
+        Register.BUCKETS,
+        Register.SCRATCH,
+    }
 )
+
+#: Registers that protocol 1.1 added (a 1.0 board answers BAD_ADDRESS to them).
+MINOR_1_REGISTERS = frozenset({Register.PHASE_SHIFT_STEPS, Register.PHASE_STEPS_PER_PERIOD, Register.BUCKETS})
 
 
 class Control(enum.IntFlag):

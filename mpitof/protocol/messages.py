@@ -94,7 +94,7 @@ class _Fixed:
 class IdentifyReply(_Fixed):
     """Reply to IDENTIFY: who the board is and what it allows (64 bytes)."""
 
-    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<BBHI16sHHBBHH2xIIIIIII")
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<BBHI16sHHBBHHHIIIIIII")
 
     protocol_major: int
     """Protocol major version (also in every header)."""
@@ -118,6 +118,9 @@ class IdentifyReply(_Fixed):
     """Lowest frequency index n."""
     max_frequency_index: int
     """Highest frequency index n."""
+    bucket_counts: int
+    """Bit ``N - 1`` set for each bucket count N the BUCKETS register takes; 0 from a
+    1.0 board (it samples ``buckets`` only).  Bytes 34-35, reserved in 1.0."""
     base_frequency_hz: int
     """Base modulation frequency f0, Hz (f_n = n * f0)."""
     reference_clock_hz: int
@@ -307,10 +310,11 @@ class FrameHeader(_Fixed):
 
     The frame's data is ``buckets * height * width`` samples of ``bytes_per_sample``
     bytes, little-endian unsigned, bucket-major then row-major: sample ``(q, y, x)``
-    starts at byte ``bytes_per_sample * ((q * height + y) * width + x)``.
+    starts at byte ``bytes_per_sample * ((q * height + y) * width + x)``.  The last
+    field has a default (0, no shift), so that 1.0 code building headers still works.
     """
 
-    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IIHHIIIdIiQdHHBB2x")
+    _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IIHHIIIdIiQdHHBBH")
 
     frame_counter: int
     """Counter of the frame."""
@@ -341,9 +345,12 @@ class FrameHeader(_Fixed):
     height: int
     """Rows."""
     buckets: int
-    """Correlation buckets."""
+    """Correlation buckets N; bucket ``q`` samples the phase ``2 pi q / N``."""
     bytes_per_sample: int
     """Bytes per sample (2 for the 16-bit ADC)."""
+    phase_shift_steps: int = 0
+    """Phase shift of the exposure, PLL steps of ``2 pi / (8 C)`` (0: none; reserved
+    in 1.0)."""
 
 
 @dataclass(frozen=True, slots=True)

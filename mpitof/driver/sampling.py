@@ -1,0 +1,113 @@
+"""How the board samples: its bucket count and its phase shift (protocol 1.1).
+
+:class:`Sampling` owns the bucket count and the phase shift set through one
+camera, the WRITE_REGs that program them (BUCKETS, PHASE_SHIFT_STEPS) and the
+check of each read-back.  The board forgets the phase shift whenever its
+frequency changes (``docs/protocol.md``, section 7), so :meth:`Sampling.program_frequency`
+programs a frequency and writes the shift again; and a board reset forgets both,
+so recovery (:mod:`.recovery`) calls :meth:`Sampling.reapply`.  On a 1.0 board a
+4-bucket, unshifted camera sends none of these requests.
+"""
+
+from __future__ import annotations
+
+from mpitof import errors
+from mpitof.driver.checks import phase_reach
+from mpitof.driver.settings import Settings
+from mpitof.protocol import DEFAULT_BUCKETS, PacketType, Register, RegisterValue, phase_shift_rad
+
+
+class Sampling:
+    """The bucket count and phase shift of one camera.
+
+    Parameters
+    ----------
+    settings : Settings
+        The board's identity and settings; its commands carry the writes.
+
+    Attributes
+    ----------
+    buckets : int
+        Buckets per frame the board was set to (4 after power-on).
+    phase_shift_steps : int
+        The phase shift wanted at every frequency, PLL steps (0: none).
+    applied_steps : int
+        The phase shift the board holds now (0 after every frequency change).
+    """
+
+    def __init__(self, settings: Settings):
+        self._settings = settings
+        self.buckets = DEFAULT_BUCKETS
+        self.phase_shift_steps = 0
+        self.applied_steps = 0
+
+    @property
+    def url(self) -> str:
+        """The URL of the transport, for messages."""
+        return self._settings.url
+
+    @property
+    def steps_per_period(self) -> int:
+        """Phase steps per modulation period at the current frequency, ``8 C``
+        (0 before a frequency is set, or on a board without phase shift)."""
+        if self._settings.frequency_index is None or not self._settings.info.phase_shift:
+            return 0
+        return self._settings.steps_per_period
+
+    def radians(self, steps: int) -> float:
+        """``steps`` as a phase of the fundamental at the current frequency, radians."""
+        return phase_shift_rad(steps, self.steps_per_period)
+
+    def apply_buckets(self, n: int) -> int:
+        """Set ``n`` buckets (already checked); a 1.0 board is sent nothing (it has 4)."""
+        if self._settings.info.buckets_settable:
+            self._write(Register.BUCKETS, n, "BUCKETS")
+        self.buckets = n
+        return n
+
+    def apply_phase_shift(self, steps: int) -> int:
+        """Want ``steps`` at every frequency (already checked); apply it at the current one.
+
+        A shift beyond the current frequency's reach is refused and changes nothing.
+        """
+        if self._settings.frequency_index is not None:
+            self._check_reach(steps)
+        self.phase_shift_steps = steps
+        if self._settings.frequency_index is not None:
+            self._shift_now()
+        return steps
+
+    def program_frequency(self, index: int) -> float:
+        """Program frequency ``index``, then the phase shift wanted (the board reset it)."""
+        hz = self._settings.apply_frequency(index)
+        self.applied_steps = 0
+        self._shift_now()
+        return hz
+
+    def reapply(self, *, always: bool = False) -> None:
+        """Write the bucket count again: after a board reset (which set it to 4) if it
+        is not 4, and ``always`` when another program may have changed it."""
+        self.applied_steps = 0
+        if self.buckets != DEFAULT_BUCKETS or (always and self._settings.info.buckets_settable):
+            self._write(Register.BUCKETS, self.buckets, "BUCKETS")
+
+    def _shift_now(self) -> None:
+        steps = self.phase_shift_steps
+        if steps == self.applied_steps:
+            return
+        self._check_reach(steps)
+        self._write(Register.PHASE_SHIFT_STEPS, steps, "PHASE_SHIFT_STEPS")
+        self.applied_steps = steps
+
+    def _check_reach(self, steps: int) -> None:
+        per = self.steps_per_period
+        if steps and steps >= per:
+            raise phase_reach(steps, int(self._settings.frequency_index or 0), per)
+
+    def _write(self, address: Register, value: int, name: str) -> None:
+        reply = self._settings.command(PacketType.WRITE_REG, RegisterValue(address, value).pack(), RegisterValue)
+        if reply.address != address or reply.value != value:
+            raise errors.ImplausibleReply(
+                f"{self.url}: wrote {name} = {value}, the board reads back {reply.value} "
+                f"(register 0x{reply.address:04X})"
+            )
