@@ -53,8 +53,8 @@ def test_saturation_mask() -> None:
 @pytest.mark.parametrize(
     ("raw", "match"),
     [
-        (np.zeros((3, 3, 2)), "shape \\(F, 4"),
-        (np.zeros((3,)), "shape \\(F, 4"),
+        (np.zeros((3, 2, 2)), "shape \\(F, N"),
+        (np.zeros((3,)), "shape \\(F, N"),
         (np.zeros((3, 4, 2), dtype=complex), "integer or float"),
         ([[1, 2, 3, 4]], "numpy array"),
     ],

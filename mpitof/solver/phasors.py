@@ -1,4 +1,4 @@
-"""From raw 4-bucket counts to phasors, saturation flags and the noise level.
+"""From raw N-bucket counts to phasors, saturation flags and the noise level.
 
 The four buckets of one frequency sample the correlation at ``q pi / 2``,
 ``m_q = C + A cos(q pi / 2 + psi)``.  The paper's eq. 4 turns them into the phasor
@@ -7,6 +7,16 @@ The four buckets of one frequency sample the correlation at ``q pi / 2``,
 of its noise is that of z's noise: ``var w = sum_q var m_q = E|n_z|^2``.  It measures
 the noise of every pixel and frequency without knowing the signal, which is what
 :func:`estimate_noise_sigma` builds on.
+
+With N buckets (the board's 8; any even N >= 4 here) bucket ``q`` samples
+``2 pi q / N`` and the phasor is the DFT at the fundamental's bin scaled to match
+eq. 4, ``z = (4/N) sum_q m_q exp(-2j pi q / N)``: harmonic ``m`` of the correlation
+reaches it only when ``m = +-1 mod N``, so 8 buckets reject the 3rd and 5th.  For
+N = 4 this is eq. 4 to the last bit.  The even bins ``k = 2, 4, .., N/2`` see only
+even harmonics, which a symmetric correlation has none of: they are the null
+combinations (``N/2 - 1`` real degrees of freedom), and with equal, independent
+bucket noise ``sigma_b^2`` they give ``E|n_z|^2 = 16 sigma_b^2 / N``, half of
+4-bucket's at N = 8.
 """
 
 from __future__ import annotations
@@ -16,7 +26,7 @@ from numpy.typing import NDArray
 
 from mpitof.errors import SolverError
 
-#: Buckets per frequency.
+#: Buckets per frequency of the paper's camera (and of a 1.0 board).
 BUCKETS = 4
 #: Bins of the DC level in the noise regression.
 _NOISE_BINS = 64
@@ -27,28 +37,41 @@ def phasors(raw: np.ndarray, *, dtype: type = np.complex128) -> np.ndarray:
 
     Parameters
     ----------
-    raw : (F, 4, ...) ndarray of int, uint or float
-        Counts of the four buckets per frequency, e.g. (F, 4, H, W) uint16.
+    raw : (F, N, ...) ndarray of int, uint or float
+        Counts of the N buckets per frequency (N >= 3), e.g. (F, 4, H, W) uint16.
     dtype : {numpy.complex128, numpy.complex64}, optional
         Output type (default complex128).
 
     Returns
     -------
     z : (..., F) complex ndarray
-        ``(m0 - m2) + 1j (m3 - m1)`` per pixel and frequency, e.g. (H, W, F).
-        Differences are taken in floating point, so unsigned counts do not wrap.
+        ``(4/N) sum_q m_q exp(-2j pi q / N)`` per pixel and frequency, e.g. (H, W,
+        F); for N = 4, ``(m0 - m2) + 1j (m3 - m1)``.  Sums are taken in floating
+        point, so unsigned counts do not wrap.
 
     Raises
     ------
     SolverError
-        If ``raw`` is not a numeric array of shape (F, 4, ...) or ``dtype`` is not
-        complex64/complex128.
+        If ``raw`` is not a numeric array of shape (F, N, ...) with N >= 3 or
+        ``dtype`` is not complex64/complex128.
+
+    Notes
+    -----
+    The weights use exact signs at quarter turns (``cos(pi/2) = 0``), so the
+    in-phase and quadrature parts of a sinusoid are exact where eq. 4 is.
     """
     raw = _check_raw(raw)
     out_dtype = np.dtype(dtype)
     if out_dtype not in (np.complex64, np.complex128):
         raise SolverError(f"dtype must be complex64 or complex128, got {out_dtype}")
     real = np.float32 if out_dtype == np.complex64 else np.float64
+    n = raw.shape[1]
+    if n != BUCKETS:
+        re, im = _dft_bin(raw, 1, np.float64)
+        z = np.empty(re.shape, dtype=out_dtype)
+        z.real = re * (4.0 / n)
+        z.imag = im * (4.0 / n)
+        return np.moveaxis(z, 0, -1).copy()
     m = [raw[:, q].astype(real) for q in range(BUCKETS)]
     z = np.empty(m[0].shape, dtype=out_dtype)
     np.subtract(m[0], m[2], out=z.real)
@@ -56,12 +79,39 @@ def phasors(raw: np.ndarray, *, dtype: type = np.complex128) -> np.ndarray:
     return np.moveaxis(z, 0, -1).copy()
 
 
+def _unit(k: int, n: int) -> tuple[float, float]:
+    """``(cos, sin)`` of ``2 pi k / n``, exact at quarter turns."""
+    k %= n
+    if (4 * k) % n == 0:
+        return ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[4 * k // n]
+    angle = 2.0 * np.pi * k / n
+    return float(np.cos(angle)), float(np.sin(angle))
+
+
+def _dft_bin(raw: np.ndarray, k: int, real: type) -> tuple[np.ndarray, np.ndarray]:
+    """Real and imaginary parts of ``sum_q raw[:, q] exp(-2j pi k q / N)``, (F, ...) each."""
+    n = raw.shape[1]
+    re = np.zeros((raw.shape[0], *raw.shape[2:]), dtype=real)
+    im = np.zeros_like(re)
+    for q in range(n):
+        cos, sin = _unit(k * q, n)
+        m: np.ndarray = raw[:, q].astype(real)
+        for weight, out in ((cos, re), (-sin, im)):
+            if weight == 1.0:
+                out += m
+            elif weight == -1.0:
+                out -= m
+            elif weight != 0.0:
+                out += weight * m
+    return re, im
+
+
 def saturation_mask(raw: np.ndarray, *, full_scale: float | None = None) -> np.ndarray:
     """Samples where any bucket reached the ADC's full scale.
 
     Parameters
     ----------
-    raw : (F, 4, ...) ndarray
+    raw : (F, N, ...) ndarray
         Raw counts.
     full_scale : float, optional
         The saturated value; defaults to the largest value of an unsigned integer
@@ -97,8 +147,8 @@ def estimate_noise_sigma(
 
     Parameters
     ----------
-    raw : (F, 4, ...) ndarray
-        Raw counts of a sweep (F >= 2).
+    raw : (F, N, ...) ndarray
+        Raw counts of a sweep (F >= 2), N even (4 or 8 from the board).
     mask : (..., F) bool ndarray, optional
         Samples to leave out (True = exclude).  Saturated samples are always left out
         (``full_scale`` as in :func:`saturation_mask`; for non-unsigned dtypes
@@ -115,7 +165,8 @@ def estimate_noise_sigma(
     Raises
     ------
     SolverError
-        If ``raw`` has the wrong shape, F < 2, or no sample is usable.
+        If ``raw`` has the wrong shape, N is odd (no null combination), F < 2, or
+        no sample is usable.
 
     Notes
     -----
@@ -131,16 +182,26 @@ def estimate_noise_sigma(
     about 1 %; a single pixel's own ``mean(w^2)`` would only be good to 16 %.  If
     the fit has a negative slope (not shot-noise limited), the pooled mean of
     ``w^2`` is used for every pixel.
+
+    With N buckets the null combinations are the even DFT bins ``X_k``, ``k = 2,
+    4, .., N/2`` (module Notes): each real part of a complex bin has variance
+    ``N sigma_b^2 / 2``, the real bin ``N/2`` has ``N sigma_b^2``, and
+    ``E|n_z|^2 = 16 sigma_b^2 / N``.  Each part's pixel mean is removed as for
+    ``w``, and their normalised squares are averaged (``N/2 - 1`` degrees of
+    freedom: 3 at N = 8) before the same fit in ``S = sum_q m_q``.  For N = 4 this
+    is ``w`` itself.
     """
     raw = _check_raw(raw)
     n_freq = raw.shape[0]
     if n_freq < 2:
         raise SolverError("estimate_noise_sigma needs at least 2 frequencies")
+    n_buckets = raw.shape[1]
+    if n_buckets % 2:
+        raise SolverError(f"estimate_noise_sigma needs an even bucket count, got {n_buckets}")
     pix_shape = raw.shape[2:]
-    m = raw.reshape(n_freq, BUCKETS, -1).astype(np.float64)  # (F, 4, P)
-    w = (m[:, 0] + m[:, 2]) - (m[:, 1] + m[:, 3])  # (F, P)
+    m = raw.reshape(n_freq, n_buckets, -1).astype(np.float64)  # (F, N, P)
     level = m.sum(axis=1)  # (F, P)
-    usable = np.ones(w.shape, dtype=bool)
+    usable = np.ones(level.shape, dtype=bool)
     if full_scale is not None or raw.dtype.kind == "u":
         fs = float(np.iinfo(raw.dtype).max) if full_scale is None else float(full_scale)
         usable &= ~np.any(m >= fs, axis=1)
@@ -159,11 +220,17 @@ def estimate_noise_sigma(
     n_use = usable.sum(axis=0)  # (P,)
     if not np.any(n_use >= 2):
         raise SolverError("no pixel has two usable samples to estimate the noise from")
-    # Remove each pixel's mean of w (a fixed bucket mismatch); correct the dof.
-    wsum = np.where(usable, w, 0.0).sum(axis=0)
-    mean_w = np.where(n_use > 0, wsum / np.maximum(n_use, 1), 0.0)
-    dev2 = np.where(usable, (w - mean_w) ** 2, 0.0)
     dof_fix = np.where(n_use >= 2, n_use / np.maximum(n_use - 1, 1), 0.0)
+    if n_buckets == BUCKETS:
+        w = (m[:, 0] + m[:, 2]) - (m[:, 1] + m[:, 3])  # (F, P)
+        dev2 = _centred_square(w, usable, n_use)
+    else:
+        # sum over null parts c of (c - mean c)^2 / var-factor, then E|n_z|^2 = 16/N of the mean.
+        parts = _null_parts(m)
+        dev2 = np.zeros(level.shape)
+        for c, v in parts:
+            dev2 += _centred_square(c, usable, n_use) / v
+        dev2 *= 16.0 / (n_buckets * len(parts))
     dev2 *= dof_fix
     use = usable & (n_use >= 2)[None, :]
     s_use = level[use]
@@ -178,6 +245,26 @@ def estimate_noise_sigma(
     floor = max(alpha * float(s_use.min()) + beta, 1e-12 * max(pooled, 1e-300))
     var = np.maximum(var, floor)
     return np.sqrt(var).reshape(pix_shape)
+
+
+def _centred_square(w: np.ndarray, usable: np.ndarray, n_use: np.ndarray) -> np.ndarray:
+    """``(w - its pixel mean over the usable samples)^2``, 0 where not usable (F, P)."""
+    wsum = np.where(usable, w, 0.0).sum(axis=0)
+    mean_w = np.where(n_use > 0, wsum / np.maximum(n_use, 1), 0.0)
+    return np.where(usable, (w - mean_w) ** 2, 0.0)
+
+
+def _null_parts(m: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """The real null combinations of N even buckets, each with its variance in ``sigma_b^2``."""
+    n = m.shape[1]
+    parts: list[tuple[np.ndarray, float]] = []
+    for k in range(2, n // 2 + 1, 2):
+        re, im = _dft_bin(m, k, np.float64)
+        if 2 * k == n:  # the real Nyquist bin
+            parts.append((re, float(n)))
+        else:
+            parts += [(re, n / 2.0), (im, n / 2.0)]
+    return parts
 
 
 def _affine_fit(level: np.ndarray, dev2: np.ndarray) -> tuple[float, float]:
@@ -204,6 +291,6 @@ def _check_raw(raw: object) -> np.ndarray:
         raise SolverError(f"raw must be a numpy array, got {type(raw).__name__}")
     if raw.dtype.kind not in "uif":
         raise SolverError(f"raw must hold integer or float counts, got {raw.dtype}")
-    if raw.ndim < 2 or raw.shape[1] != BUCKETS:
-        raise SolverError(f"raw must have shape (F, 4, ...), got {raw.shape}")
+    if raw.ndim < 2 or raw.shape[1] < 3:
+        raise SolverError(f"raw must have shape (F, N, ...) with N >= 3 buckets, got {raw.shape}")
     return raw
