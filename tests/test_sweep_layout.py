@@ -132,7 +132,7 @@ CASES: dict[str, tuple[Callable[[h5py.File], None], str]] = {
     "soft-link-loop": (soft_link_loop, "/entry/sweep/raw is a soft link to /entry/sweep/loop"),
     "frequency_hz-string": (string_frequency, "frequency_hz has type |S6, not floating point"),
     "frequency_hz-nan": (nan_frequency, "captured slot 3 (n=4) has frequency_hz nan"),
-    "raw-3d": (raw_of_shape((F, 4, H * W)), "raw has shape (9, 4, 1200), not (F, 4, H, W)"),
+    "raw-3d": (raw_of_shape((F, 4, H * W)), "raw has shape (9, 4, 1200), not (F, N, H, W)"),
     "decomposition-shape": (wrong_decomposition((H, W, 3)), "depth has shape (30, 40, 3), not (K, 30, 40)"),
     # the three asked for besides
     "file_format-2": (set_attr("entry", "file_format", 2), "/entry@file_format is 2; this mpitof reads format 1"),
@@ -145,7 +145,7 @@ CASES: dict[str, tuple[Callable[[h5py.File], None], str]] = {
         lambda h5: h5["entry"].attrs.__delitem__("file_format"), "/entry@file_format is missing"
     ),
     "raw-float": (raw_of_shape((F, 4, H, W), "f4"), "raw has type float32, not uint16"),
-    "raw-3-buckets": (raw_of_shape((F, 3, H, W)), "raw has 3 buckets per frame, not 4"),
+    "raw-3-buckets": (raw_of_shape((F, 3, H, W)), "raw has 3 buckets per frame, not 4 or 8"),
     "raw-beyond-sensor": (raw_of_shape((F, 4, 121, W)), "frames are 121 x 40 pixels; the sensor has at most 120 x 160"),
     "raw-78-slots": (raw_of_shape((78, 4, H, W)), "raw has 78 frequency slots"),
     "index-78": (lambda h5: h5["entry/sweep/frequency_index"].__setitem__(0, 78), "frequency index 78 is outside"),

@@ -20,8 +20,10 @@ import numpy as np
 
 from mpitof import __version__
 from mpitof.capture.fileformat import (
+    FILE_FORMAT_MINOR_VERSION,
     FILE_FORMAT_VERSION,
     FRAME_FIELDS,
+    FRAME_UNITS,
     NO_DEVICE,
     STATUS_IN_PROGRESS,
     json_attr,
@@ -91,8 +93,13 @@ def build_layout(
     device: dict[str, Any],
     config: dict[str, Any],
     compression_level: int,
+    phase_shift_steps: int = 0,
 ) -> None:
-    """Create every group, dataset and attribute of a new sweep in ``h5``, at full size."""
+    """Create every group, dataset and attribute of a new sweep in ``h5``, at full size.
+
+    ``shape`` is (buckets, height, width) of one frame; ``phase_shift_steps`` the
+    shift the sweep was planned with (each slot records its own).
+    """
     n_freq = int(indices.size)
     h5.attrs["NX_class"] = "NXroot"
     h5.attrs["default"] = "entry"
@@ -106,6 +113,9 @@ def build_layout(
     entry.attrs["source"] = source
     entry.attrs["mpitof_version"] = __version__
     entry.attrs["file_format"] = FILE_FORMAT_VERSION
+    entry.attrs["file_format_minor"] = FILE_FORMAT_MINOR_VERSION
+    entry.attrs["buckets"] = int(shape[0])
+    entry.attrs["planned_phase_shift_steps"] = int(phase_shift_steps)
     entry.attrs["config"] = json_attr(config)
     entry.attrs["device"] = json_attr(device)
     entry.attrs["devices"] = json_attr([device])
@@ -129,7 +139,7 @@ def build_layout(
         fillvalue=0,
     )
     raw.attrs["units"] = "counts"
-    raw.attrs["long_name"] = "raw 4-bucket ADC counts (frequency, bucket, y, x)"
+    raw.attrs["long_name"] = f"raw {shape[0]}-bucket ADC counts (frequency, bucket, y, x)"
     # Small per-frame datasets are chunked too: contiguous storage is allocated late,
     # which a SWMR writer must not do after the switch.
     fi = sweep.create_dataset("frequency_index", data=indices, chunks=(n_freq,))
@@ -139,13 +149,7 @@ def build_layout(
     di.attrs["long_name"] = "position in /entry@devices of the device that captured the slot (-1: not captured)"
     for name, (dtype, fill) in FRAME_FIELDS.items():
         ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
-        ds.attrs["units"] = {
-            "frequency_hz": "Hz",
-            "integration_time_us": "us",
-            "timestamp": "s",
-            "temperature_c": "degC",
-            "host_time": "s",
-        }.get(name, "")
+        ds.attrs["units"] = FRAME_UNITS.get(name, "")
     for axis, size in (("bucket", shape[0]), ("y", shape[1]), ("x", shape[2])):
         sweep.create_dataset(axis, data=np.arange(size, dtype=np.int32))
 

@@ -22,6 +22,10 @@ STATUSES = (STATUS_IN_PROGRESS, STATUS_COMPLETE, STATUS_ABORTED)
 
 #: Format version of the layout mpitof writes (``/entry@file_format``).
 FILE_FORMAT_VERSION = 1
+#: Its minor version (``/entry@file_format_minor``; absent means 0).  1.1 added
+#: ``@buckets``, ``@planned_phase_shift_steps`` and the per-slot phase shift; a
+#: file without them is 4 buckets, unshifted.
+FILE_FORMAT_MINOR_VERSION = 1
 
 #: Per-frame metadata datasets under ``/entry/sweep``: name -> (dtype, fill value).
 FRAME_FIELDS: dict[str, tuple[str, Any]] = {
@@ -31,6 +35,19 @@ FRAME_FIELDS: dict[str, tuple[str, Any]] = {
     "timestamp": ("f8", np.nan),
     "temperature_c": ("f8", np.nan),
     "host_time": ("f8", np.nan),
+    "phase_shift_steps": ("i4", -1),
+    "phase_shift_rad": ("f8", np.nan),
+}
+#: The per-frame datasets format 1.1 added, and their value in a 1.0 file's captured slots.
+FRAME_FIELDS_1_1: dict[str, Any] = {"phase_shift_steps": 0, "phase_shift_rad": 0.0}
+#: Units of the per-frame datasets (``@units``).
+FRAME_UNITS = {
+    "frequency_hz": "Hz",
+    "integration_time_us": "us",
+    "timestamp": "s",
+    "temperature_c": "degC",
+    "host_time": "s",
+    "phase_shift_rad": "rad",
 }
 
 #: Fill value of ``/entry/sweep/device_index`` for a slot not captured yet.

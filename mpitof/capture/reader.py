@@ -27,8 +27,9 @@ class Sweep:
 
     Attributes
     ----------
-    raw : (F, 4, H, W) uint16 ndarray
-        Raw 4-bucket counts of the captured frames, ordered as planned.
+    raw : (F, N, H, W) uint16 ndarray
+        Raw N-bucket counts of the captured frames, ordered as planned (N = 4, or
+        8 for a sweep captured so; :attr:`buckets`).
     frequency_index : (F,) int ndarray
         Index n of each frame.
     frequency_hz : (F,) float64 ndarray
@@ -46,6 +47,10 @@ class Sweep:
         order of :func:`mpitof.solver.decompose`: ``depth``, ``amplitude`` and
         ``depth_std`` (H, W, K), ``count`` and ``residual`` (H, W), and ``attrs``
         (the group's attributes).
+    phase_shift_steps : (F,) int ndarray
+        Phase shift of each frame, PLL steps (0 for a file from before format 1.1).
+    phase_shift_rad : (F,) float64 ndarray
+        The same as a phase of the fundamental at the frame's frequency, radians.
     """
 
     raw: np.ndarray
@@ -58,6 +63,20 @@ class Sweep:
     metadata: dict[str, Any]
     path: Path | None = None
     decomposition: dict[str, np.ndarray] | None = None
+    phase_shift_steps: np.ndarray | None = None
+    phase_shift_rad: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = int(self.raw.shape[0])
+        if self.phase_shift_steps is None:
+            self.phase_shift_steps = np.zeros(n, dtype="i4")
+        if self.phase_shift_rad is None:
+            self.phase_shift_rad = np.zeros(n, dtype="f8")
+
+    @property
+    def buckets(self) -> int:
+        """Buckets per frame, N."""
+        return int(self.raw.shape[1])
 
     @property
     def status(self) -> str:
@@ -71,7 +90,8 @@ class Sweep:
 
     def phasors(self) -> np.ndarray:
         """Complex phasors z of shape (H, W, F) by the paper's eq. 4,
-        ``z = (m0 - m2) + 1j*(m3 - m1)``."""
+        ``z = (m0 - m2) + 1j*(m3 - m1)`` (its N-bucket form for 8 buckets,
+        :func:`mpitof.solver.phasors`)."""
         from mpitof.solver import phasors
 
         return phasors(self.raw)
@@ -119,7 +139,9 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
     raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
     indices = np.asarray(sweep["frequency_index"][...])
 
-    def col(name: str, dtype: str) -> np.ndarray:
+    def col(name: str, dtype: str, absent: float = 0) -> np.ndarray:
+        if name not in sweep:  # a per-frame dataset newer than the file (format 1.0: no shift)
+            return np.full(positions.size, absent, dtype=dtype)
         return np.asarray(sweep[name][...], dtype=dtype)[positions]
 
     metadata: dict[str, Any] = {}
@@ -155,4 +177,6 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         metadata=metadata,
         path=path,
         decomposition=decomposition,
+        phase_shift_steps=col("phase_shift_steps", "i4"),
+        phase_shift_rad=col("phase_shift_rad", "f8"),
     )

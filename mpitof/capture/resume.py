@@ -17,7 +17,17 @@ from typing import Any
 import h5py
 import numpy as np
 
-from mpitof.capture.fileformat import NO_DEVICE, STATUS_COMPLETE, STATUS_IN_PROGRESS, attr_text, json_attr, now_iso
+from mpitof.capture.fileformat import (
+    FRAME_FIELDS,
+    FRAME_FIELDS_1_1,
+    FRAME_UNITS,
+    NO_DEVICE,
+    STATUS_COMPLETE,
+    STATUS_IN_PROGRESS,
+    attr_text,
+    json_attr,
+    now_iso,
+)
 from mpitof.capture.files import storage_error
 from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.lock import _printable
@@ -109,6 +119,13 @@ def reopen_for_resume(
                 "device_index", data=np.where(captured, 0, NO_DEVICE).astype("i2"),
                 chunks=(n,), fillvalue=NO_DEVICE,
             )
+        for name, old in FRAME_FIELDS_1_1.items():  # a format 1.0 file: 4 buckets, unshifted
+            if name not in sweep:
+                dtype, fill = FRAME_FIELDS[name]
+                ds = sweep.create_dataset(
+                    name, data=np.where(captured, old, fill).astype(dtype), chunks=(captured.size,), fillvalue=fill
+                )
+                ds.attrs["units"] = FRAME_UNITS.get(name, "")
         clear_unfinished_slots(h5)  # a flagged slot without its header is captured again
 
     rewrite_sweep_file(path, reopen, locked=True)

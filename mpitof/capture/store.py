@@ -144,6 +144,7 @@ class SweepWriter:
         device: dict[str, Any],
         config: dict[str, Any],
         compression_level: int = 4,
+        phase_shift_steps: int = 0,
     ) -> "SweepWriter":
         """Create a new sweep file and return its writer.
 
@@ -157,6 +158,8 @@ class SweepWriter:
             The planned integration time.
         height, width, buckets : int
             Frame geometry; raw frames are (buckets, height, width) uint16.
+        phase_shift_steps : int
+            The phase shift the sweep is planned with, PLL steps (``@planned_phase_shift_steps``).
         source : {"emulator", "hardware"}
             Where the frames come from.
         device, config : dict
@@ -197,6 +200,7 @@ class SweepWriter:
                 device=device,
                 config=config,
                 compression_level=compression_level,
+                phase_shift_steps=int(phase_shift_steps),
             ))
             return cls(path, h5, indices, lock, 0)
         except BaseException:
@@ -259,7 +263,8 @@ class SweepWriter:
 
         ``frame`` has ``buckets`` (B, H, W) uint16 and the header attributes
         ``frequency_index``, ``frequency_hz``, ``integration_time_us``,
-        ``frame_counter``, ``timestamp_s`` and ``temperature_c``.
+        ``frame_counter``, ``timestamp_s``, ``temperature_c`` and (0 if it has
+        none) ``phase_shift_steps``, ``phase_shift_rad``.
 
         Raises
         ------
@@ -286,6 +291,8 @@ class SweepWriter:
             "timestamp": frame.timestamp_s,
             "temperature_c": frame.temperature_c,
             "host_time": _dt.datetime.now().timestamp(),
+            "phase_shift_steps": getattr(frame, "phase_shift_steps", 0),
+            "phase_shift_rad": getattr(frame, "phase_shift_rad", 0.0),
         }
         try:
             self._raw[pos] = buckets

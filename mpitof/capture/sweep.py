@@ -23,6 +23,7 @@ import numpy as np
 from mpitof.capture.fileformat import STATUS_ABORTED, STATUS_COMPLETE, STATUS_IN_PROGRESS
 from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.reader import Sweep, load_sweep
+from mpitof.capture.sampling import prepare_sampling, sampling_of
 from mpitof.capture.store import SweepWriter
 from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
 
@@ -82,6 +83,8 @@ def _frames_to_sweep(frames: list[Any], metadata: dict[str, Any], path: Path | N
         temperature_c=col("temperature_c", "f8"),
         metadata=metadata,
         path=path,
+        phase_shift_steps=np.array([getattr(f, "phase_shift_steps", 0) for f in frames], dtype="i4"),
+        phase_shift_rad=np.array([getattr(f, "phase_shift_rad", 0.0) for f in frames], dtype="f8"),
     )
 
 
@@ -131,6 +134,9 @@ def open_sweep_writer(
 ) -> SweepWriter:
     """Check a plan against the board, then create its sweep file.
 
+    Its frames have the bucket count the camera samples now, and it records the
+    camera's phase shift as planned.
+
     Raises
     ------
     SettingError
@@ -142,16 +148,18 @@ def open_sweep_writer(
     check_plan(camera, indices, integration_time_us)
     device = _device_metadata(camera)
     info = camera.info
+    buckets, steps = sampling_of(camera)
     return SweepWriter.create(
         path,
         frequency_indices=indices,
         integration_time_us=integration_time_us,
         height=int(info.height),
         width=int(info.width),
-        buckets=int(getattr(info, "buckets", 4)),
+        buckets=buckets,
         source=_source(device),
         device=device,
         config=config or {},
+        phase_shift_steps=steps,
     )
 
 
@@ -162,7 +170,8 @@ def reopen_sweep_writer(
 
     The writer holds the file's lock until it is finished or closed.  The camera's
     device is added to the file's ``@devices`` and recorded for each slot it
-    captures.
+    captures.  The camera is set to the file's bucket count and planned phase
+    shift first (a file from before format 1.1: 4 buckets, unshifted).
 
     Returns
     -------
@@ -178,17 +187,21 @@ def reopen_sweep_writer(
         If the file was captured on another board (serial number) and
         ``allow_other_board`` is false.
     StorageError
-        If the file is complete, not a sweep, or was captured from another kind of
-        device (emulator or hardware) than ``camera``.
+        If the file is complete, not a sweep, was captured from another kind of
+        device (emulator or hardware) than ``camera``, or with a bucket count the
+        camera does not sample.
     SettingError
-        If its missing frequencies are outside the board's limits (the file is
-        then marked ``aborted``, its frames kept).
+        If its missing frequencies are outside the board's limits, or the board
+        cannot sample the file's bucket count or phase shift (the file is then
+        marked ``aborted``, its frames kept).
     """
     path = Path(path)
     with open_sweep_file(path) as h5:
         entry = h5["entry"]
         integration = float(entry.attrs["planned_integration_time_us"])
         source = str(entry.attrs.get("source", ""))
+        buckets = int(h5["entry/sweep/raw"].shape[1])
+        steps = int(entry.attrs.get("planned_phase_shift_steps", 0))
     device = _device_metadata(camera)
     now_source = _source(device)
     if now_source != source:
@@ -201,6 +214,12 @@ def reopen_sweep_writer(
     if missing:
         try:
             check_plan(camera, missing, integration)
+            now = prepare_sampling(camera, missing, buckets, steps)
+            if now[0] != buckets:
+                raise StorageError(
+                    f"{path} holds {buckets}-bucket frames, but the camera samples {now[0]}; "
+                    "resume it with a board that samples as many"
+                )
         except MpitofError:
             writer.finish(STATUS_ABORTED)
             raise
@@ -217,6 +236,8 @@ def run_sweep(
     config: dict[str, Any] | None = None,
     progress: ProgressCallback | None = None,
     stop: threading.Event | None = None,
+    buckets: int | None = None,
+    phase_shift_steps: int | None = None,
 ) -> Sweep:
     """Capture one frame per frequency index, writing each to disk as it arrives.
 
@@ -242,6 +263,13 @@ def run_sweep(
         When set (e.g. by a signal handler), the frame in flight is finished and
         written, the file is marked ``aborted``, and :class:`CaptureInterrupted`
         is raised.
+    buckets : int, optional
+        Buckets per frame (4, or 8 on a protocol 1.1 board); default: as the
+        camera is set.  The file stores raw as (F, N, H, W).
+    phase_shift_steps : int, optional
+        Phase shift at every frequency, PLL steps (:meth:`Camera.set_phase_shift
+        <mpitof.driver.Camera.set_phase_shift>`); default: as the camera is set.
+        Each frame records its steps and radians.
 
     Returns
     -------
@@ -252,7 +280,9 @@ def run_sweep(
     Raises
     ------
     SettingError
-        If the plan is outside the board's limits (checked before capturing).
+        If the plan is outside the board's limits, the board does not sample
+        ``buckets``, or the phase shift is beyond the PLL's reach at a frequency
+        of the plan (all checked before capturing, in one line each).
     CaptureInterrupted
         If ``stop`` was set; the file keeps every frame captured and is ``aborted``.
     DeviceError, StorageError
@@ -261,6 +291,8 @@ def run_sweep(
     """
     indices = [int(n) for n in frequencies]
     check_plan(camera, indices, integration_time_us)
+    if buckets is not None or phase_shift_steps is not None:
+        prepare_sampling(camera, indices, buckets, phase_shift_steps)
     device = _device_metadata(camera)
     source = _source(device)
     if writer is None and path is not None:
@@ -344,6 +376,8 @@ def camera_sweep(
     progress: ProgressCallback | None = None,
     stop: threading.Event | None = None,
     config: dict[str, Any] | None = None,
+    buckets: int | None = None,
+    phase_shift_steps: int | None = None,
 ) -> Sweep:
     """The body of :meth:`Camera.sweep <mpitof.driver.Camera.sweep>`.
 
@@ -358,6 +392,8 @@ def camera_sweep(
         Write a crash-safe sweep file there (it must not exist).
     progress : callable, optional
         Called with a :class:`SweepProgress` after each frame.
+    buckets, phase_shift_steps : int, optional
+        As :func:`run_sweep` takes them.
     """
     from mpitof.config import parse_frequencies
     from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
@@ -372,4 +408,7 @@ def camera_sweep(
     except ConfigError as exc:
         raise SettingError(str(exc)) from None
     t_us = DEFAULT_INTEGRATION_TIME_US if integration_time_us is None else float(integration_time_us)
-    return run_sweep(camera, indices, t_us, path=path, progress=progress, stop=stop, config=config)
+    return run_sweep(
+        camera, indices, t_us, path=path, progress=progress, stop=stop, config=config,
+        buckets=buckets, phase_shift_steps=phase_shift_steps,
+    )

@@ -18,11 +18,14 @@ import h5py
 import numpy as np
 
 from mpitof.capture.swmr import hdf5_reason
-from mpitof.constants import BUCKETS, MAX_FREQUENCY_INDEX, SENSOR_HEIGHT, SENSOR_WIDTH
+from mpitof.constants import MAX_FREQUENCY_INDEX, SENSOR_HEIGHT, SENSOR_WIDTH
 from mpitof.errors import DamagedSweepFile, InvalidSweepFile
 
-#: ``/entry@file_format`` values this version reads.
+#: ``/entry@file_format`` values this version reads (any minor version: minor
+#: versions only add).
 KNOWN_FILE_FORMATS = (1,)
+#: Bucket counts a raw frame may have (what the board samples).
+KNOWN_BUCKET_COUNTS = (4, 8)
 #: Values of ``/entry@status``.
 KNOWN_STATUSES = ("in_progress", "complete", "aborted")
 #: Most links looked at when checking a file for external links.
@@ -41,6 +44,8 @@ SLOT_VECTORS: dict[str, str] = {
     "temperature_c": "f",
     "host_time": "f",
 }
+#: Per-slot vectors that format 1.1 added (optional: a 1.0 file has none).
+OPTIONAL_SLOT_VECTORS: dict[str, str] = {"phase_shift_steps": "iu", "phase_shift_rad": "f"}
 #: Datasets of ``/entry/decomposition``: name -> (rank: 3 = (K, H, W), 2 = (H, W),
 #: dtype kinds, required).
 DECOMPOSITION_ARRAYS: dict[str, tuple[int, str, bool]] = {
@@ -162,10 +167,16 @@ def check_layout(h5: h5py.File, path: Path, *, repairable: bool = False) -> None
     _check_entry_attrs(entry, path)
     raw = _dataset(sweep, "raw", path)
     n_slots, height, width = _check_raw(raw, path)
+    if "buckets" in entry.attrs and _number_attr(entry.attrs, "buckets", "/entry", path) != raw.shape[1]:
+        raise _invalid(path, f"/entry@buckets is {_shown(entry.attrs['buckets'])}, but raw has {raw.shape[1]}")
     vectors = {name: _dataset(sweep, name, path) for name in SLOT_VECTORS}
+    for name in OPTIONAL_SLOT_VECTORS:
+        if sweep.get(name, getlink=True) is not None:
+            vectors[name] = _dataset(sweep, name, path)
+    kinds = {**SLOT_VECTORS, **OPTIONAL_SLOT_VECTORS}
     for name, ds in vectors.items():
-        if _kind(ds) not in SLOT_VECTORS[name]:
-            raise _invalid(path, f"{ds.name} has type {ds.dtype}, not {_kinds_text(SLOT_VECTORS[name])}")
+        if _kind(ds) not in kinds[name]:
+            raise _invalid(path, f"{ds.name} has type {ds.dtype}, not {_kinds_text(kinds[name])}")
         if ds.shape != (n_slots,):
             raise _invalid(path, f"{ds.name} has shape {ds.shape}, but raw has {n_slots} slots")
         _check_filters(ds, path)
@@ -274,14 +285,15 @@ def _check_raw(raw: h5py.Dataset, path: Path) -> tuple[int, int, int]:
     if raw.dtype.kind != "u" or raw.dtype.itemsize != 2:
         raise _invalid(path, f"/entry/sweep/raw has type {raw.dtype}, not uint16")
     if shape is None or len(shape) != 4:
-        raise _invalid(path, f"/entry/sweep/raw has shape {shape}, not (F, {BUCKETS}, H, W)")
+        raise _invalid(path, f"/entry/sweep/raw has shape {shape}, not (F, N, H, W)")
     n_slots, buckets, height, width = (int(v) for v in shape)
     if not 1 <= n_slots <= MAX_FREQUENCY_INDEX:
         raise _invalid(
             path, f"/entry/sweep/raw has {n_slots} frequency slots; a sweep has 1..{MAX_FREQUENCY_INDEX}"
         )
-    if buckets != BUCKETS:
-        raise _invalid(path, f"/entry/sweep/raw has {buckets} buckets per frame, not {BUCKETS}")
+    if buckets not in KNOWN_BUCKET_COUNTS:
+        known = " or ".join(str(n) for n in KNOWN_BUCKET_COUNTS)
+        raise _invalid(path, f"/entry/sweep/raw has {buckets} buckets per frame, not {known}")
     if not (1 <= height <= SENSOR_HEIGHT and 1 <= width <= SENSOR_WIDTH):
         raise _invalid(
             path, f"/entry/sweep/raw frames are {height} x {width} pixels; the sensor has at most "

@@ -24,6 +24,7 @@ examples:
   mpitof capture --frequencies 77                 # the paper's sweep, 1..77
   mpitof capture -f 3:40 -t 10ms -o scan.h5       # a range, 10 ms frames
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
+  mpitof capture -f 77 --buckets 8                # 8 buckets: no 3rd/5th-harmonic ghosts
   mpitof capture --resume captures/sweep-20261213-0003.h5
 
 K paths per pixel need 2K+1 frequencies: with fewer, K is lowered (and said so);
@@ -39,12 +40,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "capture",
         help="capture a frequency sweep to an HDF5 file",
-        description="Capture one 4-bucket frame per modulation frequency n*f0 and write "
+        description="Capture one 4- (or 8-) bucket frame per modulation frequency n*f0 and write "
         "each frame to an HDF5 sweep file as it arrives; then decompose the sweep.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_config_flags(p, sweep=True)
+    p.add_argument(
+        "--buckets",
+        type=int,
+        metavar="N",
+        help="buckets per frame: 4 (default) or 8 (protocol 1.1 boards; twice the exposure time)",
+    )
+    p.add_argument(
+        "--phase-shift",
+        type=int,
+        metavar="STEPS",
+        help="delay the illumination by STEPS PLL steps of 2pi/(8C) at every frequency (protocol 1.1 boards)",
+    )
     p.add_argument("-o", "--output", metavar="PATH", help="output file, or a directory for an auto-numbered file")
     p.add_argument("--resume", metavar="FILE", help="finish an aborted or incomplete sweep file")
     p.add_argument(
@@ -157,6 +170,8 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
                     config=config.model_dump(mode="json"),
                     progress=progress,
                     stop=stop,
+                    buckets=config.sweep.buckets,
+                    phase_shift_steps=config.sweep.phase_shift_steps,
                 )
             where.update(path=path, phase="solve" if solving else "capture")
             sweep = load_sweep(path)

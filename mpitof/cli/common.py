@@ -50,6 +50,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("sweep", {})["frequencies"] = args.frequencies
     if getattr(args, "integration_time", None) is not None:
         overrides.setdefault("sweep", {})["integration_time_us"] = parse_duration_us(args.integration_time)
+    if getattr(args, "buckets", None) is not None:
+        overrides.setdefault("sweep", {})["buckets"] = args.buckets
+    if getattr(args, "phase_shift", None) is not None:
+        overrides.setdefault("sweep", {})["phase_shift_steps"] = args.phase_shift
     if getattr(args, "max_components", None) is not None:
         overrides.setdefault("solver", {})["max_components"] = args.max_components
     if getattr(args, "noise_sigma", None) is not None:

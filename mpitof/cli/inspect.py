@@ -50,6 +50,12 @@ def summary(path: str) -> dict:
         if len(sweep)
         else None,
         "shape": list(sweep.raw.shape),
+        "buckets": sweep.buckets,
+        "file_format": f"{meta.get('file_format')}.{meta.get('file_format_minor', 0)}",
+        "phase_shift_steps": sorted({int(k) for k in sweep.phase_shift_steps}),
+        "phase_shift_rad": [float(sweep.phase_shift_rad.min()), float(sweep.phase_shift_rad.max())]
+        if len(sweep)
+        else None,
         "saturated_samples": int((sweep.raw == 65535).sum()),
     }
     if sweep.decomposition is not None:
@@ -102,6 +108,11 @@ def run(args: argparse.Namespace) -> int:
     if info["resumed"]:
         print(f"resumed:     {', '.join(info['resumed'])}")
     print(f"frames:      {info['frames_captured']} of {info['frames_planned']} captured; raw {tuple(info['shape'])} uint16")
+    print(f"buckets:     {info['buckets']} per frame (file format {info['file_format']})")
+    if any(info["phase_shift_steps"]):
+        lo, hi = info["phase_shift_rad"]
+        steps = ", ".join(str(k) for k in info["phase_shift_steps"])
+        print(f"phase shift: {steps} PLL steps ({lo:.4f} .. {hi:.4f} rad)")
     print(f"frequencies: n = {_fmt_range(info['frequency_index'])}")
     if info["frequency_hz_min"] is not None:
         print(f"             {info['frequency_hz_min'] / 1e6:.4f} .. {info['frequency_hz_max'] / 1e6:.4f} MHz (read back)")

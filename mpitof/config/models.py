@@ -52,6 +52,10 @@ class SweepConfig(_Model):
     """Frequency indices n (f = n*f0): a count N (1..N), a range ``3:40`` or a list ``1,2,5,9``."""
     integration_time_us: float = Field(DEFAULT_INTEGRATION_TIME_US, gt=0)
     """Integration time per frame, microseconds (the board's limits are checked at capture)."""
+    buckets: int = Field(4, ge=1, le=16)
+    """Buckets per frame: 4, or 8 on a protocol 1.1 board (the board's allowed counts are checked at capture)."""
+    phase_shift_steps: int = Field(0, ge=0, le=65535)
+    """Phase shift of the illumination at every frequency, PLL steps of 2pi/(8C) (checked against each frequency's reach at capture)."""
 
     @field_validator("frequencies", mode="before")
     @classmethod

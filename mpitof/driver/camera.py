@@ -271,6 +271,11 @@ class Camera:
         return k, self._sampling.radians(k)
 
     @property
+    def phase_shift_steps(self) -> int:
+        """The phase shift set through :meth:`set_phase_shift`, PLL steps."""
+        return self._sampling.phase_shift_steps
+
+    @property
     def phase_steps_per_period(self) -> int:
         """PLL phase steps per modulation period at the current frequency, ``8 C``
         (0 before a frequency is set, or on a board without phase shift)."""
