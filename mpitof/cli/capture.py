@@ -98,6 +98,11 @@ def run(args: argparse.Namespace) -> int:
             "the capture daemon never resumes a file on another board; "
             "pass --no-daemon to resume it directly with --force-other-board"
         )
+    if daemon is not None and (config.sweep.buckets != 4 or config.sweep.phase_shift_steps):
+        raise SettingError(  # never a silent fall-back to 4 unshifted buckets
+            "the capture daemon captures 4 buckets, unshifted; pass --no-daemon to capture "
+            "with --buckets or --phase-shift directly"
+        )
     if daemon is not None:
         from mpitof.daemon.follow import capture_through_daemon
 
