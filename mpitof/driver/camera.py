@@ -24,14 +24,7 @@ from collections.abc import Generator, Iterable
 from typing import TYPE_CHECKING, Any
 
 from mpitof import errors
-from mpitof.driver.checks import (
-    check_buckets,
-    check_index,
-    check_integration,
-    check_number,
-    check_phase_steps,
-    check_uint,
-)
+from mpitof.driver import checks
 from mpitof.driver.models import BoardStatus, CameraInfo, Frame, Stats
 from mpitof.driver.readout import Readout
 from mpitof.driver.recovery import Recovery, link_reopen_policy
@@ -103,11 +96,11 @@ class Camera:
         backoff_s: float = DEFAULT_BACKOFF_S,
         first_seq: int = 1,
     ) -> None:
-        check_number("timeout_s", timeout_s, 0.0, 60.0, low_open=True)
-        check_number("reconnect_timeout_s", reconnect_timeout_s, 0.0, 600.0)
-        check_number("backoff_s", backoff_s, 0.0, 10.0, low_open=True)
-        check_uint("retries", retries, 100)
-        check_uint("first_seq", first_seq, MAX_SEQ)
+        checks.check_number("timeout_s", timeout_s, 0.0, 60.0, low_open=True)
+        checks.check_number("reconnect_timeout_s", reconnect_timeout_s, 0.0, 600.0)
+        checks.check_number("backoff_s", backoff_s, 0.0, 10.0, low_open=True)
+        checks.check_uint("retries", retries, 100)
+        checks.check_uint("first_seq", first_seq, MAX_SEQ)
         self._closed: bool = False
         session = Session(transport, timeout_s=float(timeout_s), retries=int(retries), first_seq=int(first_seq))
         settings = Settings(session)
@@ -191,7 +184,7 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        n = check_index(self.info, index)
+        n = checks.check_index(self.info, index)
         return self._recovery.run(lambda: self._sampling.program_frequency(n))
 
     def set_integration_time(self, us: float) -> float:
@@ -216,7 +209,7 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        t = check_integration(self.info, us)
+        t = checks.check_integration(self.info, us)
         return self._recovery.run(lambda: self._settings.apply_integration(t))
 
     def set_buckets(self, n: int) -> int:
@@ -234,7 +227,7 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        count = check_buckets(self.info, n)
+        count = checks.check_buckets(self.info, n)
         return self._recovery.run(lambda: self._sampling.apply_buckets(count))
 
     @property
@@ -264,11 +257,8 @@ class Camera:
             If the board cannot be reached or refuses.
         """
         self._check_open()
-        k = check_phase_steps(self.info, steps)
-        self._recovery.run(lambda: self._sampling.apply_phase_shift(k))
-        if self._settings.frequency_index is None:
-            return k, 0.0 if k == 0 else float("nan")
-        return k, self._sampling.radians(k)
+        k = checks.check_phase_steps(self.info, steps)
+        return self._recovery.run(lambda: self._sampling.apply_phase_shift(k))
 
     @property
     def phase_shift_steps(self) -> int:
@@ -363,8 +353,8 @@ class Camera:
             If the board refuses a request outright.
         """
         self._check_open()
-        plan = [check_index(self.info, n) for n in indices]
-        t = None if integration_time_us is None else check_integration(self.info, integration_time_us)
+        plan = [checks.check_index(self.info, n) for n in indices]
+        t = None if integration_time_us is None else checks.check_integration(self.info, integration_time_us)
         return self._frame_stream(plan, t)
 
     def sweep(self, frequencies: Any = 77, integration_time_us: float | None = None, **kwargs: Any) -> Sweep:
@@ -397,7 +387,7 @@ class Camera:
             If the board has no such register.
         """
         self._check_open()
-        check_uint("register address", address, 0xFFFF)
+        checks.check_uint("register address", address, 0xFFFF)
         payload = RegisterAddress(address).pack()
         reply = self._recovery.run(lambda: self._session.transact(PacketType.READ_REG, payload, RegisterValue))
         return reply.value
@@ -416,8 +406,8 @@ class Camera:
             If the register does not exist, is read-only or refuses the value.
         """
         self._check_open()
-        check_uint("register address", address, 0xFFFF)
-        check_uint("register value", value, 0xFFFFFFFF)
+        checks.check_uint("register address", address, 0xFFFF)
+        checks.check_uint("register value", value, 0xFFFFFFFF)
         payload = RegisterValue(address, value).pack()
         reply = self._recovery.run(lambda: self._settings.command(PacketType.WRITE_REG, payload, RegisterValue))
         return reply.value

@@ -11,6 +11,8 @@ so recovery (:mod:`.recovery`) calls :meth:`Sampling.reapply`.  On a 1.0 board a
 
 from __future__ import annotations
 
+import math
+
 from mpitof import errors
 from mpitof.driver.checks import phase_reach
 from mpitof.driver.settings import Settings
@@ -65,17 +67,20 @@ class Sampling:
         self.buckets = n
         return n
 
-    def apply_phase_shift(self, steps: int) -> int:
+    def apply_phase_shift(self, steps: int) -> tuple[int, float]:
         """Want ``steps`` at every frequency (already checked); apply it at the current one.
 
         A shift beyond the current frequency's reach is refused and changes nothing.
+        Returns the steps and their radians at the current frequency (NaN, or 0.0
+        for no shift, before a frequency is set).
         """
-        if self._settings.frequency_index is not None:
-            self._check_reach(steps)
+        if self._settings.frequency_index is None:
+            self.phase_shift_steps = steps
+            return steps, 0.0 if steps == 0 else math.nan
+        self._check_reach(steps)
         self.phase_shift_steps = steps
-        if self._settings.frequency_index is not None:
-            self._shift_now()
-        return steps
+        self._shift_now()
+        return steps, self.radians(steps)
 
     def program_frequency(self, index: int) -> float:
         """Program frequency ``index``, then the phase shift wanted (the board reset it)."""
