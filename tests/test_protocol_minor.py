@@ -9,6 +9,7 @@ buckets on it in one line, before anything is captured.
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 
@@ -179,3 +180,11 @@ def test_the_cli_refuses_in_one_line(tmp_path, url, flags, message):
     lines = done.stderr.strip().splitlines()
     assert lines == [f"mpitof capture: error: {message}"], done.stderr
     assert "Traceback" not in done.stderr and not out.exists()
+
+
+def test_info_shows_what_the_board_can_do():
+    for url, expected in ((NEW, (True, [4, 8], "1.1")), (OLD, (False, [4], "1.0"))):
+        done = _mpitof("info", "--json", "--device", url)
+        assert done.returncode == 0, done.stderr
+        shown = json.loads(done.stdout)
+        assert (shown["phase_shift"], shown["bucket_counts"], shown["protocol_version"]) == expected
