@@ -28,7 +28,7 @@ from mpitof.errors import CaptureInterrupted, SettingError, SolverError
 from mpitof.protocol import ErrorCode, Register
 from mpitof.solver import estimate_noise_sigma, phasors, saturation_mask
 
-SQUARE = "emulator://flat?seed=21&correlation=square"
+SQUARE = "emulator://flat?seed=21&model=ideal&correlation=square"
 
 
 # -- the solver's side ------------------------------------------------------------------------

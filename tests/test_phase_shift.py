@@ -20,7 +20,7 @@ from mpitof.errors import BoardError, SettingError
 from mpitof.protocol import ErrorCode, Register
 from mpitof.solver import phasors
 
-URL = "emulator://flat?seed=11"
+URL = "emulator://flat?seed=11&model=ideal"
 
 
 def test_steps_per_period_is_eight_times_c_at_every_frequency():
@@ -116,7 +116,7 @@ def test_harmonic_m_moves_m_times():
     """
     serial = "EMU-00000001"
     n = 6
-    with mpitof.open_camera(f"emulator://flat?seed=3&correlation=square&serial={serial}") as cam:
+    with mpitof.open_camera(f"emulator://flat?seed=3&model=ideal&correlation=square&serial={serial}") as cam:
         cam.set_frequency(n)
         per = cam.phase_steps_per_period
         frames = []

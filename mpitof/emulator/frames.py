@@ -6,9 +6,9 @@ buffer's depth), and renders a stored frame with the sensor the first time the h
 reads it.  It knows nothing of packets: :class:`~mpitof.emulator.core.BoardCore`
 decides when an exposure may start and what the host is told.
 
-An exposure of N buckets lasts ``N / 4`` integration times (each pair of taps
-takes one integration time per half of its buckets: 8 buckets are two more
-sub-exposures than 4), and its phase shift is ``2 pi steps / (8 C)``.
+An exposure of N buckets lasts ``N / 4`` integration times (the pixel's two taps
+take two buckets per sub-exposure, so 8 buckets need two more sub-exposures than
+4), and its phase shift is ``2 pi steps / (8 C)`` of the fundamental.
 """
 
 from __future__ import annotations
