@@ -241,7 +241,7 @@ def _detect_and_refine(
     max_iter: int,
 ) -> Refined:
     """One stage for one chunk: add the strongest residual path, refine all."""
-    resid = _nominal_residual(model, block, theta_prev, a_prev)
+    resid = model.nominal_residual(block, theta_prev, a_prev)
     if model.weighted:
         resid = resid * model.w2[:, None]
     new = strongest_peak(model, resid)
@@ -294,7 +294,7 @@ def _polish(
     k = ref.theta.shape[0]
     for i in range(k):
         others = [j for j in range(k) if j != i]
-        resid = _nominal_residual(model, block, best.theta[others], best.a[others])
+        resid = model.nominal_residual(block, best.theta[others], best.a[others])
         if model.weighted:
             resid = resid * model.w2[:, None]
         theta0 = best.theta.copy()
@@ -316,17 +316,6 @@ def _map_chunks(
     if pool is None or len(parts) < 2:
         return [fn(p) for p in parts]
     return list(pool.map(fn, parts))
-
-
-def _nominal_residual(model: SweepModel, block: Block, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """``z - E a`` on the nominal grid (PLL errors ignored: only the FFT uses it)."""
-    if theta.shape[0] == 0:
-        return block.z
-    ec = model.conj_basis(theta)  # (W, k, A)
-    fit = np.conj(np.einsum("wka,ka->wa", ec, np.conj(a)))
-    fit *= model.present[:, None] if block.weight is None else block.weight
-    resid: NDArray[np.complex128] = block.z - fit
-    return resid
 
 
 def _degenerate(

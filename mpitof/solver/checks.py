@@ -10,6 +10,7 @@ import numbers
 import numpy as np
 
 from mpitof.errors import SolverError
+from mpitof.solver.harmonics import Harmonics
 
 
 def check_z(z: object) -> np.ndarray:
@@ -86,3 +87,18 @@ def check_mask(mask: object, shape: tuple[int, ...]) -> np.ndarray | None:
     except ValueError:
         raise SolverError(f"mask of shape {m.shape} does not broadcast to z's {shape}") from None
     return m.reshape(-1, shape[-1])
+
+
+def check_harmonics(harmonics: object, n_freq: int) -> Harmonics | None:
+    """The significant orders of ``harmonics`` (None if there are none)."""
+    if harmonics is None:
+        return None
+    if not isinstance(harmonics, Harmonics):
+        raise SolverError(f"harmonics must be a Harmonics, got {type(harmonics).__name__}")
+    if harmonics.frequency_count != n_freq:
+        raise SolverError(
+            f"harmonics has coefficients for {harmonics.frequency_count} frequencies, "
+            f"the sweep has {n_freq}"
+        )
+    kept = harmonics.significant()
+    return kept if kept.orders.size else None

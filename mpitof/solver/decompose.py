@@ -5,17 +5,17 @@ from __future__ import annotations
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from mpitof.constants import BASE_FREQUENCY_HZ
 from mpitof.errors import SolverError
 from mpitof.solver import auto, omp
+from mpitof.solver.atoms import AMPLITUDES, AtomModel
 from mpitof.solver.batch import Block
 from mpitof.solver.checks import (
     check_calibration,
+    check_harmonics,
     check_int,
     check_mask,
     check_open_unit,
@@ -23,10 +23,11 @@ from mpitof.solver.checks import (
     check_z,
 )
 from mpitof.solver.grid import DEFAULT_FREQUENCY_RTOL, FrequencyGrid
+from mpitof.solver.harmonics import Harmonics
 from mpitof.solver.model import SweepModel
 from mpitof.solver.order import DEFAULT_FALSE_ALARM
-from mpitof.solver.result import BlockResult, Decomposition
-from mpitof.solver.smallsolve import inverse_diagonal
+from mpitof.solver.output import Output
+from mpitof.solver.result import Decomposition
 from mpitof.solver.threads import blas_cap, blas_thread_count, worker_count
 
 METHODS = ("auto", "omp")
@@ -55,6 +56,8 @@ def decompose(
     omp_columns: int = omp.PAPER_COLUMNS,
     max_iterations: int = 30,
     frequency_rtol: float = DEFAULT_FREQUENCY_RTOL,
+    harmonics: Harmonics | None = None,
+    amplitudes: str = "complex",
 ) -> Decomposition:
     """Split every pixel's sweep into its paths: depths, amplitudes, error bars.
 
@@ -111,6 +114,19 @@ def decompose(
         Iteration cap of each refinement, >= 1 (default 30).
     frequency_rtol : float, optional
         Largest ``|f / (n f0) - 1|`` accepted (default 1e-3).
+    harmonics : Harmonics, optional
+        The correlation's folded harmonics (after ``calibration``): every atom
+        is the fundamental plus ``b_i(f) exp(j s_i w d)`` (Notes), in detection
+        (of the residual the found paths leave), refinement, the stopping rule,
+        ``depth_std`` and the residual.  ``coefficients`` has F rows in the order
+        of ``frequency_hz``.  Orders with every ``|b_i| < 1e-6`` are skipped.
+        ``"auto"`` only.
+    amplitudes : {"complex", "physical"}, optional
+        ``"complex"`` (default): a free complex amplitude per path.
+        ``"physical"``: real amplitudes >= 0, for calibrated data (the phase at
+        zero frequency is known, so depth is no longer tied to a free phase:
+        half the single-path error at 77 frequencies); ``phase`` is 0.
+        ``"auto"`` only.
 
     Returns
     -------
@@ -121,7 +137,9 @@ def decompose(
     SolverError
         If ``z`` is not a complex64/complex128 array, shapes disagree, F < 2K + 1,
         a frequency is off the ``n f0`` grid, or an argument is out of range
-        (``workers`` and ``blas_threads`` in 1 .. 1024).
+        (``workers`` and ``blas_threads`` in 1 .. 1024), ``harmonics`` does not
+        have F rows, ``amplitudes`` is not ``"complex"`` or ``"physical"``, or
+        ``method="omp"`` is asked for harmonics or physical amplitudes.
 
     Notes
     -----
@@ -182,6 +200,17 @@ def decompose(
         )
     if method not in METHODS:
         raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    harm = check_harmonics(harmonics, n_freq)
+    if amplitudes not in AMPLITUDES:
+        raise SolverError(
+            f"amplitudes must be one of {', '.join(map(repr, AMPLITUDES))}, got {amplitudes!r}"
+        )
+    physical = amplitudes == "physical"
+    if method == "omp" and (harm is not None or physical):
+        raise SolverError(
+            'method="omp" fits complex fundamental atoms only: use method="auto" '
+            "for harmonics or physical amplitudes"
+        )
     fa = check_open_unit("false_alarm", false_alarm)
     iters = check_int("max_iterations", max_iterations, 1, 10_000)
     default_block = DEFAULT_OMP_BLOCK_PIXELS if method == "omp" else DEFAULT_BLOCK_PIXELS
@@ -199,8 +228,8 @@ def decompose(
     h = check_calibration(calibration, n_freq)
     excl = check_mask(mask, z.shape)
 
-    model = _model(grid, None if h is None else np.abs(h) ** 2, frequency_rtol)
-    out = _Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64)
+    model = _model(grid, None if h is None else np.abs(h) ** 2, frequency_rtol, harm, physical)
+    out = Output(n_pix, kmax, np.float32 if z.dtype == np.complex64 else np.float64, physical)
 
     pool = ThreadPoolExecutor(max_workers=n_workers) if n_workers > 1 else None
 
@@ -264,113 +293,44 @@ def decompose(
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_model(key: bytes, weights_key: bytes | None, f0: float, rtol: float) -> SweepModel:
+def _cached_model(
+    key: bytes,
+    weights_key: bytes | None,
+    f0: float,
+    rtol: float,
+    harmonics_key: tuple[bytes, bytes] | None,
+    physical: bool,
+) -> SweepModel:
     freq = np.frombuffer(key, dtype=np.float64)
     weights = None if weights_key is None else np.frombuffer(weights_key, dtype=np.float64)
     grid = FrequencyGrid.from_frequencies(freq, base_frequency_hz=f0, frequency_rtol=rtol)
-    return SweepModel(grid, weights=weights)
+    if harmonics_key is None and not physical:
+        return SweepModel(grid, weights=weights)
+    harm = None
+    if harmonics_key is not None:
+        orders = np.frombuffer(harmonics_key[0], dtype=np.int64)
+        coef = np.frombuffer(harmonics_key[1], dtype=np.complex128).reshape(freq.size, orders.size)
+        harm = Harmonics(orders, coef)
+    return AtomModel(grid, weights=weights, harmonics=harm, physical=physical)
 
 
-def _model(grid: FrequencyGrid, weights: np.ndarray | None, rtol: float) -> SweepModel:
+def _model(
+    grid: FrequencyGrid,
+    weights: np.ndarray | None,
+    rtol: float,
+    harmonics: Harmonics | None = None,
+    physical: bool = False,
+) -> SweepModel:
     """The sweep model for a grid, reused across calls (its tables cost ~20 ms)."""
     key = np.ascontiguousarray(grid.frequency_hz, dtype=np.float64).tobytes()
     wkey = None if weights is None else np.ascontiguousarray(weights, dtype=np.float64).tobytes()
-    return _cached_model(key, wkey, grid.base_frequency_hz, float(rtol))
-
-
-class _Output:
-    """Flat per-pixel output arrays, filled block by block."""
-
-    def __init__(self, n_pix: int, kmax: int, dtype: type) -> None:
-        self.dtype = dtype
-        self.depth = np.full((n_pix, kmax), np.nan)
-        self.amplitude = np.full((n_pix, kmax), np.nan)
-        self.phase = np.full((n_pix, kmax), np.nan)
-        self.depth_std = np.full((n_pix, kmax), np.nan)
-        self.count = np.zeros(n_pix, dtype=np.uint8)
-        self.residual = np.full(n_pix, np.nan)
-        self.sigma = np.full(n_pix, np.nan)
-        self.merged = np.zeros(n_pix, dtype=bool)
-        self.unresolved = np.zeros(n_pix, dtype=bool)
-        self.invalid = np.zeros(n_pix, dtype=bool)
-        self.converged = np.ones(n_pix, dtype=bool)
-
-    def put(
-        self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, scale: np.ndarray
-    ) -> None:
-        """Store a block's results for pixels ``where``, solved at ``z / scale``."""
-        kmax = res.theta.shape[0]
-        present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
-        theta = np.where(present, res.theta, 0.0)
-        # Report every path in [0, P): a path moved by whole periods keeps its
-        # model (exactly on an exact grid, to alias_mismatch otherwise).
-        turns = np.floor(theta / grid.theta_period)
-        a = res.a * np.exp(1j * grid.alias_phase * turns)
-        depth = grid.depth_from_theta(theta)
-        var = inverse_diagonal(res.hessian)  # (K, A), of theta
-        std = np.sqrt(0.5 * res.sigma2[None, :] * var) * grid.metres_per_radian
-        # An ill-posed path's std is huge, not infinite: it stays finite in the
-        # output dtype too.
-        std = np.minimum(std, np.finfo(self.dtype).max)
-        depth = np.where(present, depth, np.nan)
-        order = np.argsort(np.where(present, depth, np.inf), axis=0, kind="stable")
-        cols = np.arange(theta.shape[1])[None, :]
-        depth = depth[order, cols]
-        amp = np.where(present, np.abs(a), np.nan)[order, cols]
-        phase = np.where(present, np.angle(a), np.nan)[order, cols]
-        std = np.where(present, std, np.nan)[order, cols]
-        self.depth[where] = depth.T
-        self.phase[where] = phase.T
-        self.depth_std[where] = std.T
-        self.count[where] = res.count
-        # Squared units may leave the float range: inf or 0, as the arithmetic has it.
-        with np.errstate(over="ignore", under="ignore"):
-            self.amplitude[where] = amp.T * scale[:, None]
-            self.residual[where] = np.maximum(res.residual, 0.0) * scale * scale
-            self.sigma[where] = np.sqrt(res.sigma2) * scale
-        self.merged[where] = res.merged
-        self.converged[where] = res.converged
-        if kmax > 1:
-            gap = np.diff(depth, axis=0)  # NaN where absent
-            wrap = grid.depth_range_m - (depth[res.count - 1, cols[0]] - depth[0])
-            close = np.any(gap < grid.rayleigh_m, axis=0)
-            close |= (res.count > 1) & (wrap < grid.rayleigh_m)
-            self.unresolved[where] = close
-
-    def finish(
-        self, pix_shape: tuple[int, ...], method: str, kmax: int, grid: FrequencyGrid
-    ) -> Decomposition:
-        def shaped(x: np.ndarray, last: bool) -> np.ndarray:
-            shape = pix_shape + ((kmax,) if last else ())
-            if x.dtype.kind == "f":
-                with np.errstate(over="ignore", under="ignore"):
-                    x = x.astype(self.dtype, copy=False)
-            return x.reshape(shape)
-
-        if self.dtype != np.float64:
-            # A depth a hair below the range can round up to it in float32: keep it
-            # inside [0, range) at the last representable value.
-            top = np.nextafter(np.array(grid.depth_range_m, dtype=self.dtype), self.dtype(0))
-            depth32: NDArray[np.floating[Any]] = self.depth.astype(self.dtype)
-            self.depth = np.where(depth32 > top, top, depth32)
-
-        return Decomposition(
-            depth=shaped(self.depth, True),
-            amplitude=shaped(self.amplitude, True),
-            phase=shaped(self.phase, True),
-            count=shaped(self.count, False),
-            residual=shaped(self.residual, False),
-            depth_std=shaped(self.depth_std, True),
-            noise_sigma=shaped(self.sigma, False),
-            merged=shaped(self.merged, False),
-            unresolved=shaped(self.unresolved, False),
-            invalid=shaped(self.invalid, False),
-            converged=shaped(self.converged, False),
-            method=method,
-            max_components=kmax,
-            depth_range_m=grid.depth_range_m,
-            rayleigh_m=grid.rayleigh_m,
+    hkey = None
+    if harmonics is not None and harmonics.orders.size:
+        hkey = (
+            np.ascontiguousarray(harmonics.orders, dtype=np.int64).tobytes(),
+            np.ascontiguousarray(harmonics.coefficients, dtype=np.complex128).tobytes(),
         )
+    return _cached_model(key, wkey, grid.base_frequency_hz, float(rtol), hkey, physical)
 
 
 def _unit_scale(

@@ -26,6 +26,10 @@ from mpitof.errors import SolverError
 
 __all__ = ["Harmonics", "signed_orders"]
 
+#: A harmonic order is kept when ``max_f |b_i(f)|`` reaches this (smaller ones
+#: are below every noise level the solver meets; see :meth:`Harmonics.significant`).
+NEGLIGIBLE_COEFFICIENT = 1e-6
+
 
 def signed_orders(max_harmonic: int, n_buckets: int = 4) -> np.ndarray:
     """The orders that N-bucket sampling folds onto the fundamental, signed.
@@ -96,3 +100,60 @@ class Harmonics:
     def frequency_count(self) -> int:
         """F, the number of frequencies the coefficients cover."""
         return int(self.coefficients.shape[0])
+
+    @classmethod
+    def from_waveform_coefficients(
+        cls, coefficients: np.ndarray, orders_m: np.ndarray, n_buckets: int = 4
+    ) -> Harmonics:
+        """Fold a correlation's harmonic coefficients into the solver's signed orders.
+
+        Parameters
+        ----------
+        coefficients : (F, M) array_like of complex
+            ``c_m(f)`` of the correlation, relative to the fundamental, one column
+            per order of ``orders_m`` (e.g. ``CorrelationWaveform.coefficients``).
+        orders_m : (M,) array_like of int
+            The harmonic orders ``m >= 1`` of the columns (odd; 1 is the
+            fundamental and is skipped).
+        n_buckets : int, optional
+            Buckets per period N, >= 3 (default 4).
+
+        Returns
+        -------
+        Harmonics
+            Order ``+m`` with ``b = c_m`` for ``m = 1 (mod N)`` and order ``-m``
+            with ``b = conj(c_m)`` for ``m = -1 (mod N)`` (the N-bucket DFT,
+            ``mpitof.emulator.waveform`` Notes); other orders do not reach the
+            fundamental's bin and are dropped.
+
+        Raises
+        ------
+        SolverError
+            If the shapes disagree, an order is not an integer >= 1, or
+            ``n_buckets`` is not an integer >= 3.
+        """
+        c = np.asarray(coefficients, dtype=np.complex128)
+        m = np.asarray(orders_m)
+        if m.ndim != 1 or not np.issubdtype(m.dtype, np.integer) or np.any(m < 1):
+            raise SolverError(f"orders_m must be a 1-D array of integers >= 1, got {orders_m!r}")
+        if c.ndim != 2 or c.shape[1] != m.size:
+            raise SolverError(f"coefficients must have shape (F, {m.size}), got {c.shape}")
+        signed_orders(1, n_buckets)  # checks n_buckets
+        orders, columns = [], []
+        for i, order in enumerate(int(v) for v in m):
+            if order == 1:
+                continue
+            if order % n_buckets == 1:
+                orders.append(order)
+                columns.append(c[:, i])
+            elif order % n_buckets == n_buckets - 1:
+                orders.append(-order)
+                columns.append(np.conj(c[:, i]))
+        coef = np.stack(columns, axis=1) if columns else np.zeros((c.shape[0], 0), np.complex128)
+        return cls(np.array(orders, dtype=np.int64), coef)
+
+    def significant(self, threshold: float = NEGLIGIBLE_COEFFICIENT) -> Harmonics:
+        """The orders whose largest ``|b_i(f)|`` reaches ``threshold`` (the others
+        cost work and change no fit)."""
+        keep = np.max(np.abs(self.coefficients), axis=0, initial=0.0) >= threshold
+        return Harmonics(self.orders[keep], self.coefficients[:, keep])

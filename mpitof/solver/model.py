@@ -226,6 +226,23 @@ class SweepModel:
         Evaluation
             Least-squares amplitudes, residual energy and the Gram sums.
         """
+        b, t1, gram = self.products(block, theta)
+        low = cholesky(gram[0])
+        a = cho_solve(low, b)
+        fitted = np.einsum("ka,ka->a", np.conj(b), a).real
+        residual = block.energy - fitted
+        return Evaluation(theta=theta, a=a, residual=residual, b=b, t1=t1, gram=gram, low=low)
+
+    def products(self, block: Block, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The data and Gram sums of the model columns at ``theta``.
+
+        Returns
+        -------
+        b, t1 : (K, A) complex128 ndarray
+            ``E^H z`` and ``(nu E)^H z`` (weighted).
+        gram : (3, K, K, A) complex128 ndarray
+            ``sum w2 nu^p conj(e_i) e_j`` for p = 0, 1, 2.
+        """
         k, count = theta.shape
         width = self.width
         if k > 1:
@@ -253,11 +270,7 @@ class SweepModel:
             for p in range(3):
                 gram[p, ii, jj] = pairs[p]
                 gram[p, jj, ii] = np.conj(pairs[p])
-        low = cholesky(gram[0])
-        a = cho_solve(low, b)
-        fitted = np.einsum("ka,ka->a", np.conj(b), a).real
-        residual = block.energy - fitted
-        return Evaluation(theta=theta, a=a, residual=residual, b=b, t1=t1, gram=gram, low=low)
+        return b, t1, gram
 
     def _gram_pairs_direct(
         self, diff: np.ndarray, weight: np.ndarray | None, order: int
@@ -331,6 +344,27 @@ class SweepModel:
         s1a = np.einsum("kla,la->ka", g1, a)
         gradient = (-1j * np.conj(a) * (ev.t1 - s1a)).real
         return hessian, gradient
+
+    def nominal_residual(self, block: Block, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """``z - E a`` on the nominal grid (PLL errors ignored: only the FFT uses it).
+
+        Parameters
+        ----------
+        block : Block
+        theta : (K, A) float64 ndarray
+        a : (K, A) complex128 ndarray
+
+        Returns
+        -------
+        r : (width, A) complex128 ndarray
+        """
+        if theta.shape[0] == 0:
+            return block.z
+        ec = self.conj_basis(theta)  # (W, k, A)
+        fit = np.conj(np.einsum("wka,ka->wa", ec, np.conj(a)))
+        fit *= self.present[:, None] if block.weight is None else block.weight
+        resid: NDArray[np.complex128] = block.z - fit
+        return resid
 
     def residual_vectors(self, block: Block, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
         """``z - E a`` on the grid places, with the exact model.
