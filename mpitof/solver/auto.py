@@ -31,6 +31,8 @@ Two paths that the fit drives onto each other (closer than
 ``MERGE_RAYLEIGH`` Rayleigh widths, or cancelling each other) are not resolvable
 from the data: the weaker is dropped, the pixel is refitted with one path fewer and
 flagged ``merged`` (the data asked for the path: it was not within the noise).
+With physical amplitudes a path that the non-negative fit switches off (zero
+amplitude) is dropped the same way, without the flag.
 """
 
 from __future__ import annotations
@@ -127,6 +129,7 @@ def solve_block(
         dark = _white(model, block.take(lit), None, None, block.energy[lit], false_alarm)
         active[lit[dark]] = False
     idx = np.flatnonzero(active)
+    stopped_white = np.zeros(size, dtype=bool)
     theta_prev = np.zeros((0, idx.size))
     a_prev = np.zeros((0, idx.size), dtype=np.complex128)
     for k in range(1, kmax + 1):
@@ -198,7 +201,8 @@ def solve_block(
             ref2 = concat_refined(_map_chunks(refit, sel.size, chunk_pixels, pool))
             where = idx[sel]
             out.store(where, ref2.theta, ref2.a, ref2.residual, ref2.hessian, ref2.converged)
-            out.merged[where] = True
+            # A path switched off (zero amplitude) was not asked for by the data.
+            out.merged[where] = ~np.any(ref.a[:, sel] == 0.0, axis=0)
             if sigma2 is None:
                 out.sigma2[where] = sigma2_from_residual(
                     ref2.residual, fix_block.count, np.full(sel.size, k - 1)
@@ -223,11 +227,39 @@ def solve_block(
                 ref.residual[open_], false_alarm,
             )
             done[open_[white]] = True
+            stopped_white[idx[open_[white]]] = True
         keep = ~done
         idx = idx[keep]
         theta_prev = ref.theta[:, keep]
         a_prev = ref.a[:, keep]
+    _flag_misfits(model, block, out, thr, stopped_white, false_alarm)
     return out
+
+
+def _flag_misfits(
+    model: SweepModel,
+    block: Block,
+    out: BlockResult,
+    thr: list[NDArray[np.float64]],
+    stopped_white: np.ndarray,
+    false_alarm: float,
+) -> None:
+    """``out.misfit``: the reported fit is above the noise (its threshold, or,
+    with the noise unknown, its residual is not white)."""
+    for k in range(out.theta.shape[0] + 1):
+        sel = np.flatnonzero(out.count == k)
+        if sel.size == 0:
+            continue
+        if thr:
+            out.misfit[sel] = out.residual[sel] > thr[k][sel]
+        elif k > 0:
+            sel = sel[~stopped_white[sel]]
+            if sel.size:
+                white = _white(
+                    model, block.take(sel), out.theta[:k, sel], out.a[:k, sel],
+                    out.residual[sel], false_alarm,
+                )
+                out.misfit[sel] = ~white
 
 
 def _detect_and_refine(
@@ -333,6 +365,8 @@ def _degenerate(
     power = block.diag[0] * np.sum(np.abs(a) ** 2, axis=0)
     cancel = power > CANCELLATION * fitted
     out: NDArray[np.bool_] = close | cancel
+    if getattr(model, "physical", False):
+        out |= np.any(a == 0.0, axis=0)  # a path the non-negative fit switched off
     return out
 
 
@@ -346,6 +380,8 @@ def _drop_weakest(model: SweepModel, theta: np.ndarray, a: np.ndarray) -> np.nda
     cols = np.arange(size)
     first, second = ii[pair], jj[pair]
     weaker = np.where(np.abs(a[first, cols]) < np.abs(a[second, cols]), first, second)
+    zero = a == 0.0
+    weaker = np.where(zero.any(axis=0), np.argmax(zero, axis=0), weaker)
     keep = np.ones((k, size), dtype=bool)
     keep[weaker, cols] = False
     kept: NDArray[np.float64] = theta.T[keep.T].reshape(size, k - 1).T

@@ -83,7 +83,7 @@ def _lawson_hanson(g: np.ndarray, b: np.ndarray) -> np.ndarray:
         for _ in range(k):
             s = _masked_solve(g, b, free)
             neg = working[None, :] & free & (s <= 0.0)
-            hit = neg.any(axis=0)
+            hit: NDArray[np.bool_] = np.asarray(neg.any(axis=0))
             if not hit.any():
                 x = np.where(working[None, :], s, x)
                 break

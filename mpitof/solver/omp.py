@@ -141,6 +141,12 @@ def solve_block(
         if known:
             done |= residual <= thr[k][idx]
         idx = idx[~done]
+    if known:
+        # The on-grid fit's own residual holds leakage: only a known noise level
+        # judges it (with the noise unknown, misfit stays False for OMP).
+        for k in range(kmax + 1):
+            sel = out.count == k
+            out.misfit[sel] = out.residual[sel] > thr[k][sel]
     return out
 
 

@@ -30,6 +30,7 @@ class Output:
         self.unresolved = np.zeros(n_pix, dtype=bool)
         self.invalid = np.zeros(n_pix, dtype=bool)
         self.converged = np.ones(n_pix, dtype=bool)
+        self.misfit = np.zeros(n_pix, dtype=bool)
 
     def put(
         self, where: np.ndarray, res: BlockResult, grid: FrequencyGrid, scale: np.ndarray
@@ -37,6 +38,12 @@ class Output:
         """Store a block's results for pixels ``where``, solved at ``z / scale``."""
         kmax = res.theta.shape[0]
         present = np.arange(kmax)[:, None] < res.count[None, :]  # (K, A)
+        count = res.count
+        if self.physical:
+            # A path at zero amplitude (the one path of a pixel whose data the
+            # non-negative fit cannot use) is no path; it sorts last.
+            present &= res.a != 0.0
+            count = present.sum(axis=0)
         theta = np.where(present, res.theta, 0.0)
         # Report every path in [0, P): a path moved by whole periods keeps its
         # model (exactly on an exact grid, to alias_mismatch otherwise).
@@ -59,7 +66,7 @@ class Output:
         self.depth[where] = depth.T
         self.phase[where] = phase.T
         self.depth_std[where] = std.T
-        self.count[where] = res.count
+        self.count[where] = count
         # Squared units may leave the float range: inf or 0, as the arithmetic has it.
         with np.errstate(over="ignore", under="ignore"):
             self.amplitude[where] = amp.T * scale[:, None]
@@ -67,11 +74,12 @@ class Output:
             self.sigma[where] = np.sqrt(res.sigma2) * scale
         self.merged[where] = res.merged
         self.converged[where] = res.converged
+        self.misfit[where] = res.misfit
         if kmax > 1:
             gap = np.diff(depth, axis=0)  # NaN where absent
-            wrap = grid.depth_range_m - (depth[res.count - 1, cols[0]] - depth[0])
+            wrap = grid.depth_range_m - (depth[np.maximum(count, 1) - 1, cols[0]] - depth[0])
             close = np.any(gap < grid.rayleigh_m, axis=0)
-            close |= (res.count > 1) & (wrap < grid.rayleigh_m)
+            close |= (count > 1) & (wrap < grid.rayleigh_m)
             self.unresolved[where] = close
 
     def finish(
@@ -103,6 +111,7 @@ class Output:
             unresolved=shaped(self.unresolved, False),
             invalid=shaped(self.invalid, False),
             converged=shaped(self.converged, False),
+            misfit=shaped(self.misfit, False),
             method=method,
             max_components=kmax,
             depth_range_m=grid.depth_range_m,

@@ -19,13 +19,16 @@ class Decomposition:
     Attributes
     ----------
     depth : (..., K) float ndarray
-        Depths of the paths, metres, in [0, depth_range_m), ascending; NaN where a
-        pixel has fewer than K paths (the absent ones come last).
+        Depths of the paths, metres, in [0, depth_range_m), ascending (so
+        component 0 is the nearest path); NaN where a pixel has fewer than K
+        paths (the absent ones come last).
     amplitude : (..., K) float ndarray
         ``|a_k|`` in the units of ``z`` (counts for raw phasors); NaN where absent.
+        With ``amplitudes="physical"`` the fitted real amplitude, > 0.
     phase : (..., K) float ndarray
-        ``arg a_k``, radians, of the model ``z(f) = sum_k a_k exp(1j 4 pi f d_k / c)``
-        (after calibration); NaN where absent.
+        ``arg a_k``, radians, of the model ``z(f) = sum_k a_k e_k(f)`` (after
+        calibration; ``e_k`` the path's atom, ``exp(1j 4 pi f d_k / c)`` plus its
+        harmonics if given); 0 for ``amplitudes="physical"``; NaN where absent.
     count : (...) uint8 ndarray
         Number of paths found (0 for dark, invalid or fully masked pixels).
     residual : (...) float ndarray
@@ -36,7 +39,10 @@ class Decomposition:
         1e154 in float64, 1e19 in float32); everything else is scale-free.
     depth_std : (..., K) float ndarray
         One-sigma depth uncertainty, metres, from the Fisher information at the
-        estimate (all paths and amplitudes jointly); NaN where absent.
+        estimate (all paths and amplitudes jointly) of the model in use: its
+        atoms (with harmonics if given) and its amplitudes (complex, or real for
+        ``"physical"``, about half the complex model's for one path); NaN where
+        absent.
     noise_sigma : (...) float ndarray
         The noise level used: ``sqrt(E|n|^2)`` per sample, in the units of ``z``
         (given, or estimated from the residual of the pixel's reported fit).
@@ -54,6 +60,16 @@ class Decomposition:
     converged : (...) bool ndarray
         The refinement of the reported fit met its tolerance (always True for
         ``method="omp"`` and for pixels without paths).
+    misfit : (...) bool ndarray
+        No model of up to K paths fits within the noise: the reported fit's
+        residual is above the stopping threshold ``eps0(count)`` at
+        ``false_alarm`` (with ``noise_sigma`` given), or, with the noise level
+        unknown, the reported fit's residual is not white (the whiteness rule's
+        g-test).  Continuous multi-path, motion during the sweep, an
+        uncalibrated board.  Such a pixel still reports its best K-path fit, and
+        its nearest path (component 0: components are sorted by depth) is the
+        direct return where one dominates.  Never set on dark or invalid
+        pixels; set on every ``merged`` pixel whose fit is above the noise.
     method : str
         ``"auto"`` or ``"omp"``.
     max_components : int
@@ -77,6 +93,7 @@ class Decomposition:
     unresolved: np.ndarray
     invalid: np.ndarray
     converged: np.ndarray
+    misfit: np.ndarray
     method: str
     max_components: int
     depth_range_m: float
@@ -85,7 +102,7 @@ class Decomposition:
     def __post_init__(self) -> None:
         for name in (
             "depth", "amplitude", "phase", "count", "residual", "depth_std",
-            "noise_sigma", "merged", "unresolved", "invalid", "converged",
+            "noise_sigma", "merged", "unresolved", "invalid", "converged", "misfit",
         ):
             getattr(self, name).setflags(write=False)
 
@@ -115,6 +132,8 @@ class BlockResult:
     sigma2 : (A,) float64 ndarray
         Noise power used (given or estimated).
     merged, converged : (A,) bool ndarray
+    misfit : (A,) bool ndarray
+        The reported fit is not within the noise (see :class:`Decomposition`).
     """
 
     theta: np.ndarray
@@ -125,6 +144,7 @@ class BlockResult:
     sigma2: np.ndarray
     merged: np.ndarray
     converged: np.ndarray
+    misfit: np.ndarray
 
     @classmethod
     def empty(cls, k: int, size: int) -> BlockResult:
@@ -138,6 +158,7 @@ class BlockResult:
             sigma2=np.zeros(size),
             merged=np.zeros(size, dtype=bool),
             converged=np.ones(size, dtype=bool),
+            misfit=np.zeros(size, dtype=bool),
         )
 
     def store(
