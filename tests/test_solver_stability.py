@@ -1,6 +1,7 @@
 """Numerical stability of the default solver at K up to 8: no floating-point
 warning (pytest turns them into errors), every output finite where a pixel is
-valid, on square-wave harmonic ghosts and adversarial inputs."""
+valid, on square-wave harmonic ghosts and adversarial inputs, with the plain
+atoms and with harmonic atoms and physical amplitudes."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 
 from mpitof.constants import BASE_FREQUENCY_HZ, SPEED_OF_LIGHT_M_S
 from mpitof.solver import Decomposition, FrequencyGrid, decompose
+from mpitof.solver.harmonics import Harmonics
 from mpitof.solver.model import SweepModel
 from mpitof.solver.smallsolve import inverse_diagonal, solve_hermitian
 
@@ -20,6 +22,11 @@ RANGE_M = SPEED_OF_LIGHT_M_S / (2.0 * BASE_FREQUENCY_HZ)
 #: Triangle correlation: harmonic m at 1/m^2; with 4 buckets m = 3, 7 alias as
 #: exp(-j m phi) and m = 5 as exp(+j m phi).
 HARMONICS = ((1, 1), (3, -1), (5, 1), (7, -1))
+#: The same ghosts as the solver's atoms see them.
+TRIANGLE = Harmonics(
+    np.array([sign * m for m, sign in HARMONICS[1:]]),
+    np.tile([1.0 / m**2 for m, _ in HARMONICS[1:]], (F.size, 1)),
+)
 
 
 def ghosts(depths, amps, n_pix, rng, sigma=0.1, band_hz=None):
@@ -90,6 +97,34 @@ def test_harmonic_ghosts_complex64_and_masked(k: int) -> None:
     check(decompose(z, F, k, noise_sigma=None, mask=mask), k)
 
 
+@pytest.mark.parametrize("k", range(1, 9))
+@pytest.mark.parametrize("amplitudes", ["complex", "physical"])
+def test_harmonic_atoms_and_physical_amplitudes_up_to_eight_paths(k: int, amplitudes: str) -> None:
+    """The ghosts fitted by the atoms that hold them, complex or physical, with
+    the noise given or not: every promise, and one path per layer."""
+    rng = np.random.default_rng(40 + k)
+    z = ghosts([0.30, 3.68, 8.07], [1.0, 0.7, 0.5], 200, rng)
+    for sigma in (0.1, None):
+        res = decompose(z, F, k, noise_sigma=sigma, harmonics=TRIANGLE, amplitudes=amplitudes)
+        check(res, k)
+        assert np.mean(res.count == min(k, 3)) >= 0.98
+        if amplitudes == "physical":
+            assert np.all(res.phase[np.isfinite(res.phase)] == 0.0)
+
+
+@pytest.mark.parametrize("case", ["near-duplicate paths", "paths at the range wrap", "pure noise"])
+def test_adversarial_inputs_with_harmonics_and_physical(case: str) -> None:
+    depths, amps, sigma = ADVERSARIAL[case]
+    rng = np.random.default_rng(len(case) + 7)
+    z = paths(depths, amps, 30) + noise((30, F.size), rng, sigma)
+    z[:3] = 0.0
+    for k in (1, 5, 8):
+        for amplitudes in ("complex", "physical"):
+            for s in (sigma, None):
+                res = decompose(z, F, k, noise_sigma=s, harmonics=TRIANGLE, amplitudes=amplitudes)
+                check(res, k)
+
+
 ADVERSARIAL = {
     "near-duplicate paths": ([2.0, 2.0005, 2.01], [1.0, 1.0, -1.0], 0.1),
     "paths at the range wrap": ([0.0, RANGE_M - 1e-4, RANGE_M / 2], [1.0, 1.0, 0.5], 0.1),
@@ -150,9 +185,10 @@ def test_held_solve_of_a_singular_system_is_finite() -> None:
     log_sigma=st.floats(-4.0, 0.0),
     known=st.booleans(),
     harmonic=st.booleans(),
+    atoms=st.sampled_from(["plain", "harmonics", "physical", "both"]),
 )
 def test_random_small_scenes_keep_every_promise(
-    k: int, n_paths: int, seed: int, log_sigma: float, known: bool, harmonic: bool
+    k: int, n_paths: int, seed: int, log_sigma: float, known: bool, harmonic: bool, atoms: str
 ) -> None:
     rng = np.random.default_rng(seed)
     depths = list(rng.uniform(0.0, 30.0, n_paths))
@@ -162,7 +198,11 @@ def test_random_small_scenes_keep_every_promise(
         z = ghosts(depths, amps, 8, rng, sigma)
     else:
         z = paths(depths, amps, 8) + noise((8, F.size), rng, sigma)
-    check(decompose(z, F, k, noise_sigma=sigma if known else None), k)
+    model = {
+        "harmonics": TRIANGLE if atoms in ("harmonics", "both") else None,
+        "amplitudes": "physical" if atoms in ("physical", "both") else "complex",
+    }
+    check(decompose(z, F, k, noise_sigma=sigma if known else None, **model), k)
 
 
 @pytest.mark.parametrize("k", [1, 3, 8])
