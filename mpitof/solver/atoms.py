@@ -94,6 +94,7 @@ class AtomModel(SweepModel):
         inter = np.zeros((q.size, 2 * self.width))
         inter[:, 0::2] = np.where(q % 2 == 0, (-1.0) ** (q // 2), 0.0)[:, None] * taylor
         inter[:, 1::2] = np.where(q % 2 == 1, (-1.0) ** (q // 2), 0.0)[:, None] * taylor
+        inter *= np.repeat(self.present, 2)[None, :]  # zero columns where absent
         #: (q1, 2 width): rows of j^q delta^q / q!, real and imaginary interleaved.
         self._taylor_interleaved = inter
         self._families = []
@@ -127,7 +128,8 @@ class AtomModel(SweepModel):
         u : (A, K, width) complex128 ndarray
             From the power tables on the nominal indices and the PLL error's
             Taylor series (one small matrix product); direct exponentials in
-            exact mode.  Not zero at places without a frequency.
+            exact mode.  Zero at places without a frequency when the model is
+            unweighted (then the weights of the sums are the columns' own zeros).
         """
         tt = np.ascontiguousarray(theta.T)  # (A, K)
         if self.exact:
@@ -135,12 +137,24 @@ class AtomModel(SweepModel):
             out = np.empty(x.shape, dtype=np.complex128)
             np.cos(x, out=out.real)
             np.sin(x, out=out.imag)
+            out *= self.present
             return out
         g = self.grid
         low_n = 8
         n_high = self.width // low_n
-        low = np.exp(1j * tt[..., None] * (g.first_index + g.step * np.arange(low_n)))
-        high = np.exp(1j * tt[..., None] * (low_n * g.step * np.arange(n_high)))
+        # Two small power tables by recurrence (three exponentials per path) and
+        # their outer product.
+        low = np.empty(tt.shape + (low_n,), dtype=np.complex128)
+        low[..., 0] = np.exp(1j * g.first_index * tt)
+        ratio = np.exp(1j * g.step * tt)
+        for r in range(1, low_n):
+            np.multiply(low[..., r - 1], ratio, out=low[..., r])
+        high = np.empty(tt.shape + (n_high,), dtype=np.complex128)
+        high[..., 0] = 1.0
+        if n_high > 1:
+            big = np.exp(1j * (low_n * g.step) * tt)
+            for q in range(1, n_high):
+                np.multiply(high[..., q - 1], big, out=high[..., q])
         u = (high[..., :, None] * low[..., None, :]).reshape(tt.shape + (self.width,))
         if self._max_delta > 0.0:
             # exp(1j theta delta) = sum_q theta^q (j^q delta^q / q!): one real
@@ -151,9 +165,13 @@ class AtomModel(SweepModel):
             for q in range(1, q1):
                 np.multiply(thp[..., q - 1], tt, out=thp[..., q])
             u *= (thp @ self._taylor_interleaved[:q1]).view(np.complex128)
+        elif not np.all(self.present):
+            u *= self.present
         return u
 
-    def atoms(self, theta: np.ndarray, derivative: bool = True) -> np.ndarray:
+    def atoms(
+        self, theta: np.ndarray, derivative: bool = True, u: np.ndarray | None = None
+    ) -> np.ndarray:
         """The exact columns ``E`` (and ``dE / dtheta``) at ``theta``, pixel-first.
 
         Parameters
@@ -161,6 +179,8 @@ class AtomModel(SweepModel):
         theta : (K, A) float64 ndarray
         derivative : bool, optional
             Also the derivatives (default True).
+        u : (A, K, width) complex128 ndarray, optional
+            :meth:`exact_exponential` of ``theta``, if at hand.
 
         Returns
         -------
@@ -168,7 +188,8 @@ class AtomModel(SweepModel):
             ``E`` in the first K rows of each pixel, ``dE / dtheta`` in the
             next K; not zero at places without a frequency (the weights are).
         """
-        u = self.exact_exponential(theta)  # (A, K, width)
+        if u is None:
+            u = self.exact_exponential(theta)  # (A, K, width)
         k = theta.shape[0]
         rows = 2 if derivative else 1
         out = np.empty((u.shape[0], rows * k, self.width), dtype=np.complex128)
@@ -255,16 +276,20 @@ class AtomModel(SweepModel):
         b = np.empty((k, size), dtype=np.complex128)
         t = np.empty((k, size), dtype=np.complex128)
         gram = np.empty((3, k, k, size), dtype=np.complex128)
+        u = self.exact_exponential(theta)
         for start in range(0, size, _SUB):
             sl = slice(start, min(start + _SUB, size))
-            x = self.atoms(theta[:, sl])  # (A, 2K, width)
-            w = self.w2 if block.weight is None else self.w2[:, None] * block.weight[:, sl]
-            wt = w if w.ndim == 1 else w.T[:, None, :]
-            xw = x * wt
-            zp = block.z[:, sl].T  # (A, width)
+            x = self.atoms(theta[:, sl], u=u[sl])  # (A, 2K, width)
+            zp = block.z[:, sl].T  # (A, width), zero where unused
+            if block.weight is None and not self.weighted:
+                xw, wz = x, zp  # the columns are zero where absent
+            else:
+                w = self.w2 if block.weight is None else self.w2[:, None] * block.weight[:, sl]
+                xw = x * (w if w.ndim == 1 else w.T[:, None, :])
+                wz = zp * (w if w.ndim == 1 else w.T)
             xc = np.conj(x)
             g = np.matmul(xc, np.swapaxes(xw, 1, 2))  # (A, 2K, 2K)
-            d = np.matmul(xc, (zp * (w if w.ndim == 1 else w.T))[:, :, None])[..., 0]
+            d = np.matmul(xc, wz[:, :, None])[..., 0]
             gt = np.moveaxis(g, 0, -1)
             gram[0, :, :, sl] = gt[:k, :k]
             gram[1, :, :, sl] = gt[:k, k:]
@@ -301,9 +326,10 @@ class AtomModel(SweepModel):
     def fit_vectors(self, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
         """``E a`` on the grid places, (width, A) complex128 (not zero where absent)."""
         out = np.empty((self.width, theta.shape[1]), dtype=np.complex128)
+        u = self.exact_exponential(theta)
         for start in range(0, theta.shape[1], _SUB):
             sl = slice(start, min(start + _SUB, theta.shape[1]))
-            e = self.atoms(theta[:, sl], derivative=False)  # (A, K, width)
+            e = self.atoms(theta[:, sl], derivative=False, u=u[sl])  # (A, K, width)
             out[:, sl] = np.einsum("akw,ka->wa", e, a[:, sl])
         return out
 
