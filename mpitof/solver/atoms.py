@@ -112,7 +112,30 @@ class AtomModel(SweepModel):
             if sign < 0:
                 coef = np.conj(coef)
             self._families.append((sign, m, np.ascontiguousarray(coef)))
-        self._families32 = [(sg, m, c.astype(np.complex64)) for sg, m, c in self._families]
+        self._families32 = [
+            (sg, m, np.ascontiguousarray(c.astype(np.complex64)[:, :, None, None, :]))
+            for sg, m, c in self._families
+        ]
+        # Every power the Horner sums use, each as a product of two earlier ones.
+        needed: set[int] = set()
+        for _, m, _ in self._families:
+            needed.add(int(m[0]))
+            needed.update(int(v) for v in np.diff(m))
+        self._power_plan: list[tuple[int, int, int]] = []
+        have = {1}
+        for target in sorted(needed):
+            self._plan_power(target, have)
+
+    def _plan_power(self, m: int, have: set[int]) -> None:
+        """Add ``u^m`` to the power plan (by halving), after what it needs."""
+        if m in have:
+            return
+        a = m // 2
+        b = m - a
+        self._plan_power(a, have)
+        self._plan_power(b, have)
+        self._power_plan.append((m, a, b))
+        have.add(m)
 
     # -- the columns --------------------------------------------------------------
 
@@ -213,34 +236,28 @@ class AtomModel(SweepModel):
         precision (relative error ~1e-7 of a ghost, ~1e-8 of the path), which
         halves the memory traffic of the dominant cost.
         """
-        u1 = u.astype(np.complex64)
-        powers: dict[int, np.ndarray] = {1: u1}
-
-        def power(m: int) -> np.ndarray:
-            if m not in powers:
-                powers[m] = power(m // 2) ** 2 if m % 2 == 0 else power(m - 1) * u1
-            return powers[m]
-
-        total: np.ndarray | None = None
-        for sign, m, coef in self._families32:
-            c = coef[:rows, :, None, None, :]  # (rows, M, 1, 1, width)
+        powers = {1: u.astype(np.complex64)}
+        for m, a, b in self._power_plan:
+            powers[m] = powers[a] * powers[b]
+        total = np.empty((rows,) + u.shape, dtype=np.complex64)
+        spare = np.empty_like(total) if len(self._families32) > 1 else total
+        for j, (sign, m, coef) in enumerate(self._families32):
+            h = total if j == 0 else spare
+            c = coef[:rows]  # (rows, M, 1, 1, width)
             # Horner in the gaps between the orders of one sign.
             if m.size > 1:
-                h = c[:, -1] * power(int(m[-1] - m[-2]))
+                np.multiply(c[:, -1], powers[int(m[-1] - m[-2])], out=h)
             else:
-                h = np.broadcast_to(c[:, -1], (rows,) + u.shape).astype(np.complex64)
+                h[:] = c[:, -1]
             for i in range(m.size - 2, -1, -1):
-                h += c[:, i]
+                np.add(h, c[:, i], out=h)
                 if i > 0:
-                    h *= power(int(m[i] - m[i - 1]))
-            h *= power(int(m[0]))
+                    np.multiply(h, powers[int(m[i] - m[i - 1])], out=h)
+            np.multiply(h, powers[int(m[0])], out=h)
             if sign < 0:
                 np.conjugate(h, out=h)
-            if total is None:
-                total = h
-            else:
-                total += h
-        assert total is not None
+            if j > 0:
+                np.add(total, h, out=total)
         return total
 
     # -- the fit quantities -------------------------------------------------------
