@@ -237,8 +237,8 @@ class AtomModel(SweepModel):
         halves the memory traffic of the dominant cost.
         """
         powers = {1: u.astype(np.complex64)}
-        for m, a, b in self._power_plan:
-            powers[m] = powers[a] * powers[b]
+        for target, a, b in self._power_plan:
+            powers[target] = powers[a] * powers[b]
         total = np.empty((rows,) + u.shape, dtype=np.complex64)
         spare = np.empty_like(total) if len(self._families32) > 1 else total
         for j, (sign, m, coef) in enumerate(self._families32):
