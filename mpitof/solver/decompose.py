@@ -149,7 +149,11 @@ def decompose(
 
         z(f_n) = \\sum_{k=1}^{K} a_k \\exp(+j 4 \\pi f_n d_k / c) + n_n,
 
-    with complex white noise ``n`` of power ``sigma^2 = E|n_n|^2``.  Depths live on
+    with complex white noise ``n`` of power ``sigma^2 = E|n_n|^2``.  With
+    ``harmonics`` each path's atom is
+    ``exp(+j w d_k) + sum_i b_i(f_n) exp(+j s_i w d_k)`` (``w = 4 pi f_n / c``);
+    with ``amplitudes="physical"`` every ``a_k`` is real and >= 0 (a
+    non-negative least-squares fit for given depths).  Depths live on
     ``[0, depth_range_m)``: ``c / (2 g f0)`` on an exact grid (g the gcd of the
     index differences), and on read-back frequencies the range of the period
     fitted to them (:class:`FrequencyGrid`); the model is always the exact one
@@ -160,7 +164,11 @@ def decompose(
     (:mod:`mpitof.solver.order`); a pixel with ``||z||^2 <= eps0(0)`` is dark
     (count 0).  ``depth_std`` is
     ``sqrt(sigma^2 / 2 [Re D^H (I - P) D]^-1_kk)``, the Cramer-Rao standard deviation
-    with the amplitudes as nuisance parameters, evaluated at the estimate.
+    with the amplitudes as nuisance parameters, evaluated at the estimate (``D``
+    the derivative of the atoms in use; real amplitudes project on the real span
+    of the atoms).  A pixel whose final fit is above ``eps0(count)`` (with the
+    noise unknown: whose residual is not white) is flagged ``misfit``; it keeps
+    its best K-path fit, sorted by depth.
 
     dtype policy: complex128 is the default; complex64 input is solved in float64
     and returned as float32; real or integer input is an error (use
