@@ -116,6 +116,8 @@ def test_harmonics_must_cover_the_sweep_and_auto_only() -> None:
         decompose(z, F77, 1, harmonics=np.ones((77, 2)))  # type: ignore[arg-type]
     with pytest.raises(SolverError, match="omp"):
         decompose(z, F77, 1, method="omp", harmonics=board_harmonics(F77))
+    with pytest.raises(SolverError, match="omp"):
+        decompose(z, F77, 1, method="omp", amplitudes="physical")
     with pytest.raises(SolverError, match="'complex', 'physical'"):
         decompose(z, F77, 1, amplitudes="real")
 
@@ -160,3 +162,40 @@ def test_paper_scene_on_the_square_board() -> None:
     assert np.mean(ok) >= 0.99
     err = np.abs(res.depth - truth)[ok[..., None] & np.isfinite(truth)]
     assert np.mean(err < 0.01) >= 0.99
+
+
+def test_harmonics_after_a_system_response() -> None:
+    """The board's own response h(f) divided out (weights |h|^2 in the fit): the
+    ghosts of harmonic m keep the response's phase (m - 1) arg h beyond the
+    fundamental's, and with them folded into the coefficients the wall is
+    ghost-free again."""
+    response = SystemResponse.for_board(SERIAL)
+    sensor = SensorModel(
+        Scene.load("flat", {"distance_m": "2", "width": "20", "height": "25"}),
+        seed=3,
+        response=response,
+        waveform=SQUARE,
+    )
+    raw = np.stack([sensor.render(f, T_US, frequency_index=i) for i, f in enumerate(F77)])
+    z = phasors(raw)
+    sigma = math.sqrt(2.0) * sensor.noise_sigma(F77[0], T_US)
+    h = response.h(F77)
+    rot = h / np.abs(h)
+    c = SQUARE.coefficients(F77)
+    orders, columns = [], []
+    for i, m in enumerate(SQUARE.harmonics().tolist()):
+        if m % 4 == 1 and m > 1:
+            orders.append(m)
+            columns.append(c[:, i] * rot ** (m - 1))
+        elif m % 4 == 3:
+            orders.append(-m)
+            columns.append(np.conj(c[:, i] * rot**m) / rot)
+    harm = Harmonics(np.array(orders), np.stack(columns, axis=1))
+    assert np.abs(h).std() > 0.01  # the weights are not all 1
+    for amplitudes in ("complex", "physical"):
+        res = decompose(
+            z, F77, 5, noise_sigma=sigma, calibration=h, harmonics=harm, amplitudes=amplitudes
+        )
+        assert np.mean(res.count == 1) >= 0.99
+        assert np.mean(np.abs(res.depth[..., 0] - 2.0) < 0.005) >= 0.99
+        assert np.mean(res.misfit) <= 0.01
