@@ -112,6 +112,27 @@ def test_harmonic_atoms_and_physical_amplitudes_up_to_eight_paths(k: int, amplit
             assert np.all(res.phase[np.isfinite(res.phase)] == 0.0)
 
 
+@pytest.mark.parametrize("amplitudes", ["complex", "physical"])
+def test_harmonic_atoms_masked_complex64_and_pll_frequencies(amplitudes: str) -> None:
+    """Per-pixel masks (the explicit columns' weighted sums), complex64 input,
+    and read-back frequencies with paths at both ends of the range (the alias
+    check of the refinement)."""
+    rng = np.random.default_rng(50)
+    z = ghosts([0.30, 3.68, 8.07], [1.0, 0.7, 0.5], 100, rng, band_hz=60e6)
+    mask = rng.random(z.shape) < 0.2
+    model = {"harmonics": TRIANGLE, "amplitudes": amplitudes}
+    for k in (3, 8):
+        check(decompose(z, F, k, noise_sigma=0.1, mask=mask, **model), k)
+        check(decompose(z.astype(np.complex64), F, k, noise_sigma=0.1, **model), k)
+    pll = F * (1.0 + 6e-5 * np.sin(np.arange(F.size)))
+    w = 4.0 * np.pi * pll / SPEED_OF_LIGHT_M_S
+    edge = np.exp(1j * 0.01 * w) + 0.5 * np.exp(1j * (RANGE_M - 0.05) * w)
+    z = edge[None, :] + noise((20, F.size), rng, 0.01)
+    for k in (1, 2, 5):
+        res = decompose(z, pll, k, noise_sigma=0.01, harmonics=TRIANGLE, amplitudes=amplitudes)
+        check(res, k)
+
+
 @pytest.mark.parametrize("case", ["near-duplicate paths", "paths at the range wrap", "pure noise"])
 def test_adversarial_inputs_with_harmonics_and_physical(case: str) -> None:
     depths, amps, sigma = ADVERSARIAL[case]
