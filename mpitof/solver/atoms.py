@@ -187,7 +187,8 @@ class AtomModel(SweepModel):
             thp[..., 0] = 1.0
             for q in range(1, q1):
                 np.multiply(thp[..., q - 1], tt, out=thp[..., q])
-            u *= (thp @ self._taylor_interleaved[:q1]).view(np.complex128)
+            flat = thp.reshape(-1, q1) @ self._taylor_interleaved[:q1]  # one product
+            u *= flat.view(np.complex128).reshape(u.shape)
         elif not np.all(self.present):
             u *= self.present
         return u
