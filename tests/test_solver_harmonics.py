@@ -81,6 +81,28 @@ def test_fold_rejects_bad_input(args) -> None:
         Harmonics.from_waveform_coefficients(np.ones((2, 2)), np.array([1, 3]), 2)
 
 
+@pytest.mark.parametrize(
+    ("orders", "coefficients", "match"),
+    [
+        (np.array([-3, 1]), np.zeros((4, 2)), "fundamental"),
+        (np.array([-3, -3]), np.zeros((4, 2)), "distinct"),
+        (np.array([-3, 5]), np.zeros((4, 3)), "shape"),
+        (np.array([-3.0]), np.zeros((4, 1)), "integer"),
+        (np.array([-3]), np.full((4, 1), np.nan), "finite"),
+    ],
+)
+def test_harmonics_reject_bad_values(orders, coefficients, match: str) -> None:
+    with pytest.raises(SolverError, match=match):
+        Harmonics(orders, coefficients)
+
+
+def test_negligible_orders_are_skipped() -> None:
+    h = Harmonics(np.array([-3, 5, -7]), np.array([[0.1, 1e-9, 0.02]] * 3))
+    kept = h.significant()
+    np.testing.assert_array_equal(kept.orders, [-3, -7])
+    assert kept.frequency_count == 3
+
+
 def test_atoms_match_the_direct_formula() -> None:
     """The fast columns (power tables, Horner, PLL series, single-precision
     ghosts) against exp() of every term, and their derivative against a

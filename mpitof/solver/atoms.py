@@ -81,13 +81,11 @@ class AtomModel(SweepModel):
         return bool(self.orders.size)
 
     def _setup_harmonics(self) -> None:
-        """Horner tables of the harmonic orders, by sign (pixel-first layout)."""
+        """The PLL-error series of the exact exponential, and the Horner tables
+        and power plan of the harmonic orders, by sign."""
         grid = self.grid
         delta = np.zeros(self.width)
         delta[grid.positions] = grid.nu - grid.index
-        self._delta = delta
-        #: nominal indices n of the grid places
-        self._n = grid.first_index + grid.step * np.arange(self.width, dtype=np.float64)
         q = np.arange(self.max_order + 1)
         fact = np.array([math.factorial(int(v)) for v in q], dtype=np.float64)
         taylor = delta[None, :] ** q[:, None] / fact[:, None]  # (q1, width)

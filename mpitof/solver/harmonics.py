@@ -71,7 +71,7 @@ class Harmonics:
     Attributes
     ----------
     orders : (M,) int64 ndarray
-        Signed orders ``s_i`` (module docstring), none of them 0 or 1.
+        Signed orders ``s_i`` (module docstring), distinct, none of them 0 or 1.
     coefficients : (F, M) complex128 ndarray
         ``b_i(f)`` relative to the fundamental, in the order of the sweep's
         frequencies, finite.
@@ -87,6 +87,8 @@ class Harmonics:
             raise SolverError(f"harmonic orders must be a 1-D integer array, got {orders!r}")
         if np.any((orders == 0) | (orders == 1)):
             raise SolverError("harmonic orders must not include 0 or the fundamental (1)")
+        if np.unique(orders).size != orders.size:
+            raise SolverError(f"harmonic orders must be distinct, got {orders.tolist()}")
         if coefficients.ndim != 2 or coefficients.shape[1] != orders.size:
             raise SolverError(
                 f"harmonic coefficients must have shape (F, {orders.size}), got {coefficients.shape}"
