@@ -16,7 +16,7 @@ from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 from mpitof.emulator.waveform import CorrelationWaveform, bucket_phasor
 from mpitof.errors import SolverError
-from mpitof.solver import FrequencyGrid, decompose, estimate_noise_sigma, phasors
+from mpitof.solver import FrequencyGrid, crb_depth_std, decompose, estimate_noise_sigma, phasors
 from mpitof.solver.atoms import AtomModel
 from mpitof.solver.harmonics import Harmonics, signed_orders
 
@@ -221,3 +221,29 @@ def test_harmonics_after_a_system_response() -> None:
         assert np.mean(res.count == 1) >= 0.99
         assert np.mean(np.abs(res.depth[..., 0] - 2.0) < 0.005) >= 0.99
         assert np.mean(res.misfit) <= 0.01
+
+
+@pytest.mark.parametrize("amplitudes", ["complex", "physical"])
+def test_harmonic_model_reaches_its_bound(amplitudes: str) -> None:
+    """One path with the board's ghosts, amplitude 1, sigma 0.1, 2000 pixels:
+    depth RMSE within 1.2x of the bound with harmonics, and depth_std that bound."""
+    rng = np.random.default_rng(8)
+    freq = pll_frequencies()
+    harm = board_harmonics(freq)
+    n, sigma = 2000, 0.1
+    depth = rng.uniform(0.5, 20.0, n)
+    w = 4.0 * math.pi * freq / SPEED_OF_LIGHT_M_S
+    phase = depth[:, None] * w
+    z = np.exp(1j * phase)
+    for s, b in zip(harm.orders, harm.coefficients.T, strict=True):
+        z += b * np.exp(1j * s * phase)
+    z += sigma / math.sqrt(2.0) * (rng.standard_normal(z.shape) + 1j * rng.standard_normal(z.shape))
+    res = decompose(z, freq, 2, noise_sigma=sigma, harmonics=harm, amplitudes=amplitudes)
+    assert np.mean(res.count == 1) >= 0.99
+    one = res.count == 1
+    bound = crb_depth_std(
+        freq, depth[:, None], np.ones((n, 1)), sigma, harmonics=harm, amplitudes=amplitudes
+    )[:, 0]
+    rmse = np.sqrt(np.mean((res.depth[one, 0] - depth[one]) ** 2))
+    assert rmse <= 1.2 * np.sqrt(np.mean(bound[one] ** 2))
+    np.testing.assert_allclose(res.depth_std[one, 0], bound[one], rtol=0.05)
