@@ -119,8 +119,9 @@ def decompose(
         is the fundamental plus ``b_i(f) exp(j s_i w d)`` (Notes), in detection
         (of the residual the found paths leave), refinement, the stopping rule,
         ``depth_std`` and the residual.  ``coefficients`` has F rows in the order
-        of ``frequency_hz``.  Orders with every ``|b_i| < 1e-6`` are skipped.
-        ``"auto"`` only.
+        of ``frequency_hz``.  Orders with every ``|b_i| < 1e-6`` are skipped;
+        the ghosts are summed in single precision (~1e-8 of their path, far
+        below any camera's noise).  ``"auto"`` only.
     amplitudes : {"complex", "physical"}, optional
         ``"complex"`` (default): a free complex amplitude per path.
         ``"physical"``: real amplitudes >= 0, for calibrated data (the phase at
