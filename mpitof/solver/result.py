@@ -124,7 +124,8 @@ class BlockResult:
     theta : (K, A) float64 ndarray
         Phases, NaN where absent (not wrapped, not sorted).
     a : (K, A) complex128 ndarray
-        Complex amplitudes of ``exp(1j theta nu)``, 0 where absent.
+        Amplitudes of the atoms (``exp(1j theta nu)`` plus any harmonics; real
+        for the physical model), 0 where absent.
     count : (A,) int64 ndarray
     residual : (A,) float64 ndarray
     hessian : (K, K, A) float64 ndarray
