@@ -149,8 +149,8 @@ class AtomModel(SweepModel):
         u : (A, K, width) complex128 ndarray
             From the power tables on the nominal indices and the PLL error's
             Taylor series (one small matrix product); direct exponentials in
-            exact mode.  Zero at places without a frequency when the model is
-            unweighted (then the weights of the sums are the columns' own zeros).
+            exact mode.  Zero at places without a frequency (so the sums of an
+            unweighted model need no weights).
         """
         tt = np.ascontiguousarray(theta.T)  # (A, K)
         if self.exact:
@@ -208,7 +208,7 @@ class AtomModel(SweepModel):
         -------
         x : (A, 2K, width) or (A, K, width) complex128 ndarray
             ``E`` in the first K rows of each pixel, ``dE / dtheta`` in the
-            next K; not zero at places without a frequency (the weights are).
+            next K; zero at places without a frequency.
         """
         if u is None:
             u = self.exact_exponential(theta)  # (A, K, width)
@@ -340,7 +340,7 @@ class AtomModel(SweepModel):
         return hessian, gradient
 
     def fit_vectors(self, theta: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """``E a`` on the grid places, (width, A) complex128 (not zero where absent)."""
+        """``E a`` on the grid places, (width, A) complex128 (zero where absent)."""
         out = np.empty((self.width, theta.shape[1]), dtype=np.complex128)
         u = self.exact_exponential(theta)
         for start in range(0, theta.shape[1], _SUB):
