@@ -127,6 +127,28 @@ def test_atoms_match_the_direct_formula() -> None:
     h = 1e-6
     de = np.moveaxis((direct(theta + h) - direct(theta - h)) / (2 * h), 0, 1)
     np.testing.assert_allclose(x[:, 3:, pos], de, atol=1e-4 * np.max(np.abs(de)), rtol=0)
+    absent = np.setdiff1d(np.arange(model.width), pos)
+    assert absent.size and np.all(x[:, :, absent] == 0.0)
+
+
+def test_gapped_sweep_with_harmonics() -> None:
+    """Every third index from 2 (grid gaps, places without a frequency): one
+    path with its ghosts is one path."""
+    freq = pll_frequencies(range(2, 230, 3))
+    harm = board_harmonics(freq)
+    w = 4.0 * math.pi * freq / SPEED_OF_LIGHT_M_S
+    rng = np.random.default_rng(9)
+    depth = rng.uniform(0.5, 20.0, 200)
+    phase = depth[:, None] * w
+    z = 2.0 * np.exp(1j * phase)
+    for s, b in zip(harm.orders, harm.coefficients.T, strict=True):
+        z += 2.0 * b * np.exp(1j * s * phase)
+    z += 0.05 * (rng.standard_normal(z.shape) + 1j * rng.standard_normal(z.shape))
+    res = decompose(z, freq, 3, noise_sigma=0.05 * math.sqrt(2.0), harmonics=harm)
+    assert np.mean(res.count == 1) >= 0.99
+    period = res.depth_range_m
+    err = np.abs(np.mod(res.depth[:, 0] - depth + period / 2, period) - period / 2)
+    assert np.all(err[res.count == 1] < 0.01)
 
 
 def test_harmonics_must_cover_the_sweep_and_auto_only() -> None:
