@@ -1,6 +1,6 @@
 """The solver's calibrated model: harmonic atoms, physical amplitudes, the misfit flag.
 
-    python benchmarks/solver_model.py [--repeat 5] [--seed 1]
+    python benchmarks/solver_model.py [--repeat 5] [--seed 1] [--workers 1]
 
 All frames come from the emulator's sensor with ``SystemResponse.none()`` (a
 perfect calibration of the system response), so what is left is the board's
@@ -10,8 +10,9 @@ board's hidden coefficients) stand in for a calibration.
 
 * cost: the paper scene (160 x 120, 77 PLL frequencies, K = 3) on the square
   board, solved today (fundamental atoms), with harmonics, and with harmonics
-  and physical amplitudes: the best of ``--repeat`` interleaved runs, one worker,
-  and the ratios to today's time in the same run;
+  and physical amplitudes: the best of ``--repeat`` interleaved runs on
+  ``--workers`` threads (default 1), and the ratios to today's time in the same
+  run;
 * ghost rate: a flat wall at 2 m (2000 pixels, K = 5), pixels with more than one
   path, without and with harmonics;
 * paper-scene accuracy: counts 3 left / 2 right, and every layer within 1 cm
@@ -69,7 +70,7 @@ def sensor(scene: str, overrides: dict[str, str] | None, seed: int, square: bool
     )
 
 
-def cost_and_paper(seed: int, repeat: int) -> dict:
+def cost_and_paper(seed: int, repeat: int, workers: int) -> dict:
     model = sensor("paper", None, seed, square=True)
     raw = render(model, PLL)
     z, sigma, harm = phasors(raw), estimate_noise_sigma(raw), harmonics(PLL)
@@ -83,7 +84,7 @@ def cost_and_paper(seed: int, repeat: int) -> dict:
     for _ in range(repeat):
         for name, kw in runs.items():
             t = time.perf_counter()
-            results[name] = decompose(z, PLL, 3, noise_sigma=sigma, workers=1, **kw)
+            results[name] = decompose(z, PLL, 3, noise_sigma=sigma, workers=workers, **kw)
             best[name] = min(best[name], time.perf_counter() - t)
     depth, _ = model.true_components()
     truth = np.sort(depth, axis=-1)
@@ -162,12 +163,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=1)
     args = parser.parse_args()
     print(f"{Path(sys.argv[0]).name}: seed {args.seed}, best of {args.repeat}")
 
-    r = cost_and_paper(args.seed, args.repeat)
+    r = cost_and_paper(args.seed, args.repeat, args.workers)
     today = r["time"]["today"]
-    print("\npaper scene, square board, 160 x 120 x 77, K = 3, one worker")
+    print(f"\npaper scene, square board, 160 x 120 x 77, K = 3, {args.workers} worker(s)")
     print(f"{'model':<22}{'solve s':>9}{'ratio':>8}{'3 left':>9}{'2 right':>9}{'< 1 cm':>9}")
     for name, t in r["time"].items():
         left, right, cm = r["paper"][name]
