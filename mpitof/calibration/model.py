@@ -1,13 +1,17 @@
-"""The calibration of one board: its response h(f) and where it came from."""
+"""The calibration of one board: its response h(f), harmonics and maps, and where it came from."""
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mpitof.calibration.pixelmaps import PixelMaps
+from mpitof.solver.harmonics import Harmonics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +62,23 @@ class Calibration:
         Files of the calibration sweeps, when they came from files.
     mpitof_version : str
         Version of mpitof that made the calibration.
+    harmonics : Harmonics or None
+        The folded harmonic orders and ``b_i(f)`` at the calibration's frequencies
+        (rows in ``frequency_index`` order), from a phase-step sweep; None for a
+        flat-target calibration without phase steps.
+    pixel_maps : PixelMaps or None
+        Delay, gain, offset and leak maps (phase-step calibrations only).
+    thermal_coefficient_m_per_c : float
+        ``alpha``, metres of path per degree from ``temperature_c`` (0 when not
+        measured).
+    thermal_coefficient_std_m_per_c : float
+        Its one-sigma uncertainty (NaN when not measured).
+    thermal_measured : bool
+        Whether the calibration's frames spanned enough temperature to measure alpha.
+    temperature_span_c : float
+        Widest temperature span of one frequency's frames (NaN when unknown).
+    phase_steps : int
+        Phase shifts per frequency of the sweep that made it (0: no phase steps).
     path : Path or None
         The calibration file, once saved or loaded.
     """
@@ -84,21 +105,46 @@ class Calibration:
     device: dict[str, Any]
     sweeps: tuple[str, ...]
     mpitof_version: str
+    harmonics: Harmonics | None = None
+    pixel_maps: PixelMaps | None = None
+    thermal_coefficient_m_per_c: float = 0.0
+    thermal_coefficient_std_m_per_c: float = math.nan
+    thermal_measured: bool = False
+    temperature_span_c: float = math.nan
+    phase_steps: int = 0
     path: Path | None = None
 
     @property
     def calibration_id(self) -> str:
-        """A 16-hex-digit fingerprint of the response, board and date.
+        """A 16-hex-digit fingerprint of the response, harmonics, maps, board and date.
 
         The decomposition records it, so a result can be traced to the exact
-        calibration that made it even if the file is renamed.
+        calibration that made it even if the file is renamed.  A calibration
+        without harmonics or maps keeps the fingerprint it had before they existed.
         """
         digest = hashlib.sha256()
         digest.update(np.ascontiguousarray(self.frequency_index, dtype="<i8").tobytes())
         digest.update(np.ascontiguousarray(self.response, dtype="<c16").tobytes())
         digest.update(self.serial_number.encode())
         digest.update(self.created.encode())
+        if self.harmonics is not None:
+            digest.update(b"harmonics")
+            digest.update(np.ascontiguousarray(self.harmonics.orders, dtype="<i8").tobytes())
+            digest.update(np.ascontiguousarray(self.harmonics.coefficients, dtype="<c16").tobytes())
+        if self.pixel_maps is not None:
+            digest.update(b"pixel_maps")
+            for name in PixelMaps.FIELDS:
+                value = np.asarray(getattr(self.pixel_maps, name))
+                digest.update(str(value.shape).encode())
+                digest.update(np.ascontiguousarray(value).tobytes())
+        if self.thermal_measured:
+            digest.update(f"thermal {self.thermal_coefficient_m_per_c!r}".encode())
         return digest.hexdigest()[:16]
+
+    @property
+    def has_harmonics(self) -> bool:
+        """True when the calibration measured the correlation's harmonics."""
+        return self.harmonics is not None
 
     def describe(self) -> str:
         """One line: the board, the frequencies, the date and the fitted delay."""
@@ -109,4 +155,5 @@ class Calibration:
             f"n={int(n.min())}..{int(n.max())}, made {self.created} at {self.temperature_c:.1f} C, "
             f"target at {', '.join(f'{d:g}' for d in self.distances_m)} m; "
             f"constant delay {self.delay_m:.3f} m"
+            + (f"; {self.phase_steps} phase steps" if self.phase_steps else "")
         )

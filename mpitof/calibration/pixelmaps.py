@@ -1,0 +1,190 @@
+"""The per-pixel maps of a board: delay, gain, offset and the leak of its taps.
+
+:class:`PixelMaps` holds them; :func:`fit_delay_map` fits the response ``h(f)``
+and the delay map to the ghost-free fundamental of a flat target;
+:func:`offset_map` and :func:`leak_coefficients` come from the dark exposures and
+the order that does not rotate under a phase shift.
+
+Notes
+-----
+A flat target at ``d`` shows pixel ``p`` one path, and its own delay
+``delta_p`` lengthens it, so the fundamental at zero shift is
+
+.. math::
+
+    X_1(p, f) = A_p\\, h(f)\\, e^{j w (d + \\delta_p)}, \\qquad w = 4 \\pi f / c,
+
+with a real ``A_p > 0`` (gain times reflectance: a reflectance has no phase).  The
+split between ``h`` and ``delta`` is fixed by making the map's weighted mean 0, so
+the bulk of the delay stays in ``h``.  The pixel's two taps differ in gain: the
+taps' mismatch adds to the phasor a leak proportional to the pixel's level above
+its offset, ``L_p(f) = z_dark,p + kappa_p (DC_p(f) - o_p)`` (``kappa`` is about
+``eps (-1 + j)`` for a gain ``1 + eps`` of the second tap, 4 buckets).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from mpitof.calibration.curve import dc_amplitude
+from mpitof.calibration.harmonics import bucket_phasors
+
+#: Passes of the alternating fit of h, the amplitudes and the delays.
+_ITERATIONS = 8
+#: A pixel whose residual exceeds this many times the median is left out of h.
+_OUTLIER_FACTOR = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PixelMaps:
+    """Fixed-pattern maps of the sensor, all (H, W).
+
+    Attributes
+    ----------
+    delay_m : float64
+        ``delta_p``, the pixel's extra path in metres, weighted mean 0 (the caller
+        subtracts it, plus the thermal term, from the solver's depths).
+    gain : float64
+        Relative gain, median 1 over the measured pixels (includes the target's
+        reflectance pattern, uniform for a good target).
+    offset_counts : float64
+        Level of the pixel with no light, counts (0 where not measured).
+    dark_phasor : complex128
+        Phasor of the dark exposures (what the offset leaves after the taps'
+        mismatch).
+    leak_coefficient : complex128
+        ``kappa_p``: leak per count of level above the offset.
+    measured : bool
+        Pixels whose maps were measured; the others hold delay 0, gain 1, no leak.
+    """
+
+    delay_m: np.ndarray
+    gain: np.ndarray
+    offset_counts: np.ndarray
+    dark_phasor: np.ndarray
+    leak_coefficient: np.ndarray
+    measured: np.ndarray
+
+    FIELDS = ("delay_m", "gain", "offset_counts", "dark_phasor", "leak_coefficient", "measured")
+    _DTYPES = (np.float64, np.float64, np.float64, np.complex128, np.complex128, np.bool_)
+
+    def __post_init__(self) -> None:
+        shape = np.shape(self.delay_m)
+        for name, dtype in zip(self.FIELDS, self._DTYPES, strict=True):
+            value = np.asarray(getattr(self, name), dtype=dtype)
+            if value.ndim != 2 or value.shape != shape:
+                raise ValueError(f"pixel map {name} must have shape {shape}, got {value.shape}")
+            object.__setattr__(self, name, value)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W)."""
+        return int(self.delay_m.shape[0]), int(self.delay_m.shape[1])
+
+    def leak(self, dc_counts: np.ndarray) -> np.ndarray:
+        """(..., H, W) complex leak for pixel levels ``dc_counts`` (..., H, W)."""
+        return self.dark_phasor + self.leak_coefficient * (dc_counts - self.offset_counts)
+
+
+@dataclasses.dataclass(frozen=True)
+class DelayFit:
+    """What :func:`fit_delay_map` found.
+
+    Attributes
+    ----------
+    response : (F,) complex128 ndarray
+        ``h(f)``, ``|h|`` extrapolating to 1 at f = 0.
+    amplitude : (P,) float64 ndarray
+        ``A_p`` (same scale).
+    delay_m : (P,) float64 ndarray
+        ``delta_p``, weighted mean 0.
+    delay_std_m : (P,) float64 ndarray
+        One-sigma statistical uncertainty of ``delta_p``.
+    used : (P,) bool ndarray
+        Pixels that entered ``h``.
+    information : (F,) float64 ndarray
+        ``sum_p A_p^2 / var X_1``: the precision of ``h(f)``.
+    """
+
+    response: np.ndarray
+    amplitude: np.ndarray
+    delay_m: np.ndarray
+    delay_std_m: np.ndarray
+    used: np.ndarray
+    information: np.ndarray
+
+
+def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: float) -> DelayFit:
+    """Fit ``X_1(p, f) = A_p h(f) exp(j w (d + delta_p))`` (module Notes).
+
+    Parameters
+    ----------
+    x1 : (P, F) complex ndarray
+        Fundamental of each pixel and frequency at zero shift.
+    var : (P, F) float ndarray
+        Its variance (> 0).
+    w : (F,) float ndarray
+        ``4 pi f / c``.
+    distance_m : float
+        ``d``.
+
+    Returns
+    -------
+    DelayFit
+    """
+    y = x1 * np.exp(-1j * w * distance_m)[None, :]
+    weight = 1.0 / var
+    used = np.ones(y.shape[0], dtype=bool)
+    h = np.sum(weight * y, axis=0) / np.sum(weight, axis=0)  # every pixel nearly in phase
+    delay = np.zeros(y.shape[0])
+    amplitude = np.ones(y.shape[0])
+    for _ in range(_ITERATIONS):
+        u = y / h[None, :]
+        uw = weight * np.abs(h[None, :]) ** 2  # precision of u
+        for _ in range(2):  # Gauss-Newton on the phase slope, amplitude real
+            r = u * np.exp(-1j * w[None, :] * delay[:, None])
+            amplitude = np.sum(uw * r.real, axis=1) / np.sum(uw, axis=1)
+            psi = np.angle(r * np.sign(amplitude)[:, None])
+            delay += np.sum(uw * np.abs(r) ** 2 * w * psi, axis=1) / np.sum(uw * np.abs(r) ** 2 * w**2, axis=1)
+        r = u * np.exp(-1j * w[None, :] * delay[:, None])
+        amplitude = np.sum(uw * r.real, axis=1) / np.sum(uw, axis=1)
+        model = amplitude[:, None] * np.exp(1j * w[None, :] * delay[:, None])
+        t = np.sum(weight * np.abs(y - model * h[None, :]) ** 2, axis=1)
+        used = t <= _OUTLIER_FACTOR * float(np.median(t))
+        wm = weight[used] * np.conj(model[used])
+        h = np.sum(wm * y[used], axis=0) / np.sum(weight[used] * np.abs(model[used]) ** 2, axis=0)
+        # Gauge: the delay map's weighted mean is 0, the amplitudes' mean positive.
+        q = amplitude**2 * np.sum(weight * np.abs(h[None, :]) ** 2 * w**2, axis=1)
+        mean = float(np.sum(q[used] * delay[used]) / np.sum(q[used]))
+        delay -= mean
+        h = h * np.exp(1j * w * mean)
+        if np.sum(amplitude[used]) < 0:
+            amplitude, h = -amplitude, -h
+    scale = dc_amplitude(w, np.abs(h))
+    h = h / scale
+    amplitude = amplitude * scale
+    precision = amplitude**2 * np.sum(weight * np.abs(h[None, :]) ** 2 * w**2, axis=1)
+    with np.errstate(divide="ignore"):
+        delay_std = np.where(precision > 0, 1.0 / np.sqrt(2.0 * precision), math.inf)
+    information = np.sum(weight[used] * amplitude[used, None] ** 2, axis=0)
+    return DelayFit(h, amplitude, delay, delay_std, used, information)
+
+
+def offset_map(dark: np.ndarray | None, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) offset in counts and (H, W) dark phasor of the dark exposures (zeros without)."""
+    if dark is None or dark.shape[0] == 0:
+        return np.zeros(shape), np.zeros(shape, dtype=np.complex128)
+    offset = dark.astype(np.float64).mean(axis=(0, 1))
+    return offset, bucket_phasors(dark).mean(axis=0)
+
+
+def leak_coefficients(x0: np.ndarray, level: np.ndarray, dark_phasor: np.ndarray) -> np.ndarray:
+    """``kappa_p`` from the non-rotating order ``x0`` (P, F) and the level above the offset (P, F)."""
+    excess = x0 - dark_phasor[:, None]
+    norm = np.sum(level**2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kappa = np.where(norm > 0, np.sum(level * excess, axis=1) / norm, 0.0)
+    return kappa
