@@ -172,3 +172,63 @@ def true_coefficients(frequency_hz: np.ndarray, orders: np.ndarray, response: np
         col = c[:, int(np.flatnonzero(m_all == abs(int(s)))[0])]
         out[:, j] = rot ** (int(s) - 1) * (col if s > 0 else np.conj(col))
     return out
+
+
+class PhaseShiftCamera:
+    """A camera with the phase-shift commands of protocol 1.1, over the emulator's sensor.
+
+    It answers what the capture procedure asks of a camera (``set_frequency``,
+    ``phase_steps_per_period`` for the frequency set last, ``set_phase_shift``,
+    ``capture_frame``, ``device_metadata``), renders every frame with the sensor
+    model at the shift it was told and the fixed pattern, and warms up by
+    ``warming_c_per_frame`` per frame.
+    """
+
+    def __init__(self, model: SensorModel, pattern: FixedPattern | None, *, warming_c_per_frame: float = 0.0) -> None:
+        self.model = model
+        self.pattern = pattern
+        self.warming = warming_c_per_frame
+        self.index = 1
+        self.steps = 0
+        self.counter = 0
+        self.shifts_set: list[int] = []
+
+    @property
+    def phase_steps_per_period(self) -> int:
+        return 8 * max(1, round(1.0e9 / (self.index * BASE_FREQUENCY_HZ)))
+
+    def set_frequency(self, index: int) -> float:
+        self.index = int(index)
+        return self.index * BASE_FREQUENCY_HZ
+
+    def set_phase_shift(self, steps: int) -> None:
+        if not 0 <= steps < self.phase_steps_per_period:
+            raise ValueError(f"phase step {steps} outside 0..{self.phase_steps_per_period - 1}")
+        self.steps = int(steps)
+        self.shifts_set.append(self.steps)
+
+    def device_metadata(self) -> dict:
+        return {"serial_number": SERIAL, "firmware_version": "1.1.0", "source": "emulator"}
+
+    def capture_frame(self, index: int, integration_time_us: float | None = None):
+        from mpitof.driver.models import Frame
+
+        if index != self.index:
+            self.set_frequency(index)
+        us = 47_000.0 if integration_time_us is None else float(integration_time_us)
+        f = self.index * BASE_FREQUENCY_HZ
+        temperature = 30.0 + self.warming * self.counter
+        alpha = self.pattern.alpha_m_per_c if self.pattern is not None else 0.0
+        shift = 2 * math.pi * self.steps / self.phase_steps_per_period
+        shift += 4 * math.pi * f / SPEED_OF_LIGHT_M_S * alpha * (temperature - 30.0)
+        raw = self.model.render(f, us, frequency_index=self.index, exposure_number=self.counter, phase_shift_rad=shift)
+        self.counter += 1
+        return Frame(
+            buckets=apply_pattern(raw[None], self.pattern)[0],
+            frequency_index=self.index,
+            frequency_hz=f,
+            integration_time_us=us,
+            frame_counter=self.counter,
+            timestamp_s=0.05 * self.counter,
+            temperature_c=temperature,
+        )

@@ -6,7 +6,10 @@
   objects and returns a :class:`Calibration` carrying the board's identity;
 * :func:`save_calibration` / :func:`load_calibration` keep it in an HDF5 file;
 * :func:`response_for_sweep` checks that a calibration belongs to a sweep's board
-  and frequencies and returns h(f) for the solver's ``calibration=`` argument.
+  and frequencies and returns h(f) for the solver's ``calibration=`` argument;
+* :func:`capture_phase_steps` and :func:`calibrate_phase_steps` make a calibration
+  from a phase-step sweep (harmonics, pixel maps, temperature coefficient), and
+  :func:`prepare` applies one to a sweep (:class:`CalibratedSweep`).
 
 See ``docs/calibration.md``.
 """
@@ -14,17 +17,30 @@ See ``docs/calibration.md``.
 from __future__ import annotations
 
 from mpitof.calibration.apply import calibration_attributes, check_plan, response_for_sweep, sweep_identity
+from mpitof.calibration.correct import CalibratedSweep, prepare
 from mpitof.calibration.estimate import estimate_response
 from mpitof.calibration.model import Calibration
+from mpitof.calibration.phasestep import PhaseStepFrames, capture_phase_steps, supports_phase_steps
+from mpitof.calibration.pixelmaps import PixelMaps
 from mpitof.calibration.response import EstimationSettings, ResponseEstimate
+from mpitof.calibration.stepfit import PhaseStepEstimate, calibrate_phase_steps, estimate_phase_steps
 from mpitof.calibration.store import load_calibration, save_calibration
 from mpitof.calibration.target import calibrate_sweeps
 
 __all__ = [
+    "CalibratedSweep",
     "Calibration",
     "EstimationSettings",
+    "PhaseStepEstimate",
+    "PhaseStepFrames",
+    "PixelMaps",
     "ResponseEstimate",
+    "calibrate_phase_steps",
     "calibrate_sweeps",
+    "capture_phase_steps",
+    "estimate_phase_steps",
+    "prepare",
+    "supports_phase_steps",
     "calibration_attributes",
     "check_plan",
     "estimate_response",

@@ -2,6 +2,8 @@
 
 On a board the operator places the target; on the emulator the target is the
 ``flat`` scene, whose wall distance is a URL option (``emulator://flat?distance_m=2``).
+:func:`capture_target` takes one sweep of it; :func:`capture_calibration` takes the
+phase-step sweep when the board can shift its phase and that one sweep otherwise.
 """
 
 from __future__ import annotations
@@ -12,8 +14,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
+from mpitof.calibration.phasestep import PhaseStepFrames, capture_phase_steps, supports_phase_steps
 from mpitof.capture.reader import Sweep, load_sweep
-from mpitof.capture.sweep import ProgressCallback, run_sweep
+from mpitof.capture.sweep import ProgressCallback, check_plan, run_sweep
 
 #: The emulator's calibration target scene (``configs/scenes/flat.toml``).
 TARGET_SCENE = "flat"
@@ -90,9 +93,61 @@ def capture_target(
     DeviceError, SettingError, StorageError, CaptureInterrupted
         As :func:`~mpitof.capture.sweep.run_sweep` raises them.
     """
+    sweep = capture_calibration(
+        url,
+        frequencies,
+        integration_time_us,
+        phase_steps=0,
+        path=path,
+        config=config,
+        progress=progress,
+        stop=stop,
+    )
+    assert isinstance(sweep, Sweep)
+    return sweep
+
+
+def capture_calibration(
+    url: str,
+    frequencies: Sequence[int],
+    integration_time_us: float,
+    *,
+    phase_steps: int,
+    path: str | Path | None = None,
+    config: dict[str, Any] | None = None,
+    progress: ProgressCallback | None = None,
+    stop: threading.Event | None = None,
+) -> Sweep | PhaseStepFrames:
+    """The phase-step sweep of the target when the board can take it, else one sweep.
+
+    Parameters
+    ----------
+    url, frequencies, integration_time_us, path, config, progress, stop
+        As for :func:`capture_target` (``path`` and ``progress`` serve the plain
+        sweep only).
+    phase_steps : int
+        Shifts per frequency; 0 takes the plain sweep on any board.
+
+    Returns
+    -------
+    Sweep or PhaseStepFrames
+        The phase-step frames when ``phase_steps > 0`` and the board
+        :func:`~mpitof.calibration.phasestep.supports_phase_steps` (protocol 1.1
+        firmware), else the plain sweep.
+
+    Raises
+    ------
+    DeviceError, SettingError, StorageError, CaptureInterrupted, CalibrationError
+        As the capture raises them.
+    """
     import mpitof
 
     with mpitof.open_camera(url) as camera:
+        if phase_steps > 0 and supports_phase_steps(camera):
+            check_plan(camera, list(frequencies), integration_time_us)
+            return capture_phase_steps(
+                camera, list(frequencies), integration_time_us, phase_steps=phase_steps, stop=stop
+            )
         sweep = run_sweep(
             camera,
             list(frequencies),

@@ -79,6 +79,8 @@ class Calibration:
         Widest temperature span of one frequency's frames (NaN when unknown).
     phase_steps : int
         Phase shifts per frequency of the sweep that made it (0: no phase steps).
+    n_buckets : int
+        Buckets per frame of the calibration sweeps (the leak map depends on it).
     path : Path or None
         The calibration file, once saved or loaded.
     """
@@ -112,7 +114,16 @@ class Calibration:
     thermal_measured: bool = False
     temperature_span_c: float = math.nan
     phase_steps: int = 0
+    n_buckets: int = 4
     path: Path | None = None
+
+    def __post_init__(self) -> None:
+        count = int(np.asarray(self.frequency_index).size)
+        if self.harmonics is not None and self.harmonics.frequency_count != count:
+            raise ValueError(
+                f"the harmonic coefficients cover {self.harmonics.frequency_count} frequencies, "
+                f"the calibration {count}"
+            )
 
     @property
     def calibration_id(self) -> str:

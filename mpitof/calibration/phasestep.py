@@ -209,35 +209,39 @@ def capture_phase_steps(
     plan = [int(n) for n in frequencies]
     if not plan:
         raise CalibrationError("the phase-step sweep has no frequencies")
+    if isinstance(phase_steps, bool) or not isinstance(phase_steps, (int, np.integer)) or phase_steps < 4:
+        raise CalibrationError(f"phase_steps must be an integer >= 4, got {phase_steps!r}")
     reference = max(plan)
-    steps = {}
-    for n in plan:
-        camera.set_frequency(n)
-        steps[n] = (_steps_per_period(camera, n), phase_shift_plan(_steps_per_period(camera, n), phase_steps))
-    total = sum(s.size for _, s in steps.values()) + (len(plan) if monitor else 0) + max(0, dark_frames)
+    count = int(phase_steps)
+    total = len(plan) * (count + (1 if monitor else 0)) + max(0, dark_frames)
     frames: list[Any] = []
     shifts: list[float] = []
+    taken = [0]
 
     def take(index: int, us: float) -> Any:
         if stop is not None and stop.is_set():
-            raise CaptureInterrupted(f"the phase-step calibration stopped after {len(frames)} of {total} frames")
+            raise CaptureInterrupted(f"the phase-step calibration stopped after {taken[0]} of {total} frames")
         frame = camera.capture_frame(index, us)
+        taken[0] += 1
         if progress is not None:
-            progress(len(frames) + 1, total)
+            progress(taken[0], total)
         return frame
 
     try:
         for n in plan:
-            per_period, plan_steps = steps[n]
-            for step in plan_steps:
+            # The step is a fraction of the period of the frequency set: set it first.
+            camera.set_frequency(n)
+            per_period = _steps_per_period(camera, n)
+            for step in phase_shift_plan(per_period, count):
                 camera.set_phase_shift(int(step))
-                shift = 2.0 * math.pi * int(step) / per_period
                 frames.append(take(n, integration_time_us))
-                shifts.append(shift)
+                shifts.append(2.0 * math.pi * int(step) / per_period)
             if monitor:
+                camera.set_frequency(reference)
                 camera.set_phase_shift(0)
                 frames.append(take(reference, integration_time_us))
                 shifts.append(0.0)
+        camera.set_frequency(plan[0])
         camera.set_phase_shift(0)
         dark = [np.asarray(take(plan[0], DARK_INTEGRATION_TIME_US).buckets) for _ in range(max(0, dark_frames))]
     finally:

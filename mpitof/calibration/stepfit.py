@@ -313,5 +313,6 @@ def calibrate_phase_steps(
         thermal_measured=est.thermal.measured,
         temperature_span_c=est.thermal.span_c,
         phase_steps=steps,
+        n_buckets=frames.n_buckets,
     )
     return calibration, est

@@ -11,9 +11,16 @@
         @mpitof_version
         frequency_index, frequency_hz, response (complex), amplitude, phase_rad,
         phase_std_rad, amplitude_std, residual_phase_rad, phase_departure_rad   (F,)
+        format 2 adds @phase_steps, @thermal_coefficient_m_per_c,
+        @thermal_coefficient_std_m_per_c, @thermal_measured, @temperature_span_c,
+        harmonic_orders (M,), harmonic_coefficients (F, M) complex
+    /calibration/pixel_maps  (format 2)  delay_m, gain, offset_counts, dark_phasor,
+        leak_coefficient, measured   (H, W)
 
-A file is written beside its final name and renamed over it, so a crash never leaves
-half a calibration behind.
+A calibration without harmonics, maps or a measured temperature coefficient is
+written as format 1, which older mpitof reads; format 1 files load as such a
+calibration.  A file is written beside its final name and renamed over it, so a
+crash never leaves half a calibration behind.
 """
 
 from __future__ import annotations
@@ -28,13 +35,19 @@ import h5py
 import numpy as np
 
 from mpitof.calibration.model import Calibration
+from mpitof.calibration.pixelmaps import PixelMaps
 from mpitof.capture.files import replace_synced
-from mpitof.errors import CalibrationError, StorageError
+from mpitof.errors import CalibrationError, SolverError, StorageError
+from mpitof.solver.harmonics import Harmonics
 
 #: Value of ``/calibration@file_kind``.
 FILE_KIND = "mpitof calibration"
-#: Version of the layout written here (``/calibration@format_version``).
-FORMAT_VERSION = 1
+#: Version of the layout with harmonics, pixel maps and the temperature coefficient.
+FORMAT_VERSION = 2
+#: Versions this mpitof reads (1: the response alone).
+READABLE_VERSIONS = (1, 2)
+#: Units of the pixel maps.
+_MAP_UNITS = {"delay_m": "m", "offset_counts": "counts"}
 
 _ARRAYS = (
     "phase_std_rad",
@@ -108,14 +121,17 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
             hint = "; it is a sweep file, not a calibration" if "entry/sweep" in h5 else ""
             raise CalibrationError(f"{path}: not an mpitof calibration file (no /calibration){hint}")
         version = int(group.attrs.get("format_version", 0))
-        if version != FORMAT_VERSION:
+        if version not in READABLE_VERSIONS:
+            readable = ", ".join(str(v) for v in READABLE_VERSIONS)
             raise CalibrationError(
-                f"{path}: calibration format {version} is not supported (this mpitof reads {FORMAT_VERSION})"
+                f"{path}: calibration format {version} is not supported (this mpitof reads {readable})"
             )
         try:
-            return _read(group, path)
+            return _read(group, path, version)
         except KeyError as exc:
             raise CalibrationError(f"{path}: calibration file lacks {exc}") from None
+        except (SolverError, ValueError) as exc:
+            raise CalibrationError(f"{path}: malformed calibration data: {exc}") from None
 
 
 def _write(h5: h5py.File, cal: Calibration) -> None:
@@ -127,7 +143,8 @@ def _write(h5: h5py.File, cal: Calibration) -> None:
     g.attrs["auxiliary_signals"] = ["amplitude"]
     g.attrs["axes"] = ["frequency_index"]
     g.attrs["file_kind"] = FILE_KIND
-    g.attrs["format_version"] = FORMAT_VERSION
+    extended = cal.harmonics is not None or cal.pixel_maps is not None or cal.thermal_measured
+    g.attrs["format_version"] = FORMAT_VERSION if extended else 1
     g.attrs["calibration_id"] = cal.calibration_id
     for key in ("serial_number", "firmware_version", "source", "created", "mpitof_version"):
         g.attrs[key] = getattr(cal, key)
@@ -149,9 +166,51 @@ def _write(h5: h5py.File, cal: Calibration) -> None:
         ds = g.create_dataset(name, data=np.asarray(getattr(cal, name), dtype=np.float64))
         if name.endswith("_rad"):
             ds.attrs["units"] = "rad"
+    if extended:
+        _write_extension(g, cal)
 
 
-def _read(g: h5py.Group, path: Path) -> Calibration:
+def _write_extension(g: h5py.Group, cal: Calibration) -> None:
+    g.attrs["phase_steps"] = int(cal.phase_steps)
+    g.attrs["n_buckets"] = int(cal.n_buckets)
+    g.attrs["thermal_coefficient_m_per_c"] = float(cal.thermal_coefficient_m_per_c)
+    g.attrs["thermal_coefficient_std_m_per_c"] = float(cal.thermal_coefficient_std_m_per_c)
+    g.attrs["thermal_measured"] = bool(cal.thermal_measured)
+    g.attrs["temperature_span_c"] = float(cal.temperature_span_c)
+    if cal.harmonics is not None:
+        g.create_dataset("harmonic_orders", data=np.asarray(cal.harmonics.orders, dtype=np.int64))
+        g.create_dataset("harmonic_coefficients", data=np.asarray(cal.harmonics.coefficients, dtype=np.complex128))
+    if cal.pixel_maps is not None:
+        maps = g.create_group("pixel_maps")
+        for name in PixelMaps.FIELDS:
+            value = np.asarray(getattr(cal.pixel_maps, name))
+            ds = maps.create_dataset(name, data=value.astype(np.uint8) if value.dtype == np.bool_ else value)
+            if name in _MAP_UNITS:
+                ds.attrs["units"] = _MAP_UNITS[name]
+
+
+def _read_extension(g: h5py.Group) -> dict[str, object]:
+    a = g.attrs
+    out: dict[str, object] = {
+        "phase_steps": int(a.get("phase_steps", 0)),
+        "n_buckets": int(a.get("n_buckets", 4)),
+        "thermal_coefficient_m_per_c": float(a.get("thermal_coefficient_m_per_c", 0.0)),
+        "thermal_coefficient_std_m_per_c": float(a.get("thermal_coefficient_std_m_per_c", math.nan)),
+        "thermal_measured": bool(a.get("thermal_measured", False)),
+        "temperature_span_c": float(a.get("temperature_span_c", math.nan)),
+    }
+    if "harmonic_orders" in g:
+        out["harmonics"] = Harmonics(
+            np.asarray(g["harmonic_orders"][...], dtype=np.int64),
+            np.asarray(g["harmonic_coefficients"][...], dtype=np.complex128),
+        )
+    maps = g.get("pixel_maps")
+    if isinstance(maps, h5py.Group):
+        out["pixel_maps"] = PixelMaps(**{name: maps[name][...] for name in PixelMaps.FIELDS})
+    return out
+
+
+def _read(g: h5py.Group, path: Path, version: int) -> Calibration:
     a = g.attrs
     mismatch = float(a["distance_mismatch_m"])
     sweeps = json.loads(_text(a.get("sweeps", "[]")))
@@ -176,6 +235,7 @@ def _read(g: h5py.Group, path: Path) -> Calibration:
         sweeps=tuple(str(s) for s in sweeps),
         mpitof_version=_text(a["mpitof_version"]),
         path=path,
+        **(_read_extension(g) if version >= 2 else {}),  # type: ignore[arg-type]
     )
     stored = _text(a.get("calibration_id", ""))
     if stored and stored != cal.calibration_id:

@@ -1,4 +1,10 @@
-"""``mpitof calibrate``: measure the board's response h(f) on a flat target."""
+"""``mpitof calibrate``: measure the board's response h(f) on a flat target.
+
+On a board that can shift its illumination phase (protocol 1.1 firmware) the
+command takes a phase-step sweep and also measures the correlation's harmonics,
+the per-pixel maps and the temperature coefficient; on a 1.0 board it takes one
+sweep per distance, as before.
+"""
 
 from __future__ import annotations
 
@@ -14,16 +20,24 @@ from mpitof.interrupts import stop_on_signals
 
 #: Calibration file written when ``-o`` is not given.
 DEFAULT_OUTPUT = "calibration.h5"
+#: Phase shifts per frequency (``mpitof.calibration.phasestep.DEFAULT_PHASE_STEPS``).
+DEFAULT_PHASE_STEPS = 32
+#: Allowed ``--phase-steps`` besides 0: enough to keep the orders to 15 apart.
+PHASE_STEP_RANGE = (16, 1024)
 
 EPILOG = """\
 examples:
   mpitof calibrate --distance 2.0                      # the emulator's flat target at 2 m
   mpitof calibrate -d 2.0 -d 3.5 --device usb://1209:0001 -o board7.h5
   mpitof calibrate -d 2.0 --sweep flat-2m.h5           # from a sweep captured earlier
+  mpitof calibrate -d 2.0 --phase-steps 0              # no phase steps, even if the board has them
   mpitof capture --calibration calibration.h5          # then use it
 
 The target must be flat, opaque, facing the camera and fill the view.  With a
 board and two distances the command asks you to move the target in between.
+On firmware with a phase shift (protocol 1.1) one distance takes a phase-step
+sweep (--phase-steps shifts per frequency, default 32) that also measures the
+harmonics, the delay, gain, offset and leak maps and the temperature coefficient.
 exit codes: 0 done, 2 target refused or bad flags, 3 device error, 4 file error,
 130 interrupted.
 """
@@ -59,12 +73,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", metavar="FILE", help=f"calibration file (default {DEFAULT_OUTPUT})")
     p.add_argument("--force", action="store_true", help="replace the output file if it exists")
     p.add_argument("--save-sweeps", metavar="DIR", help="also keep the captured sweeps as files in DIR")
+    p.add_argument(
+        "--phase-steps",
+        type=int,
+        default=DEFAULT_PHASE_STEPS,
+        metavar="P",
+        help=f"phase shifts per frequency on a board that can shift its phase (default "
+        f"{DEFAULT_PHASE_STEPS}; 0: the plain flat-target sweep)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no per-frequency table")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from mpitof.calibration import calibrate_sweeps, save_calibration
+    from mpitof.calibration import PhaseStepFrames, calibrate_phase_steps, calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.output import check_can_create
     from mpitof.capture.reader import load_sweep
@@ -74,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
     for d in distances:
         if not (math.isfinite(d) and 0.0 < d <= 1000.0):
             raise ConfigError(f"--distance {d:g}: must be in (0, 1000] metres")
+    low, high = PHASE_STEP_RANGE
+    if args.phase_steps != 0 and not low <= args.phase_steps <= high:
+        raise ConfigError(f"--phase-steps {args.phase_steps}: must be 0 or in {low}..{high}")
     output = Path(args.output or DEFAULT_OUTPUT)
     if output.exists() and not args.force:
         raise ConfigError(f"{output}: exists; choose another name with -o or pass --force to replace it")
@@ -89,6 +114,12 @@ def run(args: argparse.Namespace) -> int:
         sweeps = [load_sweep(path) for path in args.sweep]
     else:
         sweeps = _capture(args, config, distances)
+    if isinstance(sweeps[0], PhaseStepFrames):
+        calibration, steps = calibrate_phase_steps(sweeps[0], distances[0])
+        calibration = save_calibration(calibration, output, overwrite=args.force)
+        for line in phase_step_report_lines(calibration, steps, table=not args.quiet):
+            print(line)
+        return 0
     try:
         calibration, estimate = calibrate_sweeps(sweeps, distances)
     except CalibrationError as exc:
@@ -105,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _capture(args: argparse.Namespace, config, distances: list[float]) -> list:  # noqa: ANN001
-    from mpitof.calibration.capture import capture_target, emulator_target_url
+    from mpitof.calibration.capture import capture_calibration, emulator_target_url
     from mpitof.capture.output import prepare_directory
     from mpitof.config import parse_frequencies
 
@@ -130,10 +161,12 @@ def _capture(args: argparse.Namespace, config, distances: list[float]) -> list: 
             print(f"capturing {len(indices)} frequencies of the target at {distance:g} m ({url})", file=sys.stderr)
         with stop_on_signals() as stop:
             sweeps.append(
-                capture_target(
+                capture_calibration(
                     url,
                     indices,
                     config.sweep.integration_time_us,
+                    # Phase steps calibrate at one distance; two take plain sweeps.
+                    phase_steps=args.phase_steps if len(distances) == 1 else 0,
                     path=path,
                     config=config.model_dump(mode="json"),
                     stop=stop,
@@ -191,5 +224,61 @@ def report_lines(calibration, estimate, *, table: bool = True) -> list[str]:  # 
                 f"{int(n):4d} {calibration.frequency_hz[i] / 1e6:10.5f} {abs(h[i]):6.4f} "
                 f"{np.angle(h[i]):+12.5f} {1e3 * term[i]:+12.2f} {1e3 * calibration.phase_std_rad[i]:16.4f} "
                 f"{1e3 * calibration.residual_phase_rad[i]:17.2f}"
+            )
+    return lines
+
+
+#: Frequencies of the harmonic table (evenly picked from the calibration's).
+HARMONIC_TABLE_ROWS = 6
+
+
+def phase_step_report_lines(calibration, estimate, *, table: bool = True) -> list[str]:  # noqa: ANN001
+    """What ``mpitof calibrate`` prints after a phase-step sweep: the file, the fit,
+    the harmonic coefficients at a few frequencies and the pixel maps' statistics."""
+    h = calibration.response
+    maps = calibration.pixel_maps
+    lines = [str(calibration.path), calibration.describe()]
+    lines.append(
+        f"phase-step target at {calibration.distances_m[0]:g} m: {estimate.used_pixels} of "
+        f"{estimate.lit_pixels} lit pixels fit one path, {int(estimate.shifts.min())}.."
+        f"{int(estimate.shifts.max())} shifts per frequency"
+    )
+    lines.append(
+        f"response: constant delay {calibration.delay_m:.4f} m, contrast |h| {np.abs(h).max():.3f}.."
+        f"{np.abs(h).min():.3f}, phase of h known to "
+        f"{1e3 * float(np.sqrt(np.mean(calibration.phase_std_rad**2))):.3f} mrad rms"
+    )
+    measured = maps.measured
+    delay = maps.delay_m[measured] * 1e3
+    gain = maps.gain[measured]
+    kappa = np.abs(maps.leak_coefficient[measured])
+    lines.append(
+        f"delay map: {delay.std():.2f} mm rms, {delay.min():+.1f}..{delay.max():+.1f} mm, each known to "
+        f"{1e3 * estimate.delay_std_m:.3f} mm; gain {100 * gain.std():.2f}% rms; offset "
+        f"{float(np.mean(maps.offset_counts)):.1f} counts, {float(np.std(maps.offset_counts)):.1f} rms; "
+        f"tap leak |kappa| {float(np.sqrt(np.mean(kappa**2))):.4f} rms ({int(measured.sum())} of "
+        f"{measured.size} pixels measured)"
+    )
+    if calibration.thermal_measured:
+        lines.append(
+            f"temperature coefficient: {1e3 * calibration.thermal_coefficient_m_per_c:+.3f} +- "
+            f"{1e3 * calibration.thermal_coefficient_std_m_per_c:.3f} mm per C over "
+            f"{calibration.temperature_span_c:.2f} C, from {calibration.temperature_c:.2f} C"
+        )
+    else:
+        lines.append(
+            f"temperature coefficient: not measured (the frames span {calibration.temperature_span_c:.2f} C, "
+            "under 0.5 C); alpha = 0"
+        )
+    if table:
+        harmonics = calibration.harmonics
+        orders = [int(s) for s in harmonics.orders]
+        lines.append("   n    f [MHz]    |h|  " + "".join(f"{f'|b{s:+d}|':>9}" for s in orders))
+        count = calibration.frequency_index.size
+        rows = sorted({int(round(i)) for i in np.linspace(0, count - 1, min(HARMONIC_TABLE_ROWS, count))})
+        for i in rows:
+            lines.append(
+                f"{int(calibration.frequency_index[i]):4d} {calibration.frequency_hz[i] / 1e6:10.5f} "
+                f"{abs(h[i]):6.4f}" + "".join(f"{abs(b):9.5f}" for b in harmonics.coefficients[i])
             )
     return lines
