@@ -47,8 +47,7 @@ def fixed_pattern(width: int, height: int, *, seed: int = 0, delay_rms_m: float 
                   alpha_m_per_c: float = 0.0) -> FixedPattern:
     rng = np.random.default_rng([seed, 77])
     tiles = rng.normal(0.0, delay_rms_m, size=(TILES, TILES))
-    ys = (np.arange(height) * TILES) // height
-    xs = (np.arange(width) * TILES) // width
+    ys, xs = tile_of(height), tile_of(width)
     return FixedPattern(
         delay_m=tiles[ys][:, xs],
         gain=1.0 + rng.normal(0.0, gain_rms, size=(height, width)),
@@ -58,13 +57,18 @@ def fixed_pattern(width: int, height: int, *, seed: int = 0, delay_rms_m: float 
     )
 
 
+def tile_of(size: int) -> np.ndarray:
+    """Tile of each pixel along an axis: the one its centre falls in (as Region decides)."""
+    return np.floor((np.arange(size) + 0.5) * TILES / size).astype(np.int64)
+
+
 def tiled_scene(width: int, height: int, distance_m: float, pattern: FixedPattern, reflectance: float = 0.6) -> Scene:
     """The flat wall, tile (i, j) at ``distance_m`` plus its delay."""
     layers = []
     for i in range(TILES):
         for j in range(TILES):
-            y = int(np.searchsorted((np.arange(height) * TILES) // height, i))
-            x = int(np.searchsorted((np.arange(width) * TILES) // width, j))
+            y = int(np.flatnonzero(tile_of(height) == i)[0])
+            x = int(np.flatnonzero(tile_of(width) == j)[0])
             layers.append(
                 {
                     "name": f"tile{i}{j}",
@@ -123,8 +127,9 @@ def phase_step_frames(model: SensorModel, indices, integration_time_us: float, p
         f = n * BASE_FREQUENCY_HZ
         t = 30.0 if temperature is None else float(temperature(len(raws)))
         drift = 4 * math.pi * f / SPEED_OF_LIGHT_M_S * alpha * (t - 30.0)
-        raws.append(model.render(f, integration_time_us, frequency_index=n, exposure_number=exposure,
-                                 phase_shift_rad=shift + drift))
+        raw = model.render(f, integration_time_us, frequency_index=n, exposure_number=exposure,
+                           phase_shift_rad=shift + drift)
+        raws.append(apply_pattern(raw, pattern))
         exposure += 1
         idx.append(n)
         hz.append(f)
@@ -143,7 +148,7 @@ def phase_step_frames(model: SensorModel, indices, integration_time_us: float, p
                          for i in range(dark_frames)])
         dark = apply_pattern(dark, pattern)
     return PhaseStepFrames(
-        raw=apply_pattern(np.stack(raws), pattern),
+        raw=np.stack(raws),
         frequency_index=np.array(idx),
         frequency_hz=np.array(hz),
         phase_shift_rad=np.array(shifts),

@@ -200,5 +200,26 @@ def test_sweep_file_given_as_calibration_is_refused(workdir):
 def test_calibrate_help_lists_the_options(workdir):
     result = mpitof("calibrate", "--help", cwd=workdir)
     assert result.returncode == 0
-    for flag in ("--distance", "--frequencies", "--device", "--output", "--sweep"):
+    for flag in ("--distance", "--frequencies", "--device", "--output", "--sweep", "--phase-steps"):
         assert flag in result.stdout
+
+
+def test_phase_steps_out_of_range_are_refused_before_capturing(workdir):
+    result = mpitof("calibrate", "-d", "2", "--phase-steps", "5", "-o", "steps.h5", cwd=workdir)
+    assert_one_line_error(result, r"--phase-steps 5: must be 0 or in 16\.\.1024")
+    assert not (workdir / "steps.h5").exists()
+
+
+@pytest.mark.slow
+def test_a_board_without_phase_shift_takes_the_flat_target_sweep(workdir):
+    # The emulated 1.0 board cannot shift its phase: --phase-steps falls back to the
+    # plain sweep and the calibration has no harmonics (format 1).
+    result = mpitof(
+        "calibrate", "-d", "2", "-f", "1:8", "--phase-steps", "32", "--device", f"emulator://flat?{SMALL}",
+        "-o", "plain.h5", "-q", cwd=workdir,
+    )
+    assert result.returncode == 0, result.stderr
+    cal = load_calibration(workdir / "plain.h5")
+    assert cal.harmonics is None and cal.pixel_maps is None and cal.phase_steps == 0
+    with h5py.File(workdir / "plain.h5") as h5:
+        assert h5["calibration"].attrs["format_version"] == 1

@@ -161,9 +161,12 @@ def estimate_phase_steps(
         return bucket_phasors(frames.raw[g]).reshape(g.size, -1)
 
     # Pass 1: which pixels are lit (from a zero-alpha split), and the Gram matrices.
-    first = [separate_orders(phasors(g), frames.phase_shift_rad[g], o) for g, o in zip(groups, orders, strict=True)]
-    power = np.mean([np.abs(x[1]) ** 2 for x, _, _ in first], axis=0)
-    noise = np.mean([v for _, v, _ in first], axis=0)
+    power = np.zeros(height * width)
+    noise = np.zeros(height * width)
+    for g, o in zip(groups, orders, strict=True):
+        x, v, _ = separate_orders(phasors(g), frames.phase_shift_rad[g], o)
+        power += np.abs(x[1]) ** 2 / len(groups)
+        noise += v / len(groups)
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(noise > 0, power / noise, 0.0)
     lit = ~clipped & (snr >= 10.0 ** (MIN_PIXEL_SNR_DB / 10.0)) & np.isfinite(snr)

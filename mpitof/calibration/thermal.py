@@ -23,6 +23,8 @@ from mpitof.calibration.harmonics import design
 
 #: Least temperature span, degrees, of one frequency's frames for alpha to be measured.
 MIN_TEMPERATURE_SPAN_C = 0.5
+#: Most rounds of the parabolic search.
+_MAX_ROUNDS = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,8 +122,8 @@ def fit_thermal_coefficient(
     Notes
     -----
     For a small change of ``alpha`` the residual is quadratic in it, so three
-    evaluations give its minimum (the parabola's vertex); a second round about the
-    vertex removes what the first curvature missed.  With ``cost'' = 2 J^H J`` the
+    evaluations give its minimum (the parabola's vertex); rounds about the vertex,
+    narrower each time, go on until the move is under 1 % of the uncertainty.  With ``cost'' = 2 J^H J`` the
     one-sigma uncertainty is ``sqrt(E|n|^2 / cost'')``.
     """
     spans = [
@@ -136,15 +138,17 @@ def fit_thermal_coefficient(
     step = 0.02 / (w_max * span)  # at most 20 mrad of phase over the span
     alpha = 0.0
     curvature = math.nan
-    for _ in range(3):
+    for _ in range(_MAX_ROUNDS):
         c0, cm, cp = (residual_cost(groups, alpha + d, reference_c) for d in (0.0, -step, step))
         curvature = (cp + cm - 2.0 * c0) / step**2
         if not curvature > 0.0:
             break
-        move = -0.5 * (cp - cm) / step / curvature
-        alpha += float(np.clip(move, -20 * step, 20 * step))
-        if abs(move) < 0.05 * step:
+        move = float(np.clip(-0.5 * (cp - cm) / step / curvature, -20 * step, 20 * step))
+        alpha += move
+        std = math.sqrt(noise_var / curvature)
+        if abs(move) < 0.01 * std:
             break
-        step = max(min(step, 2.0 * abs(move)), step / 8.0)
+        # The next parabola about the new point, as wide as the move and a few sigma.
+        step = max(2.0 * abs(move), 3.0 * std)
     std = math.sqrt(noise_var / curvature) if curvature > 0.0 else math.nan
     return ThermalFit(float(alpha), float(std), reference_c, span, True)
