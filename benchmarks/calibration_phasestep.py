@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,7 +36,8 @@ from calibration_emulation import (  # noqa: E402
     true_coefficients,
 )
 
-from mpitof.calibration import calibrate_phase_steps, prepare  # noqa: E402
+from mpitof.calibration import calibrate_phase_steps, prepare, save_calibration  # noqa: E402
+from mpitof.cli.calibrate import phase_step_report_lines  # noqa: E402
 from mpitof.constants import BASE_FREQUENCY_HZ, SPEED_OF_LIGHT_M_S  # noqa: E402
 
 US = 47_000.0
@@ -49,6 +51,7 @@ def main() -> None:
     parser.add_argument("--phase-steps", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--warming", type=float, default=3.0, help="degrees over the capture")
+    parser.add_argument("--output", help="keep the calibration in this file (default: a temporary one)")
     args = parser.parse_args()
     indices = list(range(1, args.frequencies + 1))
     f = np.array(indices) * BASE_FREQUENCY_HZ
@@ -68,6 +71,11 @@ def main() -> None:
         f"{args.width}x{args.height} pixels, {len(indices)} frequencies, {args.phase_steps} shifts + 1 monitor "
         f"each, {frames.raw.shape[0]} frames: rendered in {render_s:.1f} s, calibrated in {fit_s:.1f} s"
     )
+    with tempfile.TemporaryDirectory() as tmp:
+        calibration = save_calibration(calibration, args.output or Path(tmp) / "calibration.h5", overwrite=True)
+        print("what mpitof calibrate prints for it:")
+        for line in phase_step_report_lines(calibration, est):
+            print("  " + line)
     truth = true_coefficients(f, est.harmonics.orders, est.response)
     error = np.abs(est.harmonics.coefficients - truth)
     worst = int(np.argmax(error.max(axis=1)))

@@ -165,3 +165,29 @@ def test_too_few_shifts_are_refused():
     frames = phase_step_frames(model, [1], US, None, phase_steps=3, monitor=False, dark_frames=0)
     with pytest.raises(CalibrationError, match="need at least 4"):
         estimate_phase_steps(frames, 2.0)
+
+
+def test_capture_stops_when_asked_and_leaves_the_phase_unshifted():
+    import threading
+
+    from mpitof.errors import CaptureInterrupted
+
+    camera = PhaseShiftCamera(sensor(WIDTH, HEIGHT, 2.0, None), None)
+    stop = threading.Event()
+
+    def progress(done, total):
+        if done == 5:
+            stop.set()
+
+    with pytest.raises(CaptureInterrupted, match="after 5 of"):
+        capture_phase_steps(camera, [1, 2], US, progress=progress, stop=stop)
+    assert camera.steps == 0 and camera.counter == 5
+
+
+def test_read_only_frames_are_not_written():
+    model = sensor(WIDTH, HEIGHT, 2.0, None)
+    frames = phase_step_frames(model, INDICES[:2], US, None)
+    frames.raw.setflags(write=False)
+    before = frames.raw.copy()
+    estimate_phase_steps(frames, 2.0)
+    np.testing.assert_array_equal(frames.raw, before)
