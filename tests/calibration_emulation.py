@@ -186,7 +186,8 @@ class PhaseShiftCamera:
     ``phase_steps_per_period`` for the frequency set last, ``set_phase_shift``,
     ``capture_frame``, ``device_metadata``), renders every frame with the sensor
     model at the shift it was told and the fixed pattern, and warms up by
-    ``warming_c_per_frame`` per frame.
+    ``warming_c_per_frame`` per frame.  Like the board, it keeps a shift over a
+    change of frequency, and refuses one beyond the new frequency's reach.
     """
 
     def __init__(self, model: SensorModel, pattern: FixedPattern | None, *, warming_c_per_frame: float = 0.0) -> None:
@@ -203,7 +204,12 @@ class PhaseShiftCamera:
         return 8 * max(1, round(1.0e9 / (self.index * BASE_FREQUENCY_HZ)))
 
     def set_frequency(self, index: int) -> float:
+        # As on the board, the shift wanted holds at the new frequency: in its reach.
+        before = self.index
         self.index = int(index)
+        if self.steps >= self.phase_steps_per_period:
+            self.index = before
+            raise ValueError(f"phase shift {self.steps} steps is beyond the PLL's reach at n={index}")
         return self.index * BASE_FREQUENCY_HZ
 
     def set_phase_shift(self, steps: int) -> None:

@@ -13,8 +13,11 @@ camera: the estimation (:mod:`mpitof.calibration.stepfit`) works on it alone.
 
 The camera needs ``set_frequency(n)``, ``capture_frame(n, us)``,
 ``set_phase_shift(steps)`` and ``phase_steps_per_period`` (an int for the
-frequency set last, or a callable of the index); :func:`supports_phase_steps`
-tells whether it has them.
+frequency set last, ``8 C`` on the Stratix III, or a callable of the index), as
+:class:`mpitof.driver.Camera` has them on protocol 1.1 firmware;
+:func:`supports_phase_steps` tells whether it can.  A shift holds over a change of
+frequency, so the procedure ends it before each new frequency.  A frame that
+reports the shift it was taken at (``phase_shift_rad``) is fitted at that shift.
 """
 
 from __future__ import annotations
@@ -142,16 +145,32 @@ def phase_shift_plan(steps_per_period: int, count: int = DEFAULT_PHASE_STEPS) ->
 
 
 def supports_phase_steps(camera: Any) -> bool:
-    """True when ``camera`` can shift its illumination (protocol 1.1 firmware)."""
-    return callable(getattr(camera, "set_phase_shift", None)) and getattr(
-        camera, "phase_steps_per_period", None
-    ) is not None
+    """True when ``camera`` can shift its illumination (protocol 1.1 firmware).
+
+    A camera whose ``info`` has a ``phase_shift`` flag (the board's IDENTIFY) is
+    taken at its word; otherwise it needs ``set_phase_shift`` and
+    ``phase_steps_per_period``.
+    """
+    if not callable(getattr(camera, "set_phase_shift", None)):
+        return False
+    flag = getattr(getattr(camera, "info", None), "phase_shift", None)
+    if flag is not None:
+        return bool(flag)
+    return hasattr(camera, "phase_steps_per_period")
+
+
+def _applied_shift(frame: Any, planned_rad: float) -> float:
+    """The shift a frame reports it was taken at (protocol 1.1 frames), else the plan's."""
+    value = getattr(frame, "phase_shift_rad", None)
+    return float(value) if value is not None and math.isfinite(value) else planned_rad
 
 
 def _steps_per_period(camera: Any, index: int) -> int:
     value = camera.phase_steps_per_period
     if callable(value):
         value = value(index)
+    if not int(value) >= 1:
+        raise CalibrationError(f"the board reports no phase steps at n={index}; it cannot shift its phase there")
     return int(value)
 
 
@@ -229,20 +248,23 @@ def capture_phase_steps(
 
     try:
         for n in plan:
-            # The step is a fraction of the period of the frequency set: set it first.
+            # A step is a fraction of the period of the frequency set, and a shift
+            # holds over a change of frequency: end it, set the frequency, then shift.
+            camera.set_phase_shift(0)
             camera.set_frequency(n)
             per_period = _steps_per_period(camera, n)
             for step in phase_shift_plan(per_period, count):
                 camera.set_phase_shift(int(step))
-                frames.append(take(n, integration_time_us))
-                shifts.append(2.0 * math.pi * int(step) / per_period)
+                frame = take(n, integration_time_us)
+                frames.append(frame)
+                shifts.append(_applied_shift(frame, 2.0 * math.pi * int(step) / per_period))
             if monitor:
-                camera.set_frequency(reference)
                 camera.set_phase_shift(0)
+                camera.set_frequency(reference)
                 frames.append(take(reference, integration_time_us))
                 shifts.append(0.0)
-        camera.set_frequency(plan[0])
         camera.set_phase_shift(0)
+        camera.set_frequency(plan[0])
         dark = [np.asarray(take(plan[0], DARK_INTEGRATION_TIME_US).buckets) for _ in range(max(0, dark_frames))]
     finally:
         try:
