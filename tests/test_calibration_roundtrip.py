@@ -175,3 +175,35 @@ def test_report_prints_the_harmonic_table_and_the_map_statistics(calibrated, tmp
     rows = lines[lines.index(header) + 1:]
     assert [int(r.split()[0]) for r in rows] == INDICES
     assert float(rows[0].split()[3]) == pytest.approx(1 / 9, abs=0.002)  # |b_-3| at 0.79 MHz
+
+
+def test_phase_step_sweep_file_round_trip_and_calibration_from_it(tmp_path):
+    from clihelp import mpitof
+
+    from mpitof.calibration import load_phase_steps, save_phase_steps
+    from mpitof.errors import StorageError
+
+    pattern = fixed_pattern(WIDTH, HEIGHT, seed=7)
+    frames = phase_step_frames(sensor(WIDTH, HEIGHT, 2.0, pattern), INDICES, US, pattern)
+    path = save_phase_steps(frames, tmp_path / "steps.h5")
+    with pytest.raises(StorageError, match="exists"):
+        save_phase_steps(frames, path)
+    loaded = load_phase_steps(path)
+    for name in ("raw", "frequency_index", "frequency_hz", "phase_shift_rad", "temperature_c", "dark"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(frames, name))
+    assert loaded.metadata["device"] == frames.metadata["device"]
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not HDF5")
+    with pytest.raises(CalibrationError, match="not an mpitof phase-step sweep"):
+        load_phase_steps(junk)
+    # mpitof calibrate makes the same calibration from the file, without a device.
+    result = mpitof("calibrate", "-d", "2", "--sweep", "steps.h5", "-o", "cal.h5", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "32 phase steps" in result.stdout and "|b-3|" in result.stdout
+    cal = load_calibration(tmp_path / "cal.h5")
+    direct, _ = calibrate_phase_steps(loaded, 2.0)
+    np.testing.assert_allclose(cal.harmonics.coefficients, direct.harmonics.coefficients)
+    assert cal.sweeps[0].endswith("steps.h5")
+    twice = mpitof("calibrate", "-d", "2", "-d", "3", "--sweep", "steps.h5", "--sweep", "steps.h5", "-o", "two.h5",
+                   cwd=tmp_path)
+    assert twice.returncode == 2 and "give it alone" in twice.stderr

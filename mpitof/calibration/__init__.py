@@ -23,6 +23,7 @@ from mpitof.calibration.model import Calibration
 from mpitof.calibration.phasestep import PhaseStepFrames, capture_phase_steps, supports_phase_steps
 from mpitof.calibration.pixelmaps import PixelMaps
 from mpitof.calibration.response import EstimationSettings, ResponseEstimate
+from mpitof.calibration.stepfile import load_phase_steps, save_phase_steps
 from mpitof.calibration.stepfit import PhaseStepEstimate, calibrate_phase_steps, estimate_phase_steps
 from mpitof.calibration.store import load_calibration, save_calibration
 from mpitof.calibration.target import calibrate_sweeps
@@ -45,7 +46,9 @@ __all__ = [
     "check_plan",
     "estimate_response",
     "load_calibration",
+    "load_phase_steps",
     "response_for_sweep",
     "save_calibration",
+    "save_phase_steps",
     "sweep_identity",
 ]

@@ -307,7 +307,7 @@ def calibrate_phase_steps(
         integration_time_us=float(frames.integration_time_us),
         created=now_iso(),
         device=dict(device) if isinstance(device, dict) else {},
-        sweeps=(),
+        sweeps=(str(frames.metadata["path"]),) if frames.metadata.get("path") else (),
         mpitof_version=__version__,
         harmonics=est.harmonics,
         pixel_maps=est.maps,

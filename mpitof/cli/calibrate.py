@@ -31,6 +31,7 @@ examples:
   mpitof calibrate -d 2.0 -d 3.5 --device usb://1209:0001 -o board7.h5
   mpitof calibrate -d 2.0 --sweep flat-2m.h5           # from a sweep captured earlier
   mpitof calibrate -d 2.0 --phase-steps 0              # no phase steps, even if the board has them
+  mpitof calibrate -d 2.0 --sweep calibration-phase-steps-2m.h5   # a kept phase-step sweep
   mpitof capture --calibration calibration.h5          # then use it
 
 The target must be flat, opaque, facing the camera and fill the view.  With a
@@ -89,7 +90,6 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.calibration import PhaseStepFrames, calibrate_phase_steps, calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.output import check_can_create
-    from mpitof.capture.reader import load_sweep
     from mpitof.errors import CalibrationError, ConfigError, StorageError
 
     distances = [float(d) for d in args.distance]
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(
                 f"{len(args.sweep)} --sweep file(s) but {len(distances)} --distance(s); give one per file"
             )
-        sweeps = [load_sweep(path) for path in args.sweep]
+        sweeps = [_load(path, len(args.sweep)) for path in args.sweep]
     else:
         sweeps = _capture(args, config, distances)
     if isinstance(sweeps[0], PhaseStepFrames):
@@ -135,8 +135,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load(path: str, count: int):  # noqa: ANN202 - a Sweep or PhaseStepFrames
+    """A sweep file of the target, or a phase-step sweep file (which must be the only one)."""
+    from mpitof.calibration.stepfile import is_phase_step_file, load_phase_steps
+    from mpitof.capture.reader import load_sweep
+    from mpitof.errors import ConfigError
+
+    if is_phase_step_file(path):
+        if count != 1:
+            raise ConfigError(f"{path} is a phase-step sweep: give it alone, with one --distance")
+        return load_phase_steps(path)
+    return load_sweep(path)
+
+
 def _capture(args: argparse.Namespace, config, distances: list[float]) -> list:  # noqa: ANN001
+    from mpitof.calibration import PhaseStepFrames
     from mpitof.calibration.capture import capture_calibration, emulator_target_url
+    from mpitof.calibration.stepfile import save_phase_steps
     from mpitof.capture.output import prepare_directory
     from mpitof.config import parse_frequencies
 
@@ -172,6 +187,8 @@ def _capture(args: argparse.Namespace, config, distances: list[float]) -> list: 
                     stop=stop,
                 )
             )
+        if keep and isinstance(sweeps[-1], PhaseStepFrames):
+            save_phase_steps(sweeps[-1], keep / f"calibration-phase-steps-{distance:g}m.h5")
     return sweeps
 
 
