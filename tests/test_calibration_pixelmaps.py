@@ -114,3 +114,14 @@ def test_a_corrected_sweep_fits_real_amplitudes_at_the_noise_level(case):
     assert np.sqrt(np.mean(np.abs(plain) ** 2) / np.mean(noise**2)) > 5  # the ghosts were there
     depth = prepared.true_depth(d)
     assert float(np.sqrt(np.mean((depth - 3.1) ** 2))) < 2e-3
+
+
+def test_a_target_near_full_scale_is_refused():
+    # Above 80 % of the ADC's range a real ADC bends and makes harmonics of its own.
+    model = sensor(WIDTH, HEIGHT, 2.0, None)
+    frames = phase_step_frames(model, INDICES[:2], 60_000.0, None)
+    assert frames.raw.max() > 52_428
+    from mpitof.errors import CalibrationError
+
+    with pytest.raises(CalibrationError, match="saturates.*above 52428 counts.*shorten the integration time"):
+        estimate_phase_steps(frames, 2.0)

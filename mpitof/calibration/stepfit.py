@@ -50,6 +50,10 @@ from mpitof.solver.harmonics import Harmonics, signed_orders
 
 #: Full scale of the 16-bit ADC; a bucket at full scale (or at 0) is clipped.
 _ADC_FULL_SCALE = 65535
+#: Counts above which an ADC is no longer taken to be linear (80 % of full scale): a
+#: pixel with a bucket above it is left out, since a bend of the ADC makes
+#: harmonics of its own.
+NEAR_FULL_SCALE_COUNTS = 52_428
 #: Per-frame SNR, dB, a pixel needs to enter the fit.
 MIN_PIXEL_SNR_DB = 10.0
 #: Fewest pixels the fit needs.
@@ -134,14 +138,14 @@ def estimate_phase_steps(
     CalibrationError
         If the distance is out of range, a frequency has too few distinct shifts
         to separate the fundamental from the leak and a harmonic, or too few pixels
-        are lit and unclipped.
+        are lit and below :data:`NEAR_FULL_SCALE_COUNTS` (the message says which).
     """
     if not (math.isfinite(distance_m) and 0.0 < distance_m <= 1000.0):
         raise CalibrationError(f"target distance {distance_m!r} m is outside the allowed range (0, 1000] m")
     height, width = frames.shape
     groups = _groups(frames)
     n_buckets = frames.n_buckets
-    clipped = ((frames.raw >= _ADC_FULL_SCALE) | (frames.raw <= 0)).any(axis=(0, 1)).reshape(-1)
+    clipped = ((frames.raw > NEAR_FULL_SCALE_COUNTS) | (frames.raw <= 0)).any(axis=(0, 1)).reshape(-1)
     f = np.array([float(np.median(frames.frequency_hz[g])) for g in groups])
     w = 4.0 * math.pi * f / SPEED_OF_LIGHT_M_S
     index = np.array([int(frames.frequency_index[g[0]]) for g in groups], dtype=np.int64)
@@ -170,6 +174,12 @@ def estimate_phase_steps(
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(noise > 0, power / noise, 0.0)
     lit = ~clipped & (snr >= 10.0 ** (MIN_PIXEL_SNR_DB / 10.0)) & np.isfinite(snr)
+    if int(lit.sum()) < MIN_PIXELS and int(clipped.sum()) >= MIN_PIXELS:
+        raise CalibrationError(
+            f"the target at {distance_m:g} m saturates: {int(clipped.sum())} of {clipped.size} pixels have a "
+            f"bucket above {NEAR_FULL_SCALE_COUNTS} counts (near the ADC's full scale, where it bends) or at 0; "
+            "shorten the integration time or use a darker target"
+        )
     if int(lit.sum()) < MIN_PIXELS:
         raise CalibrationError(
             f"the target at {distance_m:g} m is too dark or saturated for the phase-step calibration: "
