@@ -234,12 +234,17 @@ class PhaseShiftCamera:
         shift += 4 * math.pi * f / SPEED_OF_LIGHT_M_S * alpha * (temperature - 30.0)
         raw = self.model.render(f, us, frequency_index=self.index, exposure_number=self.counter, phase_shift_rad=shift)
         self.counter += 1
-        return Frame(
-            buckets=apply_pattern(raw[None], self.pattern)[0],
-            frequency_index=self.index,
-            frequency_hz=f,
-            integration_time_us=us,
-            frame_counter=self.counter,
-            timestamp_s=0.05 * self.counter,
-            temperature_c=temperature,
-        )
+        fields = {
+            "buckets": apply_pattern(raw[None], self.pattern)[0],
+            "frequency_index": self.index,
+            "frequency_hz": f,
+            "integration_time_us": us,
+            "frame_counter": self.counter,
+            "timestamp_s": 0.05 * self.counter,
+            "temperature_c": temperature,
+        }
+        if "phase_shift_rad" in {field.name for field in dataclasses.fields(Frame)}:
+            # Protocol 1.1 frames carry the shift they were taken at.
+            fields["phase_shift_steps"] = self.steps
+            fields["phase_shift_rad"] = 2 * math.pi * self.steps / self.phase_steps_per_period
+        return Frame(**fields)

@@ -51,7 +51,8 @@ def workdir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def calibration_file(workdir) -> Path:
-    result = mpitof("calibrate", "--distance", "2.0", "-o", "cal.h5", cwd=workdir)
+    # The flat-target procedure, also on a board that could take phase steps.
+    result = mpitof("calibrate", "--distance", "2.0", "--phase-steps", "0", "-o", "cal.h5", cwd=workdir)
     assert result.returncode == 0, result.stderr
     path = workdir / "cal.h5"
     assert path.is_file()
@@ -60,7 +61,7 @@ def calibration_file(workdir) -> Path:
 
 @pytest.mark.slow
 def test_calibrate_reports_residual_phase_error_per_frequency(workdir, calibration_file):
-    result = mpitof("calibrate", "--distance", "2.0", "-o", "again.h5", cwd=workdir)
+    result = mpitof("calibrate", "--distance", "2.0", "--phase-steps", "0", "-o", "again.h5", cwd=workdir)
     assert result.returncode == 0, result.stderr
     out = result.stdout.splitlines()
     assert out[0] == "again.h5"
@@ -210,16 +211,29 @@ def test_phase_steps_out_of_range_are_refused_before_capturing(workdir):
     assert not (workdir / "steps.h5").exists()
 
 
+def emulator_shifts_phase(url: str) -> bool:
+    import mpitof as api
+    from mpitof.calibration import supports_phase_steps
+
+    with api.open_camera(url) as camera:
+        return supports_phase_steps(camera)
+
+
 @pytest.mark.slow
-def test_a_board_without_phase_shift_takes_the_flat_target_sweep(workdir):
-    # The emulated 1.0 board cannot shift its phase: --phase-steps falls back to the
-    # plain sweep and the calibration has no harmonics (format 1).
+def test_phase_steps_where_the_board_has_them_else_the_flat_target_sweep(workdir):
+    # A board that can shift its phase takes the phase-step sweep (harmonics, maps;
+    # format 2); one that cannot (protocol 1.0 firmware) the plain sweep (format 1).
+    url = f"emulator://flat?{SMALL}"
     result = mpitof(
-        "calibrate", "-d", "2", "-f", "1:8", "--phase-steps", "32", "--device", f"emulator://flat?{SMALL}",
-        "-o", "plain.h5", "-q", cwd=workdir,
+        "calibrate", "-d", "2", "-f", "1:8", "--phase-steps", "32", "--device", url, "-o", "auto.h5", cwd=workdir,
     )
     assert result.returncode == 0, result.stderr
-    cal = load_calibration(workdir / "plain.h5")
-    assert cal.harmonics is None and cal.pixel_maps is None and cal.phase_steps == 0
-    with h5py.File(workdir / "plain.h5") as h5:
-        assert h5["calibration"].attrs["format_version"] == 1
+    cal = load_calibration(workdir / "auto.h5")
+    with h5py.File(workdir / "auto.h5") as h5:
+        version = h5["calibration"].attrs["format_version"]
+    if emulator_shifts_phase(url):
+        assert cal.phase_steps == 32 and cal.harmonics is not None and cal.pixel_maps is not None
+        assert version == 2 and "|b-3|" in result.stdout and "delay map:" in result.stdout
+    else:
+        assert cal.harmonics is None and cal.pixel_maps is None and cal.phase_steps == 0
+        assert version == 1 and "residual phase error" in result.stdout

@@ -125,3 +125,62 @@ def test_a_target_near_full_scale_is_refused():
 
     with pytest.raises(CalibrationError, match="saturates.*above 52428 counts.*shorten the integration time"):
         estimate_phase_steps(frames, 2.0)
+
+
+def _scene(layers):
+    from mpitof.emulator.scene import Scene
+
+    return Scene.model_validate({"name": "target", "width": WIDTH, "height": HEIGHT, "ambient": 0.05, "layers": layers})
+
+
+def _model(scene):
+    from mpitof.emulator.response import SystemResponse
+    from mpitof.emulator.sensor import SensorModel
+    from mpitof.emulator.waveform import CorrelationWaveform
+
+    return SensorModel(
+        scene, response=SystemResponse.for_board(SERIAL), waveform=CorrelationWaveform.for_board(SERIAL, "square")
+    )
+
+
+WALL = {"name": "wall", "depth_m": 2.0, "reflectance": 0.6, "transmittance": 0.0, "coverage": "full"}
+
+
+def test_something_in_front_of_part_of_the_target_is_left_out_of_the_maps():
+    box = {"name": "box", "depth_m": 1.2, "reflectance": 0.5, "transmittance": 0.0,
+           "coverage": {"x_min": 0.0, "x_max": 0.25, "y_min": 0.0, "y_max": 1.0}}
+    frames = phase_step_frames(_model(_scene([box, WALL])), INDICES, US, None)
+    est = estimate_phase_steps(frames, 2.0)
+    covered = np.zeros((HEIGHT, WIDTH), dtype=bool)
+    covered[:, : WIDTH // 4] = True
+    np.testing.assert_array_equal(est.maps.measured, ~covered)
+    assert np.all(est.maps.delay_m[covered] == 0.0)
+    assert float(np.sqrt(np.mean(est.maps.delay_m[~covered] ** 2))) < 2e-3  # the wall is flat
+    from calibration_emulation import true_coefficients
+
+    truth = true_coefficients(FREQUENCY_HZ, est.harmonics.orders, est.response)
+    assert np.abs(est.harmonics.coefficients - truth).max() < 0.005
+
+
+@pytest.mark.parametrize(
+    ("layers", "match"),
+    [
+        # A translucent sheet over the whole view, as the paper's: every pixel the same
+        # two paths, which one shared h would absorb but for its ripple.  (A sheet
+        # much closer to the wall bends h too little over 56 MHz to be told from a
+        # roll-off, by this test as by the flat-target fit's.)
+        ([{"name": "sheet", "depth_m": 0.3, "reflectance": 0.25, "transmittance": 0.7, "coverage": "full"}, WALL],
+         "not a single flat surface: the fitted response ripples"),
+        # Two surfaces, each over half of the view.
+        ([{"name": "board", "depth_m": 1.2, "reflectance": 0.5, "transmittance": 0.0, "coverage": "left_half"},
+          {**WALL, "coverage": "right_half"}, {**WALL, "name": "back", "depth_m": 3.0}],
+         "not a single flat surface: only"),
+    ],
+    ids=["translucent-sheet", "two-halves"],
+)
+def test_a_target_that_is_not_one_flat_surface_is_refused(layers, match):
+    from mpitof.errors import CalibrationError
+
+    frames = phase_step_frames(_model(_scene(layers)), list(range(1, 78, 7)), US, None, dark_frames=0)
+    with pytest.raises(CalibrationError, match=match):
+        estimate_phase_steps(frames, 2.0)

@@ -28,14 +28,18 @@ import dataclasses
 import math
 
 import numpy as np
+from scipy import special
 
 from mpitof.calibration.curve import dc_amplitude
 from mpitof.calibration.harmonics import bucket_phasors
 
 #: Passes of the alternating fit of h, the amplitudes and the delays.
 _ITERATIONS = 8
-#: A pixel whose residual exceeds this many times the median is left out of h.
-_OUTLIER_FACTOR = 5.0
+#: Probability that the single-path test rejects a pixel that is only noisy.
+OUTLIER_FALSE_ALARM = 1e-3
+#: Largest delay, metres, of a pixel of the flat target: a board's delay map is a few
+#: cm, so a pixel further off sees something else (in front of the target, or behind).
+MAX_PIXEL_DELAY_M = 0.2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +62,8 @@ class PixelMaps:
     leak_coefficient : complex128
         ``kappa_p``: leak per count of level above the offset.
     measured : bool
-        Pixels whose maps were measured; the others hold delay 0, gain 1, no leak.
+        Pixels whose maps were measured (lit, unclipped, and a single path of the
+        target); the others hold delay 0, gain 1, no leak.
     """
 
     delay_m: np.ndarray
@@ -105,6 +110,9 @@ class DelayFit:
         One-sigma statistical uncertainty of ``delta_p``.
     used : (P,) bool ndarray
         Pixels that entered ``h``.
+    single_path : (P,) bool ndarray
+        Pixels whose own fit is a single path by a test that almost never fails a
+        good pixel (false alarm 1e-9): their maps hold.
     information : (F,) float64 ndarray
         ``sum_p A_p^2 / var X_1``: the precision of ``h(f)``.
     """
@@ -115,9 +123,12 @@ class DelayFit:
     delay_std_m: np.ndarray
     used: np.ndarray
     information: np.ndarray
+    single_path: np.ndarray
 
 
-def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: float) -> DelayFit:
+def fit_delay_map(
+    x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: float, *, var_dof: int
+) -> DelayFit:
     """Fit ``X_1(p, f) = A_p h(f) exp(j w (d + delta_p))`` (module Notes).
 
     Parameters
@@ -125,19 +136,30 @@ def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: fl
     x1 : (P, F) complex ndarray
         Fundamental of each pixel and frequency at zero shift.
     var : (P, F) float ndarray
-        Its variance (> 0).
+        Its variance (> 0), estimated with ``var_dof`` complex degrees of freedom.
     w : (F,) float ndarray
         ``4 pi f / c``.
     distance_m : float
         ``d``.
+    var_dof : int
+        Complex degrees of freedom of each ``var`` (frames less orders).
 
     Returns
     -------
     DelayFit
+        ``used`` marks the pixels that pass the single-path test: ``t_p = sum_f
+        |X_1 - A_p h e^{j w (d + delta_p)}|^2 / var / (F - 1)`` under the ``1 -
+        OUTLIER_FALSE_ALARM`` quantile of ``F(2 (F - 1), 2 var_dof)``, and
+        ``|delta_p|`` at most :data:`MAX_PIXEL_DELAY_M`.  While fewer than a quarter
+        pass, ``h`` is refitted on the quarter that fits best.
     """
     y = x1 * np.exp(-1j * w * distance_m)[None, :]
     weight = 1.0 / var
-    used = np.ones(y.shape[0], dtype=bool)
+    count = y.shape[0]
+    dof = max(1, w.size - 1)
+    threshold = float(special.fdtri(2 * dof, 2 * max(1, var_dof), 1.0 - OUTLIER_FALSE_ALARM))
+    core = max(1, count // 4)
+    used = np.ones(count, dtype=bool)
     h = np.sum(weight * y, axis=0) / np.sum(weight, axis=0)  # every pixel nearly in phase
     delay = np.zeros(y.shape[0])
     amplitude = np.ones(y.shape[0])
@@ -152,8 +174,12 @@ def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: fl
         r = u * np.exp(-1j * w[None, :] * delay[:, None])
         amplitude = np.sum(uw * r.real, axis=1) / np.sum(uw, axis=1)
         model = amplitude[:, None] * np.exp(1j * w[None, :] * delay[:, None])
-        t = np.sum(weight * np.abs(y - model * h[None, :]) ** 2, axis=1)
-        used = t <= _OUTLIER_FACTOR * float(np.median(t))
+        t = np.sum(weight * np.abs(y - model * h[None, :]) ** 2, axis=1) / dof
+        t = np.where(np.abs(delay) <= MAX_PIXEL_DELAY_M, t, np.inf)
+        used = t <= threshold
+        if used.sum() < core:  # a poor start or a mixed view: the best quarter leads
+            used = np.zeros(count, dtype=bool)
+            used[np.argpartition(t, core - 1)[:core]] = True
         wm = weight[used] * np.conj(model[used])
         h = np.sum(wm * y[used], axis=0) / np.sum(weight[used] * np.abs(model[used]) ** 2, axis=0)
         # Gauge: the delay map's weighted mean is 0, the amplitudes' mean positive.
@@ -163,6 +189,13 @@ def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: fl
         h = h * np.exp(1j * w * mean)
         if np.sum(amplitude[used]) < 0:
             amplitude, h = -amplitude, -h
+    model = amplitude[:, None] * np.exp(1j * w[None, :] * delay[:, None])
+    t = np.sum(weight * np.abs(y - model * h[None, :]) ** 2, axis=1) / dof
+    near = np.abs(delay) <= MAX_PIXEL_DELAY_M
+    passed = (t <= threshold) & near
+    single_path = (t <= float(special.fdtri(2 * dof, 2 * max(1, var_dof), 1.0 - 1e-9))) & near
+    if passed.any():
+        used = passed
     scale = dc_amplitude(w, np.abs(h))
     h = h / scale
     amplitude = amplitude * scale
@@ -170,7 +203,7 @@ def fit_delay_map(x1: np.ndarray, var: np.ndarray, w: np.ndarray, distance_m: fl
     with np.errstate(divide="ignore"):
         delay_std = np.where(precision > 0, 1.0 / np.sqrt(2.0 * precision), math.inf)
     information = np.sum(weight[used] * amplitude[used, None] ** 2, axis=0)
-    return DelayFit(h, amplitude, delay, delay_std, used, information)
+    return DelayFit(h, amplitude, delay, delay_std, used, information, single_path)
 
 
 def offset_map(dark: np.ndarray | None, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

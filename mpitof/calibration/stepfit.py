@@ -36,6 +36,7 @@ from mpitof.calibration.harmonics import (
 from mpitof.calibration.model import Calibration
 from mpitof.calibration.phasestep import PhaseStepFrames
 from mpitof.calibration.pixelmaps import PixelMaps, fit_delay_map, leak_coefficients, offset_map
+from mpitof.calibration.response import EstimationSettings
 from mpitof.calibration.thermal import (
     MIN_TEMPERATURE_SPAN_C,
     FrequencyGroup,
@@ -58,6 +59,11 @@ NEAR_FULL_SCALE_COUNTS = 52_428
 MIN_PIXEL_SNR_DB = 10.0
 #: Fewest pixels the fit needs.
 MIN_PIXELS = 16
+#: Fraction of the lit pixels that must fit one path with the shared response.
+MIN_SINGLE_PATH_FRACTION = 0.5
+#: Fewest frequencies for the ripple test of h: the smooth curve it is measured
+#: against has (F - 1) // 3 terms (at most 4), too few below 10 to follow the roll-off.
+MIN_FREQUENCIES_FOR_RIPPLE = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,8 +143,13 @@ def estimate_phase_steps(
     ------
     CalibrationError
         If the distance is out of range, a frequency has too few distinct shifts
-        to separate the fundamental from the leak and a harmonic, or too few pixels
-        are lit and below :data:`NEAR_FULL_SCALE_COUNTS` (the message says which).
+        to separate the fundamental from the leak and a harmonic, too few pixels
+        are lit and below :data:`NEAR_FULL_SCALE_COUNTS`, or under
+        :data:`MIN_SINGLE_PATH_FRACTION` of the lit pixels fit one path with a shared
+        response, or (with :data:`MIN_FREQUENCIES_FOR_RIPPLE` frequencies or more)
+        ``h`` ripples or bends as a sum of paths makes it (the limits of
+        :class:`~mpitof.calibration.response.EstimationSettings`): not a flat
+        target.  The message says which.
     """
     if not (math.isfinite(distance_m) and 0.0 < distance_m <= 1000.0):
         raise CalibrationError(f"target distance {distance_m!r} m is outside the allowed range (0, 1000] m")
@@ -182,8 +193,9 @@ def estimate_phase_steps(
         )
     if int(lit.sum()) < MIN_PIXELS:
         raise CalibrationError(
-            f"the target at {distance_m:g} m is too dark or saturated for the phase-step calibration: "
-            f"{int(lit.sum())} pixel(s) are lit and unclipped, {MIN_PIXELS} are needed"
+            f"the target at {distance_m:g} m is too dark to fit: {int(lit.sum())} pixel(s) reach the "
+            f"{MIN_PIXEL_SNR_DB:g} dB per-frame SNR a pixel needs, {MIN_PIXELS} are needed; use a brighter "
+            "or closer target or a longer integration time"
         )
     grams = []
     for g, o, ww in zip(groups, orders, w, strict=True):
@@ -209,7 +221,16 @@ def estimate_phase_steps(
         frame_var[:, i] = v
         var1[:, i] = np.maximum(v * gain[1], 1e-12)
         level[:, i] = frames.raw[g].astype(np.float64).mean(axis=(0, 1)).reshape(-1)
-    fit = fit_delay_map(x1[lit], var1[lit], w, distance_m)
+    var_dof = min(g.size - o.size for g, o in zip(groups, orders, strict=True))
+    fit = fit_delay_map(x1[lit], var1[lit], w, distance_m, var_dof=max(1, var_dof))
+    used_count, lit_count = int(fit.used.sum()), int(lit.sum())
+    if used_count < MIN_PIXELS or used_count < MIN_SINGLE_PATH_FRACTION * lit_count:
+        raise CalibrationError(
+            f"the target at {distance_m:g} m is not a single flat surface: only {used_count} of the "
+            f"{lit_count} lit pixels ({100 * used_count / lit_count:.0f}%) fit one path with a shared "
+            f"response, {100 * MIN_SINGLE_PATH_FRACTION:.0f}% and at least {MIN_PIXELS} are needed; "
+            "use a flat opaque target that fills the view, with nothing in front of it"
+        )
     used = np.zeros(pixels, dtype=bool)
     used[np.flatnonzero(lit)[fit.used]] = True
     signed = signed_orders(max_harmonic, n_buckets)
@@ -221,6 +242,8 @@ def estimate_phase_steps(
             for i in range(f.size)
         ]
     )
+    measured = np.zeros(pixels, dtype=bool)
+    measured[np.flatnonzero(lit)[fit.single_path]] = True
     offset, dark_phasor = offset_map(frames.dark, (height, width))
     kappa = leak_coefficients(x0, level - offset.reshape(-1)[:, None], dark_phasor.reshape(-1))
     delay = np.zeros(pixels)
@@ -228,14 +251,16 @@ def estimate_phase_steps(
     delay[lit] = fit.delay_m
     amplitude = fit.amplitude
     gain_map[lit] = amplitude / float(np.median(amplitude[fit.used]))
-    kappa = np.where(lit, kappa, 0.0)
+    delay[~measured] = 0.0
+    gain_map[~measured] = 1.0
+    kappa = np.where(measured, kappa, 0.0)
     maps = PixelMaps(
         delay_m=delay.reshape(height, width),
         gain=gain_map.reshape(height, width),
         offset_counts=offset,
         dark_phasor=dark_phasor,
         leak_coefficient=kappa.reshape(height, width),
-        measured=lit.reshape(height, width),
+        measured=measured.reshape(height, width),
     )
     h = fit.response
     magnitude = np.abs(h)
@@ -245,6 +270,18 @@ def estimate_phase_steps(
     residual = np.sqrt(np.mean(frame_var[used] / (2.0 * (a_used[:, None] * magnitude[None, :]) ** 2), axis=0))
     delay_fit, offset_rad, departure = fit_delay(f, h, search_m=delay_range_m(f))
     ripple = float(np.sqrt(np.mean((magnitude / smooth_amplitude(f, magnitude) - 1.0) ** 2)))
+    departure_rms = float(np.sqrt(np.mean(departure**2)))
+    limits = EstimationSettings()
+    if f.size >= MIN_FREQUENCIES_FOR_RIPPLE and (
+        ripple > limits.max_amplitude_ripple or departure_rms > limits.max_phase_departure_rad
+    ):
+        raise CalibrationError(
+            "the target is not a single flat surface: the fitted response ripples by "
+            f"{100 * ripple:.0f}% in amplitude (allowed {100 * limits.max_amplitude_ripple:g}%) and its "
+            f"phase departs {departure_rms:.2f} rad rms from a constant delay (allowed "
+            f"{limits.max_phase_departure_rad:g} rad), as several paths at different depths make it; "
+            "use a flat opaque target with nothing in front of it"
+        )
     return PhaseStepEstimate(
         frequency_index=index,
         frequency_hz=f,

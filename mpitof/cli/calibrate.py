@@ -114,14 +114,12 @@ def run(args: argparse.Namespace) -> int:
         sweeps = [_load(path, len(args.sweep)) for path in args.sweep]
     else:
         sweeps = _capture(args, config, distances)
-    if isinstance(sweeps[0], PhaseStepFrames):
-        calibration, steps = calibrate_phase_steps(sweeps[0], distances[0])
-        calibration = save_calibration(calibration, output, overwrite=args.force)
-        for line in phase_step_report_lines(calibration, steps, table=not args.quiet):
-            print(line)
-        return 0
+    phase_steps = isinstance(sweeps[0], PhaseStepFrames)
     try:
-        calibration, estimate = calibrate_sweeps(sweeps, distances)
+        if phase_steps:
+            calibration, estimate = calibrate_phase_steps(sweeps[0], distances[0])
+        else:
+            calibration, estimate = calibrate_sweeps(sweeps, distances)
     except CalibrationError as exc:
         url = config.device.url
         if not args.sweep and url and is_emulator_url(url) and emulator_target_url(url, distances[0]) is None:
@@ -130,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
             ) from None
         raise
     calibration = save_calibration(calibration, output, overwrite=args.force)
-    for line in report_lines(calibration, estimate, table=not args.quiet):
+    report = phase_step_report_lines if phase_steps else report_lines
+    for line in report(calibration, estimate, table=not args.quiet):
         print(line)
     return 0
 
