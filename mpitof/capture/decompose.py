@@ -80,6 +80,111 @@ def summarise(depth: np.ndarray, amplitude: np.ndarray, count: np.ndarray) -> li
     return out
 
 
+#: Values of the harmonic-correction and amplitude-model choices.
+HARMONIC_CHOICES = ("auto", "on", "off")
+AMPLITUDE_CHOICES = ("auto", "complex", "physical")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverInputs:
+    """What the solver is given for one sweep, and what the caller does with its depths.
+
+    Attributes
+    ----------
+    z : (H, W, F) complex ndarray
+        Phasors (with a full calibration: the leak removed and divided by the gain map).
+    response : (F,) complex128 ndarray or None
+        ``h(f)`` for the solver's ``calibration=``.
+    harmonics : Harmonics or None
+    amplitudes : str
+        ``"complex"`` or ``"physical"``.
+    noise_scale : (H, W) float64 ndarray or float
+        Factor of the raw phasor noise in ``z`` (1 / gain map).
+    depth_offset_m : (H, W) float64 ndarray or None
+        Subtracted from every depth the solver returns (the delay map and thermal drift).
+    attributes : dict
+        What ``/entry/decomposition`` records about the calibration and the model.
+    """
+
+    z: np.ndarray
+    response: np.ndarray | None
+    harmonics: Any
+    amplitudes: str
+    noise_scale: Any
+    depth_offset_m: np.ndarray | None
+    attributes: dict[str, Any]
+
+
+def solver_inputs(
+    sweep: Sweep,
+    calibration: Any = None,
+    *,
+    harmonics: str = "auto",
+    amplitudes: str = "auto",
+) -> SolverInputs:
+    """Apply a calibration to a sweep and choose the solver's model.
+
+    Parameters
+    ----------
+    sweep : Sweep
+    calibration : Calibration or (F,) array_like of complex, optional
+        A loaded :class:`~mpitof.calibration.Calibration` (checked against the sweep
+        and applied whole: leak, gain and delay maps, thermal drift, h(f),
+        harmonics), or a bare response ``h(f)`` in the sweep's frequency order.
+    harmonics : {"auto", "on", "off"}
+        Harmonic atoms: ``auto`` uses them when the calibration measured them,
+        ``on`` requires them (a calibration without them is refused), ``off``
+        never.
+    amplitudes : {"auto", "complex", "physical"}
+        ``auto``: real non-negative amplitudes on calibrated data, complex ones
+        otherwise.  ``physical`` without a calibration is refused: only
+        calibrated phasors have a known phase at zero frequency.
+
+    Raises
+    ------
+    SolverError
+        If a choice is not one of its values, or asks for what the data cannot give.
+    CalibrationError
+        If the calibration does not belong to the sweep, or lacks what is asked for.
+    """
+    if harmonics not in HARMONIC_CHOICES:
+        raise SolverError(f"harmonics must be one of {', '.join(HARMONIC_CHOICES)}, got {harmonics!r}")
+    if amplitudes not in AMPLITUDE_CHOICES:
+        raise SolverError(f"amplitudes must be one of {', '.join(AMPLITUDE_CHOICES)}, got {amplitudes!r}")
+    from mpitof import solver
+
+    if calibration is None:
+        if harmonics == "on":
+            raise SolverError(
+                "harmonic correction needs a calibration with harmonic data: pass --calibration FILE "
+                "(mpitof calibrate on a board whose firmware can shift its phase)"
+            )
+        if amplitudes == "physical":
+            raise SolverError(
+                "the physical amplitude model needs calibrated data: pass --calibration FILE, "
+                "or use --amplitudes complex"
+            )
+        return SolverInputs(solver.phasors(sweep.raw), None, None, "complex", 1.0, None, {"calibration": ""})
+    model = "complex" if amplitudes == "complex" else "physical"
+    from mpitof.calibration import Calibration
+
+    if not isinstance(calibration, Calibration):
+        if harmonics == "on":
+            raise SolverError("harmonic correction needs a calibration file, not a bare response h(f)")
+        response = np.asarray(calibration)
+        return SolverInputs(solver.phasors(sweep.raw), response, None, model, 1.0, None, {})
+    from mpitof.calibration.correct import prepare
+
+    prepared = prepare(sweep, calibration, harmonics={"auto": None, "on": True, "off": False}[harmonics])
+    scale: Any = 1.0
+    if prepared.attributes.get("calibration_pixel_maps") and calibration.pixel_maps is not None:
+        scale = 1.0 / np.asarray(calibration.pixel_maps.gain, dtype=np.float64)
+    attributes = dict(prepared.attributes)
+    return SolverInputs(
+        prepared.z, prepared.response, prepared.harmonics, model, scale, prepared.depth_offset_m, attributes
+    )
+
+
 def decompose_sweep(
     sweep: Sweep,
     *,
@@ -87,20 +192,47 @@ def decompose_sweep(
     method: str = "auto",
     noise_sigma: float | None = None,
     calibration: Any = None,
+    harmonics: str = "auto",
+    amplitudes: str = "auto",
 ) -> tuple[Any, float]:
     """Decompose a loaded sweep; return ``(Decomposition, seconds)``.
 
-    Saturated samples are excluded per pixel and frequency.  ``calibration`` is an
-    (F,) complex response h(f) matching the sweep's frequencies, or None.  Without
-    ``noise_sigma`` the noise of each pixel is estimated from its raw counts
-    (:func:`mpitof.solver.estimate_noise_sigma`), which lets each pixel stop at the
-    number of paths its signal supports.
+    Saturated samples are excluded per pixel and frequency.  ``calibration``,
+    ``harmonics`` and ``amplitudes`` are as for :func:`solver_inputs`; with a full
+    calibration the returned depths already have each pixel's delay and the
+    thermal drift taken out.  Without ``noise_sigma`` the noise of each pixel is
+    estimated from its raw counts (:func:`mpitof.solver.estimate_noise_sigma`),
+    which lets each pixel stop at the number of paths its signal supports.
 
     Raises
     ------
     SolverError
         If the sweep is incomplete or cannot be decomposed.
+    CalibrationError
+        If the calibration does not fit the sweep.
     """
+    result, seconds, _ = _solve(
+        sweep,
+        max_components=max_components,
+        method=method,
+        noise_sigma=noise_sigma,
+        calibration=calibration,
+        harmonics=harmonics,
+        amplitudes=amplitudes,
+    )
+    return result, seconds
+
+
+def _solve(
+    sweep: Sweep,
+    *,
+    max_components: int,
+    method: str,
+    noise_sigma: float | None,
+    calibration: Any,
+    harmonics: str,
+    amplitudes: str,
+) -> tuple[Any, float, SolverInputs]:
     from mpitof import solver
 
     if sweep.metadata.get("missing_indices"):
@@ -109,21 +241,27 @@ def decompose_sweep(
             f"the sweep lacks {len(missing)} planned frequencies (e.g. n={missing[0]}); "
             "finish it with mpitof capture --resume FILE first"
         )
-    z = solver.phasors(sweep.raw)
+    inputs = solver_inputs(sweep, calibration, harmonics=harmonics, amplitudes=amplitudes)
     mask = solver.saturation_mask(sweep.raw)
     start = time.perf_counter()
-    if noise_sigma is None:
-        noise_sigma = solver.estimate_noise_sigma(sweep.raw, mask=mask)
+    sigma: Any = noise_sigma
+    if sigma is None:
+        sigma = solver.estimate_noise_sigma(sweep.raw, mask=mask) * inputs.noise_scale
     result = solver.decompose(
-        z,
+        inputs.z,
         sweep.frequency_hz,
         max_components,
         method=method,
-        noise_sigma=noise_sigma,
-        calibration=calibration,
+        noise_sigma=sigma,
+        calibration=inputs.response,
         mask=mask if mask.any() else None,
+        harmonics=inputs.harmonics,
+        amplitudes=inputs.amplitudes,
     )
-    return result, time.perf_counter() - start
+    if inputs.depth_offset_m is not None:
+        depth = np.asarray(result.depth, dtype=np.float64) - inputs.depth_offset_m[..., None]
+        result = dataclasses.replace(result, depth=depth.astype(np.asarray(result.depth).dtype))
+    return result, time.perf_counter() - start, inputs
 
 
 def _rewrite_bytes(path: Path, sweep: Sweep, max_components: int) -> int:
@@ -140,6 +278,8 @@ def decompose_file(
     method: str = "auto",
     noise_sigma: float | None = None,
     calibration: Any = None,
+    harmonics: str = "auto",
+    amplitudes: str = "auto",
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
 
@@ -148,8 +288,12 @@ def decompose_file(
     calibration : path-like or Calibration, optional
         A calibration file (``mpitof calibrate``) or a loaded
         :class:`~mpitof.calibration.Calibration`.  It is checked against the sweep
-        (same board serial number, every frequency calibrated) and its h(f)
-        divides the phasors; ``/entry/decomposition`` records which one was used.
+        (same board serial number, every frequency calibrated, the frame size and
+        bucket count of its maps) and applied (:func:`solver_inputs`);
+        ``/entry/decomposition`` records which one was used and how.
+    harmonics, amplitudes : str, optional
+        The solver's model, as for :func:`solver_inputs` (default ``auto``: harmonic
+        atoms and real non-negative amplitudes when the calibration supports them).
 
     Returns
     -------
@@ -164,29 +308,28 @@ def decompose_file(
     CalibrationError
         If the calibration cannot be read or belongs to another board or
         frequency set.
+    SolverError
+        If the model asked for needs what the data lacks.
     """
     sweep = load_sweep(path)
     check_can_create(Path(path), needed_bytes=_rewrite_bytes(Path(path), sweep, max_components))
-    response = None
-    calibration_attrs: dict[str, Any] = {"calibration": ""}
+    cal: Any = None
     if calibration is not None:
-        from mpitof.calibration import Calibration, calibration_attributes, load_calibration, response_for_sweep
+        from mpitof.calibration import Calibration, load_calibration
 
         cal = calibration if isinstance(calibration, Calibration) else load_calibration(calibration)
-        response = response_for_sweep(
-            cal,
-            frequency_index=sweep.frequency_index,
-            frequency_hz=sweep.frequency_hz,
-            metadata=sweep.metadata,
-        )
-        calibration_attrs = calibration_attributes(cal, response)
-    result, seconds = decompose_sweep(
+    result, seconds, inputs = _solve(
         sweep,
         max_components=max_components,
         method=method,
         noise_sigma=noise_sigma,
-        calibration=response,
+        calibration=cal,
+        harmonics=harmonics,
+        amplitudes=amplitudes,
     )
+    calibration_attrs = dict(inputs.attributes)
+    calibration_attrs["harmonics"] = inputs.harmonics is not None
+    calibration_attrs["amplitude_model"] = inputs.amplitudes
     depth = np.asarray(result.depth)
     amplitude = np.asarray(result.amplitude)
     count = np.asarray(result.count)
@@ -196,6 +339,7 @@ def decompose_file(
         "count": count,
         "depth_std": np.moveaxis(np.asarray(result.depth_std), -1, 0),
         "residual": np.asarray(result.residual),
+        "misfit": np.asarray(result.misfit),
     }
     sigma = np.asarray(result.noise_sigma, dtype=float)
     attrs: dict[str, Any] = {

@@ -127,12 +127,13 @@ def write_decomposition(
         meanwhile leaves the original intact.
     arrays : dict
         ``depth`` and ``amplitude`` (K, H, W), ``count`` (H, W) and optionally
-        ``depth_std`` (K, H, W) and ``residual`` (H, W).
+        ``depth_std`` (K, H, W), ``residual`` (H, W) and ``misfit`` (H, W), 1 where
+        no model of up to K paths fits within the noise.
     attrs : dict
         Scalars describing the run (method, max_components, noise_sigma,
         calibration, solve_time_s...), stored as attributes of the group.
     """
-    dtypes = {"count": "u1"}
+    dtypes = {"count": "u1", "misfit": "u1"}
 
     def add(h5: h5py.File) -> None:
         entry = h5["entry"]

@@ -54,6 +54,7 @@ DECOMPOSITION_ARRAYS: dict[str, tuple[int, str, bool]] = {
     "depth_std": (3, "f", False),
     "count": (2, "iu", True),
     "residual": (2, "f", False),
+    "misfit": (2, "iub", False),
 }
 
 

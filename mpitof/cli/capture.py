@@ -10,6 +10,7 @@ from typing import Any
 from mpitof import interrupts
 from mpitof.cli.common import (
     add_config_flags,
+    add_model_options,
     announce_device,
     components_for,
     config_from_args,
@@ -75,6 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="calibration file from mpitof calibrate, applied when decomposing "
         "(default: [solver] calibration, $MPITOF_CALIBRATION)",
     )
+    add_model_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--no-daemon",
@@ -211,6 +213,8 @@ def _decompose(path: Path, config, k: int, calibration) -> None:
         method=config.solver.method,
         noise_sigma=config.solver.noise_sigma,
         calibration=calibration,
+        harmonics=config.solver.harmonics,
+        amplitudes=config.solver.amplitudes,
     )
     if calibration is not None:
         print(f"calibration: {config.solver.calibration}")

@@ -40,6 +40,20 @@ def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) ->
         )
 
 
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """The solver-model flags that ``solve`` and ``capture`` share."""
+    p.add_argument(
+        "--harmonics",
+        choices=("auto", "on", "off"),
+        help="harmonic atoms from the calibration: auto (default: when it measured them), on (require), off",
+    )
+    p.add_argument(
+        "--amplitudes",
+        choices=("auto", "complex", "physical"),
+        help="amplitude model: auto (default: physical when calibrated), complex, physical (real, >= 0)",
+    )
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     """Load the effective config, with flags taking precedence over everything."""
     overrides: dict[str, dict[str, Any]] = {}
@@ -60,6 +74,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("solver", {})["noise_sigma"] = args.noise_sigma
     if getattr(args, "method", None):
         overrides.setdefault("solver", {})["method"] = args.method
+    if getattr(args, "harmonics", None):
+        overrides.setdefault("solver", {})["harmonics"] = args.harmonics
+    if getattr(args, "amplitudes", None):
+        overrides.setdefault("solver", {})["amplitudes"] = args.amplitudes
     if getattr(args, "calibration", None) is not None:
         if not args.calibration.strip():
             raise ConfigError("--calibration is empty; give a calibration file")

@@ -106,8 +106,10 @@ def find_layers(depth: np.ndarray, count: int, *, window_m: float = LAYER_WINDOW
 
 def run(args: argparse.Namespace) -> int:
     from mpitof import plots  # noqa: F401  (before capturing: MissingExtra without matplotlib)
-    from mpitof.calibration import calibrate_sweeps, save_calibration
-    from mpitof.calibration.capture import capture_target, emulator_target_url
+    from mpitof.calibration import PhaseStepFrames, calibrate_phase_steps, calibrate_sweeps, save_calibration
+    from mpitof.calibration.capture import capture_calibration, capture_target, emulator_target_url
+    from mpitof.calibration.phasestep import DEFAULT_PHASE_STEPS
+    from mpitof.calibration.stepfile import save_phase_steps
     from mpitof.capture.decompose import decompose_file
     from mpitof.capture.output import prepare_directory
     from mpitof.capture.reader import load_sweep
@@ -128,15 +130,32 @@ def run(args: argparse.Namespace) -> int:
     print(f"mpitof demo paper: Bhandari et al., Optics Letters 2014, on the emulator; files in {out}/")
 
     step = _Steps(5)
-    flat = capture_target(target_url, indices, integration, path=out / FILES[0])
-    step(f"captured the flat target at {args.target_distance:g} m ({target_url}): {len(flat)} frequencies -> {FILES[0]}")
-    calibration, _ = calibrate_sweeps([flat], [args.target_distance])
+    # Phase steps when the board can shift its phase (protocol 1.1), else one plain sweep.
+    flat = capture_calibration(target_url, indices, integration, phase_steps=DEFAULT_PHASE_STEPS, path=out / FILES[0])
+    if isinstance(flat, PhaseStepFrames):
+        save_phase_steps(flat, out / FILES[0])
+        what = f"{len(indices)} frequencies x {DEFAULT_PHASE_STEPS} phase steps"
+    else:
+        what = f"{len(flat)} frequencies"
+    step(f"captured the flat target at {args.target_distance:g} m ({target_url}): {what} -> {FILES[0]}")
+    if isinstance(flat, PhaseStepFrames):
+        calibration, _ = calibrate_phase_steps(flat, args.target_distance)
+    else:
+        calibration, _ = calibrate_sweeps([flat], [args.target_distance])
     calibration = save_calibration(calibration, out / FILES[1])
     phase_std = float(np.sqrt(np.mean(calibration.phase_std_rad**2)))
+    extra = ""
+    if calibration.harmonics is not None and calibration.pixel_maps is not None:
+        low = dict(zip(calibration.harmonics.orders.tolist(), np.abs(calibration.harmonics.coefficients[0]), strict=True))
+        extra = (
+            f"; harmonics |b-3| {low.get(-3, 0.0):.3f}, |b+5| {low.get(5, 0.0):.3f} at "
+            f"n={int(calibration.frequency_index[0])}, "
+            f"delay map {1e3 * float(np.std(calibration.pixel_maps.delay_m)):.1f} mm rms"
+        )
     step(
         f"calibrated -> {FILES[1]}: constant delay {calibration.delay_m:.3f} m, per-frequency phase "
         f"terms {1e3 * float(np.sqrt(np.mean(calibration.phase_departure_rad**2))):.1f} mrad rms, "
-        f"h known to {1e3 * phase_std:.3f} mrad"
+        f"h known to {1e3 * phase_std:.3f} mrad{extra}"
     )
     capture_target(paper_url, indices, integration, path=out / FILES[2])
     shutil.copyfile(out / FILES[2], out / FILES[3])

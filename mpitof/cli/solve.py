@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from mpitof.cli.common import add_model_options
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -21,6 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="auto: off-grid refinement at the CRB (default); omp: the paper's grid OMP (slow)",
     )
     p.add_argument("--noise-sigma", type=float, metavar="COUNTS", help="phasor noise sigma (default: estimated)")
+    add_model_options(p)
     p.add_argument(
         "--calibration",
         metavar="FILE",
@@ -43,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         method=config.solver.method,
         noise_sigma=config.solver.noise_sigma,
         calibration=config.solver.calibration,
+        harmonics=config.solver.harmonics,
+        amplitudes=config.solver.amplitudes,
     )
     print(args.file)
     if config.solver.calibration is not None:

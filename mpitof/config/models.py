@@ -149,6 +149,10 @@ class SolverConfig(_Model):
     """Phasor noise sqrt(E|n|^2) per sample, counts; unset: estimated per pixel from the raw counts."""
     calibration: Path | None = None
     """Calibration file (``mpitof calibrate``) applied before decomposing; unset means none."""
+    harmonics: Literal["auto", "on", "off"] = "auto"
+    """Harmonic atoms: ``auto`` when the calibration measured the harmonics, ``on`` requires them, ``off`` never."""
+    amplitudes: Literal["auto", "complex", "physical"] = "auto"
+    """Amplitude model: ``auto`` is real and non-negative (``physical``) on calibrated data, ``complex`` otherwise."""
 
 
 class DaemonConfig(_Model):

@@ -118,6 +118,8 @@ class SolveHandoff:
                     "method": job.plan.method,
                     "noise_sigma": self._solver.noise_sigma,
                     "calibration": str(self._solver.calibration) if self._solver.calibration else None,
+                    "harmonics": self._solver.harmonics,
+                    "amplitudes": self._solver.amplitudes,
                 }
                 log_event("solve_started", job=job.id, run=run.number, path=str(run.path))
                 try:

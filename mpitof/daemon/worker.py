@@ -100,6 +100,8 @@ def _serve(conn: Any) -> None:  # pragma: no cover - runs in the child process
                     method=str(job["method"]),
                     noise_sigma=job.get("noise_sigma"),
                     calibration=job.get("calibration"),
+                    harmonics=str(job.get("harmonics", "auto")),
+                    amplitudes=str(job.get("amplitudes", "auto")),
                 )
                 reply: dict[str, Any] = {
                     "ok": True,
