@@ -42,7 +42,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 #: Where the mpitof that the subprocesses run lives (``--code``).
 CODE = REPO
-URL = "emulator://paper?seed=5&realtime=1"
+# The ideal board: the reference is taken on a simulated clock, and the real board's
+# frames follow its temperature, hence its clock.
+URL = "emulator://paper?seed=5&realtime=1&model=ideal"
 FREQS = "1:77"
 N_FRAMES = 77
 T = "40ms"

@@ -1,26 +1,36 @@
-"""How the solver fares on an emulated board that is as unkind as the real camera.
+"""What the whole chain does on the realistic emulated board, calibrated and modelled.
 
-    python benchmarks/realism.py [--pixels 2000] [--frequencies 77] [--seed 1]
+    python benchmarks/realism.py [--frequencies 77] [--seed 1] [--phase-steps 32] [--repeat 3]
 
-Ghost rate: a flat wall at 2 m, one path per pixel, captured through the driver
-from ``emulator://flat?correlation=...`` over frequency indices 1..F, decomposed
-by today's solver (``max_components=5``, the emulator's own per-pixel noise level)
-after dividing out the board's hidden system response (read here only to stand in
-for a perfect calibration, so that what remains is the correlation waveform).  It
-prints the fraction of pixels with more than one path for ``correlation=square``
-(the band-limited triangle: 4-bucket sampling folds harmonic 3 in at -3x and 5 at
-+5x the path's phase) and for ``correlation=sine`` (the ideal sinusoid), in one
-run, beside the board's hidden harmonic coefficients at a few frequencies, and
-the square wall sampled with 8 buckets (only 7, 9, ... alias; outside the wire
-protocol, so from the sensor's mean counts plus Gaussian noise).
+Everything runs on the default board, ``model=real`` (``docs/urls.md``): square
+drive and reference (ghost copies of every path at -3x and +5x its phase), a
+per-pixel delay map, gain, offset and tap mismatch, the delay's thermal drift and
+the ADC's bend near full scale.  The chain is the one a lab runs: a phase-step
+calibration of the flat target at 2 m (``mpitof calibrate``), then sweeps through
+the driver, corrected by ``mpitof.capture.decompose.solver_inputs`` and
+decomposed.  Only this script reads the board's hidden truth, to score it.
 
-Scenes that are not K-sparse or not static (ideal sinusoid, full 160 x 120 frame,
-``max_components=3``, hidden h divided out): ``edges`` (mixed pixels on a box's
-outline: two returns each), ``moving`` (a board walking away at 0.25 m/s over
-the right half) and ``corner`` (each pixel's direct return plus a continuous
-spread of interreflections).  It prints what the solver returns there, and the fraction of
-pixels whose residual exceeds the 99.9 % quantile of the noise alone (what a
-"no K-path model fits" flag would mark; the solver has no such flag yet).
+It prints, in one run:
+
+* **calibration:** each harmonic coefficient's largest error at any frequency
+  against the board's hidden one (goal 0.005 of the fundamental), the delay map's
+  rms error (goal 2 mm) and the temperature coefficient against the hidden one;
+* **ghost rate:** a flat wall at 2.7 m (another seed and distance than the
+  calibration), K = 5: pixels with more than one path, with h and the maps
+  applied but no harmonic correction, the same sampled with 8 buckets, and
+  calibrated and modelled (harmonic atoms, physical amplitudes; goal 1 %);
+* **accuracy:** the same wall, one path per pixel: depth RMSE over the rms of
+  the reported ``depth_std`` (the bound of the model in use, goal 1.2x), for the
+  complex and the physical model, and the physical RMSE over the complex one
+  (goal 0.6x), at 47 ms and at 5 ms;
+* **the paper scene:** each layer's median against the scene (goal 1 cm) and
+  the counts 3 left / 2 right (goal 99 %);
+* **cost:** the paper frame solved with today's atoms (fundamental, complex)
+  against harmonic atoms with physical amplitudes, the best of ``--repeat``
+  interleaved runs, one worker each, and the ratio (goal 1.5x);
+* **scenes that are not K-sparse or not static** (``edges``, ``moving``,
+  ``corner``; K = 3): what the solver returns and the fraction the misfit flag
+  marks.
 """
 
 from __future__ import annotations
@@ -28,174 +38,221 @@ from __future__ import annotations
 import argparse
 import math
 import time
-import warnings
 
 import numpy as np
 
-from mpitof.calibration.capture import capture_target
-from mpitof.constants import BASE_FREQUENCY_HZ
+import mpitof
+from mpitof import solver
+from mpitof.calibration import calibrate_phase_steps
+from mpitof.calibration.capture import capture_calibration
+from mpitof.calibration.correct import prepare
+from mpitof.capture.decompose import solver_inputs
+from mpitof.capture.sweep import run_sweep
+from mpitof.constants import SPEED_OF_LIGHT_M_S
 from mpitof.emulator import make_board
+from mpitof.emulator.fixed_pattern import FixedPattern
 from mpitof.emulator.response import SystemResponse
-from mpitof.emulator.sensor import SensorModel
-from mpitof.emulator.waveform import CorrelationWaveform, bucket_phasor
-from mpitof.solver import decompose, phasors
+from mpitof.emulator.scene import Scene
+from mpitof.emulator.waveform import CorrelationWaveform
 
 SERIAL = "EMU-00000001"  # the emulator's default serial number
 T_US = 47_000.0
+HEIGHT, WIDTH = 120, 160
 
 
-def ghost_rate(correlation: str, pixels: int, frequencies: int, seed: int) -> dict:
-    width = 40
-    height = max(1, math.ceil(pixels / width))
-    query = f"seed={seed}&distance_m=2&width={width}&height={height}&correlation={correlation}"
-    indices = list(range(1, frequencies + 1))
-    t = time.perf_counter()
-    sweep = capture_target(f"emulator://flat?{query}", indices, T_US)
-    capture_s = time.perf_counter() - t
-    z = phasors(sweep.raw)
-    # The emulator's own noise: E|n|^2 = 2 sigma^2 of each phasor component.
-    sensor = make_board("flat", dict(p.split("=") for p in query.split("&"))).sensor
-    sigma = math.sqrt(2.0) * sensor.noise_sigma(sweep.frequency_hz[0], T_US)
-    truth = SystemResponse.for_board(SERIAL).h(sweep.frequency_hz)
-    t = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = decompose(z, sweep.frequency_hz, max_components=5, noise_sigma=sigma, calibration=truth)
-    solve_s = time.perf_counter() - t
-    count = np.asarray(result.count).ravel()
-    return {
-        "pixels": count.size,
-        "ghost": float(np.mean(count > 1)),
-        "histogram": np.bincount(count, minlength=6)[:6],
-        "sigma": float(np.median(sigma)),
-        "capture_s": capture_s,
-        "solve_s": solve_s,
-        "warnings": sorted({type(w.message).__name__ + ": " + str(w.message)[:60] for w in caught}),
-    }
+def capture(url: str, indices: list[int], t_us: float = T_US, *, buckets: int | None = None):
+    with mpitof.open_camera(url) as camera:
+        return run_sweep(camera, indices, t_us, buckets=buckets)
 
 
-def ghost_rate_eight_buckets(pixels: int, frequencies: int, seed: int) -> dict:
-    """The same wall sampled with 8 buckets: mean counts plus complex Gaussian noise.
-
-    The wire protocol carries 4 buckets, so this takes the sensor's noise-free
-    8-bucket means and adds noise of the 4-bucket phasor's level (the same
-    exposure split over twice the buckets), seeded by ``seed``.
-    """
-    width = 40
-    height = max(1, math.ceil(pixels / width))
-    options = {"seed": str(seed), "distance_m": "2", "width": str(width), "height": str(height)}
-    sensor = make_board("flat", {**options, "correlation": "square"}).sensor
-    f = np.arange(1, frequencies + 1) * BASE_FREQUENCY_HZ
-    z = np.stack([bucket_phasor(sensor.expected_counts(fr, T_US, n_buckets=8)) for fr in f], axis=-1)
-    sigma = math.sqrt(2.0) * sensor.noise_sigma(f[0], T_US)
-    rng = np.random.default_rng(seed)
-    z = z + (sigma[..., None] / math.sqrt(2.0)) * (
-        rng.standard_normal(z.shape) + 1j * rng.standard_normal(z.shape)
+def solve(sweep, calibration, k: int, *, harmonics: str = "auto", amplitudes: str = "auto", workers: int | None = None):
+    """The pipeline's solve (as ``decompose_file``): returns (result, depth with the offsets removed, seconds)."""
+    inputs = solver_inputs(sweep, calibration, harmonics=harmonics, amplitudes=amplitudes)
+    mask = solver.saturation_mask(sweep.raw)
+    sigma = solver.estimate_noise_sigma(sweep.raw, mask=mask) * inputs.noise_scale
+    start = time.perf_counter()
+    result = solver.decompose(
+        inputs.z, sweep.frequency_hz, k, noise_sigma=sigma, calibration=inputs.response,
+        mask=mask if mask.any() else None, harmonics=inputs.harmonics, amplitudes=inputs.amplitudes,
+        workers=workers,
     )
-    truth = SystemResponse.for_board(SERIAL).h(f)
-    result = decompose(z, f, max_components=5, noise_sigma=sigma, calibration=truth)
-    count = np.asarray(result.count).ravel()
-    return {"pixels": count.size, "ghost": float(np.mean(count > 1)), "histogram": np.bincount(count, minlength=6)[:6]}
+    seconds = time.perf_counter() - start
+    depth = np.asarray(result.depth, dtype=np.float64)
+    if inputs.depth_offset_m is not None:
+        depth = depth - inputs.depth_offset_m[..., None]
+    return result, depth, seconds
 
 
-def scene_report(scene: str, seed: int, frequencies: int) -> dict:
-    """Capture ``scene`` through the driver (the board's clock moves moving layers),
-    decompose it with the hidden response divided out, and summarise by region."""
-    from scipy.stats import chi2
+def hidden_coefficients(cal) -> np.ndarray:
+    """(F, M) b_s(f) the calibration should find, from the board's hidden truth.
 
-    indices = list(range(1, frequencies + 1))
-    sweep = capture_target(f"emulator://{scene}?seed={seed}", indices, T_US)
-    z = phasors(sweep.raw)
-    sensor = SensorModel(scene, seed=seed)
-    sigma = math.sqrt(2.0) * sensor.noise_sigma(sweep.frequency_hz[0], T_US)
-    truth = SystemResponse.for_board(SERIAL).h(sweep.frequency_hz)
-    result = decompose(z, sweep.frequency_hz, max_components=3, noise_sigma=sigma, calibration=truth)
-    # Residual of a perfect fit: sigma^2 / 2 times chi-square with 2F degrees of freedom
-    # (E|n|^2 = sigma^2; the fit's own parameters only lower it, so the test is conservative).
-    dof = 2 * len(indices)
-    limit = chi2.ppf(0.999, dof) * sigma**2 / 2.0  # residuals are in the units of the raw z
-    misfit = np.asarray(result.residual) > limit
-    return {"result": result, "misfit": misfit, "sensor": sensor, "sweep": sweep}
+    Harmonic m of the board carries ``c_m |h| rot^m`` with ``rot`` the phase of the
+    board's response, here with the mean pixel delay and its drift at the
+    calibration's temperature that the calibrated h holds; relative to the
+    fundamental the fold gives ``rot^(s-1) c_m`` (s = +m) or ``rot^(s-1) conj(c_m)``
+    (s = -m).
+    """
+    f = cal.frequency_hz
+    pattern = FixedPattern.for_board(SERIAL, HEIGHT, WIDTH)
+    bulk = float(np.mean(pattern.delay_at(cal.temperature_c)))
+    h = SystemResponse.for_board(SERIAL).h(f) * np.exp(1j * 4 * math.pi * f * bulk / SPEED_OF_LIGHT_M_S)
+    rot = h / np.abs(h)
+    wave = CorrelationWaveform.for_board(SERIAL, "square")
+    c, m_all = wave.coefficients(f), wave.harmonics()
+    out = np.zeros((f.size, cal.harmonics.orders.size), dtype=np.complex128)
+    for j, s in enumerate(cal.harmonics.orders):
+        col = c[:, int(np.flatnonzero(m_all == abs(int(s)))[0])]
+        out[:, j] = rot ** (int(s) - 1) * (col if s > 0 else np.conj(col))
+    return out
 
 
-def print_scenes(seed: int, frequencies: int) -> None:
-    print(f"\nscenes that are not K-sparse or not static: sine, 160 x 120, {frequencies} frequencies, K <= 3")
-    r = scene_report("edges", seed, frequencies)
-    res, sensor = r["result"], r["sensor"]
+def report_calibration(cal, seconds: float) -> None:
+    truth = hidden_coefficients(cal)
+    error = np.abs(cal.harmonics.coefficients - truth).max(axis=0)
+    pattern = FixedPattern.for_board(SERIAL, HEIGHT, WIDTH)
+    true_map = pattern.delay_m - np.mean(pattern.delay_m)
+    map_error = cal.pixel_maps.delay_m - (true_map - np.mean(true_map - cal.pixel_maps.delay_m))
+    print(f"calibration ({seconds:.1f} s): {cal.describe()}")
+    print("  harmonic coefficient, largest |error| at any frequency (goal 0.005):")
+    print("   " + "  ".join(f"s={int(s):+d}: {e:.5f}" for s, e in zip(cal.harmonics.orders, error, strict=True)))
+    print(
+        f"  delay map: hidden {1e3 * float(np.std(true_map)):.2f} mm rms, recovered to "
+        f"{1e3 * float(np.sqrt(np.mean(map_error**2))):.3f} mm rms (goal 2 mm)"
+    )
+    measured = "measured" if cal.thermal_measured else "NOT measured"
+    print(
+        f"  temperature coefficient: {1e3 * cal.thermal_coefficient_m_per_c:.3f} mm/C ({measured}), "
+        f"hidden {1e3 * pattern.delay_temperature_coefficient_m_per_c:.3f} mm/C"
+    )
+
+
+def ghost_and_accuracy(cal, indices: list[int], seed: int) -> None:
+    distance = 2.7
+    url = f"emulator://flat?distance_m={distance}&seed={seed + 1}"
+    wall = capture(url, indices)
+    rows = []
+    r, _, _ = solve(wall, cal, 5, harmonics="off", amplitudes="complex")
+    rows.append(("h and maps, no harmonic correction", np.asarray(r.count)))
+    wall8 = capture(url, indices, buckets=8)
+    prepared = prepare(wall8, cal, harmonics=False, pixel_maps=False)
+    sigma8 = solver.estimate_noise_sigma(wall8.raw)
+    r8 = solver.decompose(prepared.z, wall8.frequency_hz, 5, noise_sigma=sigma8, calibration=prepared.response)
+    rows.append(("8 buckets, h only, no harmonic correction", np.asarray(r8.count)))
+    r, _, _ = solve(wall, cal, 5)
+    rows.append(("calibrated and modelled (harmonics, physical)", np.asarray(r.count)))
+    print(f"\nghost rate: flat wall at {distance} m, {wall.raw.shape[2] * wall.raw.shape[3]} pixels, K = 5 (goal <= 1 %)")
+    for name, count in rows:
+        hist = np.bincount(count.ravel(), minlength=6)[:6].tolist()
+        print(f"  {name:<48s} {100 * float(np.mean(count > 1)):6.2f} %   paths 0..5 {hist}")
+
+    print("\naccuracy: the same wall, K = 1; RMSE over the rms of depth_std (the model's bound)")
+    print("  integration  model     RMSE [mm]  bound [mm]  ratio (goal 1.2)  physical/complex (goal 0.6)")
+    for t_us in (T_US, 5_000.0):
+        sweep = wall if t_us == T_US else capture(url, indices, t_us)
+        rmse = {}
+        for model in ("complex", "physical"):
+            r, depth, _ = solve(sweep, cal, 1, amplitudes=model)
+            ok = np.asarray(r.count) == 1
+            err = depth[..., 0][ok] - distance
+            rmse[model] = float(np.sqrt(np.mean(err**2)))
+            bound = float(np.sqrt(np.mean(np.asarray(r.depth_std)[..., 0][ok] ** 2)))
+            ratio = "" if model == "complex" else f"{rmse['physical'] / rmse['complex']:.3f}"
+            print(
+                f"  {t_us / 1000:8.0f} ms  {model:8s}  {1e3 * rmse[model]:9.3f}  {1e3 * bound:10.3f}  "
+                f"{rmse[model] / bound:8.3f}          {ratio}"
+            )
+
+
+def paper_and_cost(cal, indices: list[int], seed: int, repeat: int) -> None:
+    sweep = capture(f"emulator://paper?seed={seed}", indices)
+    r, depth, _ = solve(sweep, cal, 3)
+    count = np.asarray(r.count)
+    scene = Scene.load("paper")
+    half = WIDTH // 2
+    left, right = float(np.mean(count[:, :half] == 3)), float(np.mean(count[:, half:] == 2))
+    print(f"\nthe paper scene, calibrated and modelled, K = 3: counts 3 left {100 * left:.2f} %, 2 right {100 * right:.2f} % (goal 99 %)")
+    for layer in sorted(scene.layers, key=lambda x: x.depth_m):
+        near = np.abs(depth - layer.depth_m) < 0.5
+        found = depth[near]
+        print(
+            f"  {layer.name:<11s} scene {layer.depth_m:.3f} m: median {np.median(found):.4f} m "
+            f"({1e3 * (np.median(found) - layer.depth_m):+.2f} mm), within 1 cm in "
+            f"{100 * float(np.mean(np.abs(found - layer.depth_m) < 0.01)):.2f} % of {found.size} returns"
+        )
+    today, modelled = math.inf, math.inf
+    for _ in range(repeat):
+        _, _, s = solve(sweep, cal, 3, harmonics="off", amplitudes="complex", workers=1)
+        today = min(today, s)
+        _, _, s = solve(sweep, cal, 3, workers=1)
+        modelled = min(modelled, s)
+    print(
+        f"cost, the same frame, one worker, best of {repeat}: today's atoms {today:.3f} s, "
+        f"harmonic atoms + physical {modelled:.3f} s, ratio {modelled / today:.2f}x (goal 1.5x)"
+    )
+
+
+def scenes(cal, indices: list[int], seed: int) -> None:
+    print("\nscenes that are not K-sparse or not static, calibrated and modelled, K = 3")
+    # edges: mixed pixels on the box's outline
+    sweep = capture(f"emulator://edges?seed={seed}", indices)
+    r, depth, _ = solve(sweep, cal, 3)
+    sensor = make_board("edges", {"seed": str(seed)}).sensor
     _, gamma = sensor.true_components()
     mixed = (gamma > 0).sum(axis=-1) == 2
-    count = np.asarray(res.count)
-    depth = np.asarray(res.depth)
-    two_right = mixed & (count == 2) & (np.abs(depth[..., 0] - 1.2) < 0.01) & (np.abs(depth[..., 1] - 3.0) < 0.01)
+    count, misfit = np.asarray(r.count), np.asarray(r.misfit)
+    both = mixed & (count == 2) & (np.abs(depth[..., 0] - 1.2) < 0.01) & (np.abs(depth[..., 1] - 3.0) < 0.01)
     print(
-        f"edges: {int(mixed.sum())} mixed pixels; {100 * np.mean(count[mixed] == 2):.1f}% get 2 paths, "
-        f"{100 * np.mean(two_right[mixed]):.1f}% both within 1 cm (box 1.20 m, wall 3.00 m); "
-        f"pure pixels with 1 path: {100 * np.mean(count[~mixed] == 1):.1f}%; "
-        f"misfit (residual past the noise's 99.9%): mixed {100 * np.mean(r['misfit'][mixed]):.1f}%, "
-        f"pure {100 * np.mean(r['misfit'][~mixed]):.1f}%"
+        f"  edges: {int(mixed.sum())} mixed pixels, {100 * float(np.mean(count[mixed] == 2)):.1f} % get 2 paths, "
+        f"{100 * float(np.mean(both[mixed])):.1f} % both within 1 cm; pure pixels with 1 path "
+        f"{100 * float(np.mean(count[~mixed] == 1)):.1f} %; misfit: mixed {100 * float(np.mean(misfit[mixed])):.1f} %, "
+        f"pure {100 * float(np.mean(misfit[~mixed])):.1f} %"
     )
-    r = scene_report("moving", seed, frequencies)
-    res, sweep = r["result"], r["sweep"]
-    count = np.asarray(res.count)
-    near = np.asarray(res.depth)[..., 0]
+    # moving: the right half walks away at 0.25 m/s
+    sweep = capture(f"emulator://moving?seed={seed}", indices)
+    r, depth, _ = solve(sweep, cal, 3)
+    count, misfit = np.asarray(r.count), np.asarray(r.misfit)
     right = np.zeros(count.shape, dtype=bool)
-    right[:, count.shape[1] // 2 :] = True
-    times = np.asarray(sweep.timestamp_s) if hasattr(sweep, "timestamp_s") else None
-    span = "" if times is None else f" (board moves {0.25 * (times.max() - times.min()):.2f} m during the sweep)"
-    hist = np.bincount(count[right].ravel(), minlength=4)[:4].tolist()
+    right[:, WIDTH // 2 :] = True
+    strongest = np.take_along_axis(depth, np.nanargmax(np.nan_to_num(np.asarray(r.amplitude), nan=-1.0), axis=-1)[..., None], -1)[..., 0]
+    span = 0.25 * float(np.ptp(np.asarray(sweep.timestamp_s)))
     print(
-        f"moving: right half paths 0..3 {hist}, nearest depth median {np.nanmedian(near[right]):.3f} m{span}; "
-        f"misfit: right {100 * np.mean(r['misfit'][right]):.1f}%, still left half {100 * np.mean(r['misfit'][~right]):.1f}%"
+        f"  moving: right half paths 0..3 {np.bincount(count[right], minlength=4)[:4].tolist()}, strongest path's "
+        f"median {np.nanmedian(strongest[right]):.3f} m (the board moves {span:.2f} m during the sweep); misfit: "
+        f"right {100 * float(np.mean(misfit[right])):.1f} %, still left {100 * float(np.mean(misfit[~right])):.1f} %"
     )
-    r = scene_report("corner", seed, frequencies)
-    res, sensor = r["result"], r["sensor"]
-    direct, _ = sensor.true_components()
-    direct = np.nanmin(direct, axis=-1)
-    count = np.asarray(res.count)
-    near = np.asarray(res.depth)[..., 0]
-    err = np.abs(near - direct)
-    middle = np.zeros(count.shape, dtype=bool)
-    middle[:, 60:100] = True  # the strips nearest the edge (interreflection 0.27-0.36)
-    hist = np.bincount(count.ravel(), minlength=4)[:4].tolist()
-    print(
-        f"corner: paths 0..3 {hist}; nearest path within 1 cm of the direct return: "
-        f"{100 * np.mean(err < 0.01):.1f}% (near the edge {100 * np.mean(err[middle] < 0.01):.1f}%), "
-        f"median error {1000 * np.nanmedian(err):.1f} mm; misfit {100 * np.mean(r['misfit']):.1f}%"
-    )
+    # corner: direct return plus a continuous spread of interreflections
+    sweep = capture(f"emulator://corner?seed={seed}", indices)
+    sensor = make_board("corner", {"seed": str(seed)}).sensor
+    direct = np.nanmin(sensor.true_components()[0], axis=-1)
+    for k in (1, 3):
+        r, depth, _ = solve(sweep, cal, k)
+        count, misfit = np.asarray(r.count), np.asarray(r.misfit)
+        err = np.abs(depth[..., 0] - direct)
+        print(
+            f"  corner, K = {k}: paths 0..3 {np.bincount(count.ravel(), minlength=4)[:4].tolist()}; nearest path "
+            f"within 1 cm of the direct return {100 * float(np.mean(err < 0.01)):.1f} % (median error "
+            f"{1e3 * float(np.nanmedian(err)):.1f} mm); misfit {100 * float(np.mean(misfit)):.1f} %"
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pixels", type=int, default=2000)
     parser.add_argument("--frequencies", type=int, default=77)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--phase-steps", type=int, default=32)
+    parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
+    indices = list(range(1, args.frequencies + 1))
 
-    waveform = CorrelationWaveform.for_board(SERIAL, "square")
-    print(f"board {SERIAL}: band-limit corner {waveform.band_limit_corner_hz / 1e6:.1f} MHz (hidden)")
-    print("hidden |c_m / c_1| at f [MHz]:   m=3     m=5     m=7")
-    for n in (1, 20, 40, 77):
-        f = n * BASE_FREQUENCY_HZ
-        c = np.abs(waveform.coefficients(f))
-        print(f"  {f / 1e6:6.2f}                    {c[1]:.4f}  {c[2]:.4f}  {c[3]:.4f}")
-    print(
-        f"\nflat wall at 2 m, {args.frequencies} frequencies, max_components=5, "
-        "noise_sigma = the emulator's, hidden h divided out"
+    start = time.perf_counter()
+    frames = capture_calibration(
+        f"emulator://flat?distance_m=2&seed={args.seed}", indices, T_US, phase_steps=args.phase_steps
     )
-    print("correlation  pixels  ghost rate  paths 0..5                 sigma  capture[s] solve[s]")
-    for correlation in ("square", "sine"):
-        r = ghost_rate(correlation, args.pixels, args.frequencies, args.seed)
-        hist = " ".join(f"{v:4d}" for v in r["histogram"])
-        print(
-            f"{correlation:11s}  {r['pixels']:6d}  {100 * r['ghost']:9.1f}%  {hist}  "
-            f"{r['sigma']:6.1f}  {r['capture_s']:9.2f} {r['solve_s']:8.2f}"
-        )
-        for w in r["warnings"]:
-            print(f"    warning: {w}")
-    r = ghost_rate_eight_buckets(args.pixels, args.frequencies, args.seed)
-    hist = " ".join(f"{v:4d}" for v in r["histogram"])
-    print(f"square, 8 buckets (mean counts + Gaussian noise): {100 * r['ghost']:.1f}%  {hist}")
-    print_scenes(args.seed, args.frequencies)
+    cal, _ = calibrate_phase_steps(frames, 2.0)
+    report_calibration(cal, time.perf_counter() - start)
+    ghost_and_accuracy(cal, indices, args.seed)
+    paper_and_cost(cal, indices, args.seed, args.repeat)
+    scenes(cal, indices, args.seed)
 
 
 if __name__ == "__main__":

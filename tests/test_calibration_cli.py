@@ -18,7 +18,9 @@ from mpitof.calibration import load_calibration
 
 REPO = Path(__file__).resolve().parents[1]
 #: A 40 x 30 emulated sensor keeps the captures and solves quick (same board serial).
-SMALL = "width=40&height=30"
+# The ideal board: these tests are about the command and the plain flat-target
+# procedure, which the real board's harmonics defeat (the phase steps handle it).
+SMALL = "width=40&height=30&model=ideal"
 
 
 def mpitof(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -52,7 +54,10 @@ def workdir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def calibration_file(workdir) -> Path:
     # The flat-target procedure, also on a board that could take phase steps.
-    result = mpitof("calibrate", "--distance", "2.0", "--phase-steps", "0", "-o", "cal.h5", cwd=workdir)
+    result = mpitof(
+        "calibrate", "--distance", "2.0", "--phase-steps", "0", "--device", "emulator://flat?model=ideal",
+        "-o", "cal.h5", cwd=workdir,
+    )
     assert result.returncode == 0, result.stderr
     path = workdir / "cal.h5"
     assert path.is_file()
@@ -60,13 +65,30 @@ def calibration_file(workdir) -> Path:
 
 
 @pytest.mark.slow
+def test_calibrate_without_a_device_takes_phase_steps_on_the_real_board(workdir):
+    result = mpitof("calibrate", "--distance", "2.0", "-f", "1:20", "-o", "real-steps.h5", cwd=workdir)
+    assert result.returncode == 0, result.stderr
+    assert "no device configured; using the emulator's flat target" in result.stderr
+    out = result.stdout.splitlines()
+    assert out[0] == "real-steps.h5"
+    assert "board EMU-00000001" in out[1] and "20 frequencies" in out[1] and "32 phase steps" in out[1]
+    assert any(line.startswith("delay map:") for line in out)
+    header = next(i for i, line in enumerate(out) if line.lstrip().startswith("n "))
+    assert "|b-3|" in out[header] and len(out) > header + 3
+    cal = load_calibration(workdir / "real-steps.h5")
+    assert cal.harmonics is not None and cal.pixel_maps is not None
+
+
+@pytest.mark.slow
 def test_calibrate_reports_residual_phase_error_per_frequency(workdir, calibration_file):
-    result = mpitof("calibrate", "--distance", "2.0", "--phase-steps", "0", "-o", "again.h5", cwd=workdir)
+    result = mpitof(
+        "calibrate", "--distance", "2.0", "--phase-steps", "0", "--device", "emulator://flat?model=ideal",
+        "-o", "again.h5", cwd=workdir,
+    )
     assert result.returncode == 0, result.stderr
     out = result.stdout.splitlines()
     assert out[0] == "again.h5"
     assert "board EMU-00000001" in out[1] and "77 frequencies" in out[1]
-    assert "no device configured; using the emulator's flat target" in result.stderr
     header = next(i for i, line in enumerate(out) if line.lstrip().startswith("n "))
     rows = out[header + 1 :]
     assert len(rows) == 77

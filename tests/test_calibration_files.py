@@ -24,7 +24,8 @@ ALL = list(range(1, 78))
 
 @pytest.fixture(scope="module")
 def flat_sweep():
-    return capture_target("emulator://flat?distance_m=2&seed=5", ALL, 47_000.0)
+    # The plain flat-target procedure needs a sinusoidal board (docs/calibration.md).
+    return capture_target("emulator://flat?distance_m=2&seed=5&model=ideal", ALL, 47_000.0)
 
 
 @pytest.fixture(scope="module")

@@ -212,9 +212,10 @@ def test_a_board_reset_between_captures_is_recovered(rig):
 
 
 def test_a_reset_during_a_sweep_loses_nothing():
-    reference, _, _ = open_emulator()
+    # The ideal board: a retaken frame on the real one is taken warmer, so it differs.
+    reference, _, _ = open_emulator(model="ideal")
     expected = [f.buckets for f in reference.frames(range(1, 9), 30_000)]
-    camera, board, _ = open_emulator()
+    camera, board, _ = open_emulator(model="ideal")
     got = []
     for frame in camera.frames(range(1, 9), 30_000):
         got.append(frame)

@@ -15,11 +15,12 @@ from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 from mpitof.emulator.sensor import SensorModel
 
+# The ideal board, whose frames the sensor model's noise-free phasors describe exactly.
 TRANSPORTS = {
-    "inprocess": "emulator://paper?seed=4",
-    "pty": "emulator+pty://paper?seed=4",
-    "tcp": "emulator+tcp://paper?seed=4",
-    "usb": "emulator+usb://paper?seed=4",
+    "inprocess": "emulator://paper?seed=4&model=ideal",
+    "pty": "emulator+pty://paper?seed=4&model=ideal",
+    "tcp": "emulator+tcp://paper?seed=4&model=ideal",
+    "usb": "emulator+usb://paper?seed=4&model=ideal",
 }
 INDICES = [1, 2, 5, 9, 40, 77]
 

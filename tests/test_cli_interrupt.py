@@ -21,14 +21,16 @@ import mpitof
 from mpitof.capture.sweep import load_sweep
 from mpitof.errors import StorageError
 
-URL = "emulator://paper?seed=5&realtime=1"
+# The ideal board: the real one's frames follow its temperature, hence its clock, and
+# the reference is taken on a simulated clock.
+URL = "emulator://paper?seed=5&realtime=1&model=ideal"
 FREQS = "1:30"
 T = "15ms"
 
 
 @pytest.fixture(scope="module")
 def reference():
-    with mpitof.open_camera("emulator://paper?seed=5") as cam:
+    with mpitof.open_camera("emulator://paper?seed=5&model=ideal") as cam:
         return cam.sweep(frequencies=FREQS, integration_time_us=15_000).raw
 
 
@@ -105,8 +107,8 @@ def test_kill_9_at_random_point_then_resume(tmp_path, reference, seed):
 
 @pytest.mark.slow
 def test_resume_refuses_complete_file(tmp_path, reference):
-    proc = run_cli("capture", "--device", "emulator://paper?seed=5", "-f", "3", "--no-solve", "-o", "done.h5", cwd=tmp_path)
+    proc = run_cli("capture", "--device", "emulator://paper?seed=5&model=ideal", "-f", "3", "--no-solve", "-o", "done.h5", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    proc = run_cli("capture", "--resume", "done.h5", "--device", "emulator://paper?seed=5", cwd=tmp_path)
+    proc = run_cli("capture", "--resume", "done.h5", "--device", "emulator://paper?seed=5&model=ideal", cwd=tmp_path)
     assert proc.returncode == 4
     assert "already complete" in proc.stderr

@@ -15,7 +15,8 @@ from mpitof.cli.main import main
 #: 21 indices spread over the band: the paper's resolution, a quarter of the frames.
 SPREAD = [1, 3, *range(5, 78, 4)]
 #: A small sensor keeps the solves quick; the scene scales to it.
-SMALL = "width=40&height=30"
+# The ideal board: these tests are about the figures (and the plain flat-target calibration).
+SMALL = "width=40&height=30&model=ideal"
 
 
 @pytest.fixture(scope="module")

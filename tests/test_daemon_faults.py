@@ -35,13 +35,15 @@ from mpitof.capture.sweep import load_sweep
 #: test_daemon.py keeps a live daemon in the fast subset.
 pytestmark = pytest.mark.slow
 
-REALTIME = "emulator://paper?seed=3&realtime=1"
+# The ideal board: the references are taken on a simulated clock, and the real
+# board's frames follow its temperature, hence its clock.
+REALTIME = "emulator://paper?seed=3&realtime=1&model=ideal"
 PLAN = list(range(1, 31))
 
 
 @pytest.fixture(scope="module")
 def reference():
-    return reference_raw("emulator://paper?seed=3", PLAN, 20_000.0)
+    return reference_raw("emulator://paper?seed=3&model=ideal", PLAN, 20_000.0)
 
 
 def frames_done(client, job_id: int) -> int:
@@ -207,7 +209,7 @@ def _frames_on_disk(path: Path) -> int:
     ids=["board-reset", "usb-unplug-short", "usb-unplug-long"],
 )
 def test_device_faults_during_a_sweep(short_dir, faults, link_window_s, what):
-    url = f"emulator+usb://paper?seed=4&faults={faults}"
+    url = f"emulator+usb://paper?seed=4&model=ideal&faults={faults}"
     with running_daemon(
         short_dir, device=url, frequencies="1:12", link_reconnect_timeout_s=link_window_s
     ) as daemon, daemon.client() as client:
@@ -218,7 +220,7 @@ def test_device_faults_during_a_sweep(short_dir, faults, link_window_s, what):
     path = daemon.data / "faulty.h5"
     sweep = load_sweep(path)
     assert sweep.complete and list(sweep.frequency_index) == list(range(1, 13))
-    np.testing.assert_array_equal(sweep.raw, reference_raw("emulator://paper?seed=4", list(range(1, 13)), 1000.0))
+    np.testing.assert_array_equal(sweep.raw, reference_raw("emulator://paper?seed=4&model=ideal", list(range(1, 13)), 1000.0))
     if what == "reopen":  # the driver gave up inside the sweep: the daemon re-opened and resumed
         assert status["device"]["reopens"] >= 1 and run["attempts"] >= 2
         assert daemon.events("sweep_device") and daemon.events("sweep_resumed")

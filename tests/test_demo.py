@@ -20,6 +20,8 @@ from matplotlib import image
 from mpitof.calibration import load_calibration
 from mpitof.capture.sweep import load_sweep
 from mpitof.cli.demo import PAPER_RECOVERED_M, find_layers
+from mpitof.constants import SPEED_OF_LIGHT_M_S
+from mpitof.emulator.fixed_pattern import FixedPattern
 from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 
@@ -85,9 +87,17 @@ def test_calibration_recovers_the_hidden_response(demo):
     out, _ = demo
     cal = load_calibration(out / "calibration.h5")
     truth = SystemResponse.for_board(cal.serial_number).h(cal.frequency_hz)  # the board's hidden response
+    # The default board is the real one: h also holds the mean of its pixels' delays
+    # and their drift at the calibration's temperature (the delay map's mean is 0).
+    pattern = FixedPattern.for_board(cal.serial_number, 120, 160)
+    bulk_m = float(np.mean(pattern.delay_at(cal.temperature_c)))
+    truth = truth * np.exp(1j * 4 * np.pi * cal.frequency_hz * bulk_m / SPEED_OF_LIGHT_M_S)
     assert float(np.sqrt(np.mean(np.angle(cal.response / truth) ** 2))) < 1e-3
     assert float(np.max(np.abs(np.abs(cal.response) / np.abs(truth) - 1))) < 0.01
     assert cal.delay_m == pytest.approx(18.56, abs=0.01)
+    assert cal.harmonics is not None and cal.pixel_maps is not None  # phase steps on the 1.1 board
+    error = cal.pixel_maps.delay_m - (pattern.delay_m - np.mean(pattern.delay_m))
+    assert float(np.sqrt(np.mean(error**2))) < 0.002  # the delay map to 2 mm rms
 
 
 def test_calibrated_layers_within_1_percent_or_1_cm(demo):

@@ -17,7 +17,9 @@ INTEGRATION_US = 30_000.0
 
 
 def capture(spec: str, *, plan=PLAN, seed: int = 1, fault_seed: int = 5, **camera_options):
-    options = {"seed": str(seed), "fault_seed": str(fault_seed)}
+    # The ideal board: on the real one a fault's extra board time warms the sensor,
+    # and a warmer frame is (rightly) not bit-identical to the clean run's.
+    options = {"seed": str(seed), "fault_seed": str(fault_seed), "model": "ideal"}
     if spec:
         options["faults"] = spec
     link = make_board("paper", options, disconnect_capable="disconnect" in spec)
@@ -209,7 +211,7 @@ def test_link_reset_drops_bytes_in_flight():
 
 @pytest.mark.parametrize("scheme", ["emulator+pty", pytest.param("emulator+tcp", marks=pytest.mark.slow)])
 def test_faults_over_a_real_serial_path(clean, scheme):
-    url = f"{scheme}://paper?seed=1&fault_seed=3&faults=flip:0.05,garbage:0.1,dup:0.03,reset_at:4"
+    url = f"{scheme}://paper?seed=1&model=ideal&fault_seed=3&faults=flip:0.05,garbage:0.1,dup:0.03,reset_at:4"
     with mpitof.open_camera(url, timeout_s=0.2, backoff_s=0.001) as camera:
         frames = list(camera.frames(PLAN[:6], INTEGRATION_US))
         stats = camera.stats
@@ -218,7 +220,7 @@ def test_faults_over_a_real_serial_path(clean, scheme):
 
 
 def test_disconnect_over_the_usb_path(clean):
-    url = "emulator+usb://paper?seed=1&faults=disconnect_at:3,disconnect_s:0.2,flip:0.05"
+    url = "emulator+usb://paper?seed=1&model=ideal&faults=disconnect_at:3,disconnect_s:0.2,flip:0.05"
     try:
         camera = mpitof.open_camera(url, timeout_s=0.2, backoff_s=0.02)
     except ConfigError as exc:  # the USB path must pass disconnect_capable=True to make_board

@@ -46,7 +46,7 @@ def test_a_bad_time_is_refused(bad):
 def test_frames_see_the_layer_where_the_board_clock_puts_it():
     """Two exposures at 61 MHz some exposures apart: the moving half's phase turns by
     4 pi f v dt / c, the still half's not at all."""
-    with mpitof.open_camera("emulator://moving?seed=5") as cam:
+    with mpitof.open_camera("emulator://moving?seed=5&model=ideal") as cam:
         first = cam.capture_frame(77, integration_time_us=47_000)
         for _ in range(6):
             cam.capture_frame(77, integration_time_us=47_000)

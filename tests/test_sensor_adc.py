@@ -69,4 +69,5 @@ def test_real_board_has_the_curve_and_ideal_has_none():
     assert make_board("flat", {"seed": "1", "model": "real"}).sensor.adc == AdcCurve.for_board("EMU-00000001")
     assert make_board("flat", {"seed": "1", "model": "real", "adc": "linear"}).sensor.adc is None
     assert make_board("flat", {"seed": "1", "adc": "real"}).sensor.adc is not None
-    assert make_board("flat", {"seed": "1"}).sensor.adc is None
+    assert make_board("flat", {"seed": "1", "model": "ideal"}).sensor.adc is None
+    assert make_board("flat", {"seed": "1"}).sensor.adc is not None  # the real board is the default

@@ -12,7 +12,7 @@ import pytest
 import mpitof
 from mpitof.constants import BASE_FREQUENCY_HZ, SPEED_OF_LIGHT_M_S
 from mpitof.emulator import make_board
-from mpitof.emulator.board_model import DEFAULT_BOARD_MODEL, BoardPhysics
+from mpitof.emulator.board_model import BoardPhysics
 from mpitof.emulator.fixed_pattern import (
     DELAY_PEAK_TO_PEAK_RANGE_M,
     DELAY_TEMPERATURE_COEFFICIENT_RANGE_M_PER_C,
@@ -236,10 +236,9 @@ def test_board_warm_up_drifts_the_frames():
 IDEAL_DIGEST = "92db269bdf482b8f5ef2bafc2ffbf059f2051b9747ca77f18bdbf0dbaa7ff22f"
 
 
-@pytest.mark.parametrize("extra", ["", "&model=ideal", "&model=ideal&fixed_pattern=off&adc=linear"])
+@pytest.mark.parametrize("extra", ["&model=ideal", "&model=ideal&fixed_pattern=off&adc=linear"])
 def test_ideal_model_is_bit_identical(extra):
     # Digest of these frames as captured before the board models existed.
-    assert DEFAULT_BOARD_MODEL == "ideal"
     digest = hashlib.sha256()
     for url in ("emulator://paper?seed=3&width=40&height=30",
                 "emulator://flat?seed=2&width=16&height=12&correlation=square"):
@@ -255,14 +254,24 @@ def test_real_model_and_its_overrides():
     assert real.sensor.waveform.correlation == "square" and real.sensor.adc is not None
     np.testing.assert_array_equal(real.sensor.fixed_pattern.delay_m, FixedPattern.for_board(SERIAL, 6, 8).delay_m)
     pieces = make_board("flat", {**size, "model": "real", "fixed_pattern": "off", "adc": "linear"})
-    square = make_board("flat", {**size, "correlation": "square"})
+    square = make_board("flat", {**size, "model": "ideal", "correlation": "square"})
     assert pieces.sensor.fixed_pattern.is_none and pieces.sensor.adc is None
     f = 40 * BASE_FREQUENCY_HZ
     frame = pieces.sensor.render(f, T_US, frequency_index=2)
     np.testing.assert_array_equal(frame, square.sensor.render(f, T_US, frequency_index=2))
     assert not np.array_equal(frame, real.sensor.render(f, T_US, frequency_index=2))
-    only_pattern = make_board("flat", {**size, "fixed_pattern": "on"})
+    only_pattern = make_board("flat", {**size, "model": "ideal", "fixed_pattern": "on"})
     assert only_pattern.sensor.waveform.correlation == "sine" and not only_pattern.sensor.fixed_pattern.is_none
+
+
+def test_the_default_board_is_the_real_one():
+    size = {"seed": "3", "width": "8", "height": "6"}
+    default = make_board("flat", size).sensor
+    real = make_board("flat", {**size, "model": "real"}).sensor
+    assert default.waveform == real.waveform and default.adc == real.adc
+    np.testing.assert_array_equal(default.fixed_pattern.delay_m, real.fixed_pattern.delay_m)
+    f = 40 * BASE_FREQUENCY_HZ
+    np.testing.assert_array_equal(default.render(f, T_US, frequency_index=2), real.render(f, T_US, frequency_index=2))
 
 
 @pytest.mark.parametrize(

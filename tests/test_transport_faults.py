@@ -21,7 +21,9 @@ from mpitof.emulator.serve import PtyServer, TcpServer
 from mpitof.emulator.usb_backend import EmulatedUsbBackend
 from mpitof.errors import BoardNotResponding, DeviceError, FrameLostError, ProtocolError, TransportError
 
-SCENE_OPTIONS = {"seed": "1"}
+#: The ideal board: on the real one a fault's extra board time warms the sensor, so
+#: recovered frames would (rightly) differ from the clean run's.
+SCENE_OPTIONS = {"seed": "1", "model": "ideal"}
 INDICES = [2, 9, 33, 61, 77]
 INTEGRATION_US = 47_000.0
 #: TCP goes through the same SerialTransport as the pty, and pyserial sleeps 0.3 s in
@@ -56,7 +58,7 @@ def _open(path: str, faults: str, fault_seed: int = FAULT_SEED, **camera_options
 @pytest.fixture(scope="module")
 def reference():
     """The fault-free frames, captured in-process."""
-    with mpitof.open_camera("emulator://paper?seed=1") as camera:
+    with mpitof.open_camera("emulator://paper?seed=1&model=ideal") as camera:
         return list(camera.frames(INDICES, integration_time_us=INTEGRATION_US))
 
 

@@ -24,7 +24,7 @@ __all__ = ["ADC_MODELS", "BOARD_MODELS", "DEFAULT_BOARD_MODEL", "SWITCHES", "Boa
 #: The values of the ``model`` board option.
 BOARD_MODELS = ("ideal", "real")
 #: The board model an ``emulator://`` URL gets without a ``model`` option.
-DEFAULT_BOARD_MODEL = "ideal"
+DEFAULT_BOARD_MODEL = "real"
 #: The values of the ``fixed_pattern`` board option.
 SWITCHES = ("on", "off")
 #: The values of the ``adc`` board option.
