@@ -147,3 +147,16 @@ def test_the_model_flags_are_in_the_help(tmp_path):
     for command in ("solve", "capture"):
         proc = run_cli(command, "--help", cwd=tmp_path)
         assert "--harmonics" in proc.stdout and "--amplitudes" in proc.stdout
+
+
+@pytest.mark.parametrize("n_buckets", [4, 8])
+def test_the_noise_estimate_holds_on_the_real_board(n_buckets):
+    """A 1 % mismatch of each pixel's two taps leaks the signal into the null
+    combinations; the estimate fits it out instead of reading it as noise."""
+    sensor = mpitof.emulator.make_board("flat", {"seed": "2", "distance_m": "2.7", "width": "40", "height": "30"}).sensor
+    assert not sensor.fixed_pattern.is_none  # the default board has the fixed pattern
+    f = np.arange(1, 78) * mpitof.constants.BASE_FREQUENCY_HZ
+    raw = np.stack([sensor.render(x, T_US, frequency_index=i, n_buckets=n_buckets) for i, x in enumerate(f)])
+    mean = np.stack([sensor.expected_counts(x, T_US, n_buckets=n_buckets) for x in f])
+    truth = np.sqrt(np.mean(np.abs(mpitof.solver.phasors(raw) - mpitof.solver.phasors(mean)) ** 2))
+    assert float(np.median(mpitof.solver.estimate_noise_sigma(raw))) == pytest.approx(truth, rel=0.05)

@@ -174,8 +174,13 @@ def estimate_noise_sigma(
     ``var w = E|n_z|^2``.  Shot noise plus read noise make this variance affine in
     the DC level ``S = m0 + m1 + m2 + m3`` (``var = g (S - 4 o) + 4 sigma_r^2`` for
     gain g, offset o and read noise sigma_r, all unknown here).  The estimator
-    removes each pixel's mean of ``w`` over frequency (robust to a fixed bucket
-    mismatch), bins all samples of the sweep by S into quantile bins, and fits
+    removes from ``w`` each pixel's mean over frequency (robust to a fixed bucket
+    mismatch) and, with 8 or more usable samples, its least-squares fit on the
+    real and imaginary parts of the pixel's phasor: a gain mismatch ``tau`` of the
+    pixel's two taps leaks ``~tau`` times the signal into ``w``, linearly in ``z``,
+    which at a 1 % mismatch would otherwise read as noise 30 % too high (the two
+    fitted terms cost two degrees of freedom, which the estimate corrects for).
+    It bins all samples of the sweep by S into quantile bins, and fits
     ``var = alpha S + beta`` to the bin means of ``w^2`` by weighted least squares.
     Each pixel's sigma^2 is then the fit at its mean S.  With 19,200 pixels x 77
     frequencies each bin holds ~23,000 samples, so the fitted sigma^2 is good to
@@ -220,16 +225,20 @@ def estimate_noise_sigma(
     n_use = usable.sum(axis=0)  # (P,)
     if not np.any(n_use >= 2):
         raise SolverError("no pixel has two usable samples to estimate the noise from")
-    dof_fix = np.where(n_use >= 2, n_use / np.maximum(n_use - 1, 1), 0.0)
+    # A pixel's null parts lose a mean, or a mean and the two signal leaks.
+    detrend = n_use >= _DETREND_SAMPLES
+    removed = np.where(detrend, 3, 1)
+    dof_fix = np.where(n_use > removed, n_use / np.maximum(n_use - removed, 1), 0.0)
+    fundamental = _dft_bin(m, 1, np.float64)
     if n_buckets == BUCKETS:
         w = (m[:, 0] + m[:, 2]) - (m[:, 1] + m[:, 3])  # (F, P)
-        dev2 = _centred_square(w, usable, n_use)
+        dev2 = _centred_square(w, usable, n_use, fundamental, detrend)
     else:
         # sum over null parts c of (c - mean c)^2 / var-factor, then E|n_z|^2 = 16/N of the mean.
         parts = _null_parts(m)
         dev2 = np.zeros(level.shape)
         for c, v in parts:
-            dev2 += _centred_square(c, usable, n_use) / v
+            dev2 += _centred_square(c, usable, n_use, fundamental, detrend) / v
         dev2 *= 16.0 / (n_buckets * len(parts))
     dev2 *= dof_fix
     use = usable & (n_use >= 2)[None, :]
@@ -247,11 +256,45 @@ def estimate_noise_sigma(
     return np.sqrt(var).reshape(pix_shape)
 
 
-def _centred_square(w: np.ndarray, usable: np.ndarray, n_use: np.ndarray) -> np.ndarray:
-    """``(w - its pixel mean over the usable samples)^2``, 0 where not usable (F, P)."""
-    wsum = np.where(usable, w, 0.0).sum(axis=0)
+def _centred_square(
+    w: np.ndarray,
+    usable: np.ndarray,
+    n_use: np.ndarray,
+    fundamental: tuple[np.ndarray, np.ndarray],
+    detrend: np.ndarray,
+) -> np.ndarray:
+    """Squared residual of each pixel's null part ``w`` over its usable samples (F, P).
+
+    Where ``detrend`` (enough samples), ``w`` is fitted by least squares with a
+    constant and the real and imaginary parts of the fundamental's bin, so a
+    mismatch of the pixel's two taps, which leaks a small multiple of the signal
+    into the null parts, is not taken for noise; elsewhere only the mean is
+    removed.  0 where not usable.
+    """
+    u = usable.astype(np.float64)
+    wsum = (u * w).sum(axis=0)
     mean_w = np.where(n_use > 0, wsum / np.maximum(n_use, 1), 0.0)
-    return np.where(usable, (w - mean_w) ** 2, 0.0)
+    resid = w - mean_w
+    if np.any(detrend):
+        # Centred regressors, so the constant separates from the two leaks.
+        x, y = (np.where(usable, r, 0.0) for r in fundamental)
+        x = x - x.sum(axis=0) / np.maximum(n_use, 1)
+        y = y - y.sum(axis=0) / np.maximum(n_use, 1)
+        x *= u
+        y *= u
+        sxx, sxy, syy = (x * x).sum(axis=0), (x * y).sum(axis=0), (y * y).sum(axis=0)
+        rx, ry = (x * resid).sum(axis=0), (y * resid).sum(axis=0)
+        det = sxx * syy - sxy * sxy
+        ok = detrend & (det > 1e-12 * np.maximum(sxx * syy, 1e-300))
+        safe = np.where(ok, det, 1.0)
+        cx = np.where(ok, (syy * rx - sxy * ry) / safe, 0.0)
+        cy = np.where(ok, (sxx * ry - sxy * rx) / safe, 0.0)
+        resid = resid - cx * x - cy * y
+    return np.where(usable, resid**2, 0.0)
+
+
+#: Fewest usable samples of a pixel for the two tap-mismatch leaks to be fitted out.
+_DETREND_SAMPLES = 8
 
 
 def _null_parts(m: np.ndarray) -> list[tuple[np.ndarray, float]]:
