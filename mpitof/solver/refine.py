@@ -169,6 +169,8 @@ def refine(
     out_gram = np.zeros((k, k, total), dtype=np.complex128)
     out_iter = np.zeros(total, dtype=np.int64)
     out_conv = np.zeros(total, dtype=bool)
+    # Pixels that left through ``exit_above``: their caller adds a path and refits.
+    out_exit = np.zeros(total, dtype=bool)
     history: list[np.ndarray] | None = [] if record_history else None
 
     idx = np.arange(total)
@@ -236,9 +238,11 @@ def refine(
             predicted = np.sum(step * (2.0 * grad - h_step), axis=0)
             # Far from a minimum the quadratic model under-predicts: only trust it
             # when it promises little.
-            leave |= (ev.residual - predicted > exit_lim[idx]) & (
+            exits = (ev.residual - predicted > exit_lim[idx]) & (
                 predicted < EXIT_PREDICTED_FRACTION * ev.residual
             )
+            out_exit[idx[exits & ~leave]] = True
+            leave |= exits
         if np.any(leave):
             finish(leave, conv, it - 1)
             keep = ~leave
@@ -275,7 +279,12 @@ def refine(
         history=history,
     )
     if aliases and not model.grid.exact_aliases:
-        result = _settle_aliases(model, block, result, noise, max_iter)
+        # A fit that left for want of a path may leave its alias trial the same
+        # way, rather than iterate a model known to be short of a path.
+        early = None
+        if exit_lim is not None and out_exit.any():
+            early = (np.where(out_exit, exit_lim, np.inf), min_iter_before_exit)
+        result = _settle_aliases(model, block, result, noise, max_iter, early=early)
     return result
 
 
@@ -301,10 +310,17 @@ def _exact_residual(
 
 
 def _settle_aliases(
-    model: SweepModel, block: Block, ref: Refined, sigma2: np.ndarray | None, max_iter: int
+    model: SweepModel,
+    block: Block,
+    ref: Refined,
+    sigma2: np.ndarray | None,
+    max_iter: int,
+    *,
+    early: tuple[np.ndarray, int] | None = None,
 ) -> Refined:
     """Per path near the ends of [0, P): refine its alias one period away, keep the
-    lower residual."""
+    lower residual.  ``early`` is ``(exit_above, min_iter_before_exit)`` for the
+    trials (inf where a pixel must converge)."""
     grid = model.grid
     period = grid.theta_period
     margin = ALIAS_MARGIN_RAYLEIGH * period / grid.span
@@ -325,6 +341,8 @@ def _settle_aliases(
             sigma2=None if sigma2 is None else sigma2[sel],
             max_iter=max_iter,
             aliases=False,
+            exit_above=None if early is None else early[0][sel],
+            min_iter_before_exit=0 if early is None else early[1],
         )
         gain = np.flatnonzero(trial.residual < best.residual[sel])
         if gain.size:
