@@ -1,6 +1,9 @@
 """The paper's experiment on the emulator, over several seeds: where the time goes,
 how well the calibration recovers the hidden response, and the recovered layers.
 
+The board is the emulator's default, the realistic one (``model=real``); the flat
+target is calibrated with phase steps, as ``mpitof demo paper`` does.
+
     python benchmarks/paper.py [--seeds 3] [--frequencies 77]
 
 Prints, per seed, the seconds of each stage (flat capture, calibration, paper
@@ -19,13 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mpitof.calibration import calibrate_sweeps, save_calibration
-from mpitof.calibration.capture import capture_target
+from mpitof.calibration import calibrate_phase_steps, save_calibration
+from mpitof.calibration.capture import capture_calibration, capture_target
+from mpitof.calibration.phasestep import DEFAULT_PHASE_STEPS
 from mpitof.capture.decompose import decompose_file
 from mpitof.capture.sweep import load_sweep
 from mpitof.cli.demo import PAPER_RECOVERED_M, find_layers
 from mpitof.cli.plot import plot_file
 from mpitof.config import parse_frequencies
+from mpitof.constants import SPEED_OF_LIGHT_M_S
+from mpitof.emulator.fixed_pattern import FixedPattern
 from mpitof.emulator.response import SystemResponse
 from mpitof.emulator.scene import Scene
 
@@ -39,9 +45,11 @@ def run_seed(seed: int, indices: list[int], work: Path) -> dict:
         return now
 
     t = time.perf_counter()
-    flat = capture_target(f"emulator://flat?distance_m=2&seed={seed}", indices, 47_000.0, path=work / "flat.h5")
+    frames = capture_calibration(
+        f"emulator://flat?distance_m=2&seed={seed}", indices, 47_000.0, phase_steps=DEFAULT_PHASE_STEPS
+    )
     t = stage("capture flat", t)
-    cal, _ = calibrate_sweeps([flat], [2.0])
+    cal, _ = calibrate_phase_steps(frames, 2.0)
     cal = save_calibration(cal, work / "cal.h5")
     t = stage("calibrate", t)
     capture_target(f"emulator://paper?seed={seed}", indices, 47_000.0, path=work / "paper.h5")
@@ -54,6 +62,9 @@ def run_seed(seed: int, indices: list[int], work: Path) -> dict:
     plot_file(work / "paper.h5", work)
     stage("figures", t)
     truth = SystemResponse.for_board(cal.serial_number).h(cal.frequency_hz)  # the board's hidden response
+    # ... which on the real board also holds its pixels' mean delay and drift.
+    bulk_m = float(np.mean(FixedPattern.for_board(cal.serial_number, 120, 160).delay_at(cal.temperature_c)))
+    truth = truth * np.exp(4j * np.pi * cal.frequency_hz * bulk_m / SPEED_OF_LIGHT_M_S)
     phase_mrad = 1e3 * float(np.sqrt(np.mean(np.angle(cal.response / truth) ** 2)))
     amp_pct = 100 * float(np.max(np.abs(np.abs(cal.response) / np.abs(truth) - 1)))
     dec = load_sweep(work / "paper.h5").decomposition
