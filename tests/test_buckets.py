@@ -65,7 +65,7 @@ def test_saturation_mask_sees_every_bucket():
     assert saturation_mask(raw).tolist() == [[[False, False], [False, False], [False, True]]]
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_the_noise_estimate_follows_the_bucket_count(seed):
     """E|n_z|^2 = 16 sigma_b^2 / N: the 8-bucket phasor is sqrt(2) quieter, and the
     estimator (from the even DFT bins) finds it from the counts alone."""
@@ -199,6 +199,7 @@ def _mpitof(*args: str) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_an_8_bucket_file_round_trips_capture_solve_inspect(tmp_path):
     path = tmp_path / "eight.h5"
     done = _mpitof("capture", "--device", SQUARE, "--buckets", "8", "--phase-shift", "2", "-f", "1:9", "-t", "2ms",

@@ -227,6 +227,7 @@ def test_calibrate_help_lists_the_options(workdir):
         assert flag in result.stdout
 
 
+@pytest.mark.slow
 def test_phase_steps_out_of_range_are_refused_before_capturing(workdir):
     result = mpitof("calibrate", "-d", "2", "--phase-steps", "5", "-o", "steps.h5", cwd=workdir)
     assert_one_line_error(result, r"--phase-steps 5: must be 0 or in 16\.\.1024")

@@ -177,6 +177,7 @@ def test_report_prints_the_harmonic_table_and_the_map_statistics(calibrated, tmp
     assert float(rows[0].split()[3]) == pytest.approx(1 / 9, abs=0.002)  # |b_-3| at 0.79 MHz
 
 
+@pytest.mark.slow
 def test_phase_step_sweep_file_round_trip_and_calibration_from_it(tmp_path):
     from clihelp import mpitof
 

@@ -195,7 +195,10 @@ def test_base_commands_work_without_extras(tmp_path):
     solve = without("solve", "sweep.h5", "-k", "2", cwd=tmp_path)
     assert solve.returncode == 0, solve.stderr
 
-    calibrate = without("calibrate", "--distance", "2.0", "-f", "7", "-o", "cal.h5", cwd=tmp_path)
+    calibrate = without(
+        "calibrate", "--distance", "2.0", "-f", "7", "--device", "emulator://flat?width=40&height=30", "-o", "cal.h5",
+        cwd=tmp_path,
+    )
     assert calibrate.returncode == 0, calibrate.stderr
     assert (tmp_path / "cal.h5").is_file()
 

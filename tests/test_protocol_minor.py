@@ -167,9 +167,14 @@ def _mpitof(*args: str) -> subprocess.CompletedProcess:
     ("url", "flags", "message"),
     [
         (OLD, ["--buckets", "8"], NEEDS.format("8-bucket sampling")),
-        (OLD, ["--phase-shift", "3"], NEEDS.format("phase shift")),
-        (NEW, ["--buckets", "6"], "6 buckets not allowed (allowed: 4, 8)"),
-        (NEW, ["--phase-shift", "5000"], "phase shift 5000 steps is beyond the PLL's reach at n=3 (0..2015 steps of 2pi/2016)"),
+        # The others only after the first: the same CLI path, one subprocess each.
+        pytest.param(OLD, ["--phase-shift", "3"], NEEDS.format("phase shift"), marks=pytest.mark.slow),
+        pytest.param(NEW, ["--buckets", "6"], "6 buckets not allowed (allowed: 4, 8)", marks=pytest.mark.slow),
+        pytest.param(
+            NEW, ["--phase-shift", "5000"],
+            "phase shift 5000 steps is beyond the PLL's reach at n=3 (0..2015 steps of 2pi/2016)",
+            marks=pytest.mark.slow,
+        ),
     ],
 )
 def test_the_cli_refuses_in_one_line(tmp_path, url, flags, message):

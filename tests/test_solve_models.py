@@ -100,6 +100,7 @@ def test_uncalibrated_data_is_solved_with_complex_amplitudes(paper):
     assert inputs.amplitudes == "complex" and inputs.harmonics is None and inputs.depth_offset_m is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "flags, pattern",
     [
@@ -120,6 +121,7 @@ def test_what_uncalibrated_data_cannot_give_is_refused(paper, tmp_path, flags, p
         assert "decomposition" not in h5["entry"]  # nothing was written
 
 
+@pytest.mark.slow
 def test_a_calibration_without_harmonics_is_refused_when_they_are_asked_for(paper, plain_calibration, tmp_path):
     path = copy_of(paper, tmp_path)
     proc = run_cli("solve", str(path), "--calibration", str(plain_calibration), "--harmonics", "on", cwd=tmp_path)

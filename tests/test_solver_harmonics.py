@@ -172,7 +172,7 @@ def flat_wall(seed: int) -> tuple[np.ndarray, np.ndarray]:
     return phasors(raw), math.sqrt(2.0) * sensor.noise_sigma(F77[0], T_US)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_ghost_rate_on_a_flat_wall(seed: int) -> None:
     """2000 pixels, one path at 2 m: with the board's harmonics at most 1 % get
     more than one path; without them nearly all do."""
@@ -188,6 +188,7 @@ def test_ghost_rate_on_a_flat_wall(seed: int) -> None:
         assert np.mean(res.misfit) <= 0.01
 
 
+@pytest.mark.slow
 def test_paper_scene_on_the_square_board() -> None:
     """The paper's three layers through the square board, full frame: counts 3
     left and 2 right in >= 99 % of pixels and every layer within 1 cm."""

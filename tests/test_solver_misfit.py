@@ -70,6 +70,7 @@ def test_corner_is_flagged_and_reports_its_direct_return() -> None:
     assert np.all((d[..., 0] <= np.nanmin(d, axis=-1)) | (res3.count == 0))
 
 
+@pytest.mark.slow
 def test_moving_board_is_flagged_and_the_still_wall_is_not() -> None:
     """The right half's board walks away at 0.25 m/s during the sweep (about
     1 m); the left half sees a still wall at 5 m."""
