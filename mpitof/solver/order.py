@@ -51,6 +51,7 @@ import functools
 
 import numpy as np
 import scipy.stats
+from numpy.typing import NDArray
 
 #: Default false-alarm probability of the stopping rule, per pixel and order.
 DEFAULT_FALSE_ALARM = 1e-3
@@ -107,7 +108,8 @@ def sigma2_from_residual(residual: np.ndarray, samples: np.ndarray, paths: np.nd
         >= 0.
     """
     dof = np.maximum(np.asarray(samples) - 1.5 * np.asarray(paths), 0.5)
-    return np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
+    sigma2: NDArray[np.float64] = np.maximum(np.asarray(residual, dtype=np.float64), 0.0) / dof
+    return sigma2
 
 
 def whiteness_threshold(
