@@ -276,7 +276,8 @@ FIXED_LAYOUTS = sorted(
 @settings(max_examples=30, deadline=None)
 @given(data=st.data())
 def test_every_fixed_layout_round_trips(cls, data):
-    fields = dataclasses.fields(cls)
+    # FrameHeader's window (protocol 1.2) follows the fixed layout only when set: test_roi.py.
+    fields = [f for f in dataclasses.fields(cls) if f.name != "window"]
     formats = _field_formats(cls)
     assert len(fields) == len(formats)
     values = {f.name: data.draw(_value_for(f, fmt)) for f, fmt in zip(fields, formats, strict=True)}

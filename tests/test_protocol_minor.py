@@ -40,7 +40,7 @@ from mpitof.protocol import (
 from mpitof.protocol.framing import Decoder
 
 OLD = "emulator://flat?seed=4&firmware=1.0.0"
-NEW = "emulator://flat?seed=4"
+NEW = "emulator://flat?seed=4&firmware=1.1.0"
 NEEDS = "board firmware speaks protocol 1.0; {} needs 1.1 — update the firmware"
 
 
@@ -81,7 +81,7 @@ def test_identify_and_header_carry_the_new_fields(mask, steps):
 
 
 def test_a_1_1_board_declares_what_it_adds():
-    info = identify(make_board("flat", {"seed": "1"}))
+    info = identify(make_board("flat", {"seed": "1", "firmware": "1.1.0"}))
     assert (info.protocol_major, info.protocol_minor) == (1, 1)
     assert info.flags == BoardFlag.EMULATOR | BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS
     assert bucket_counts(info.bucket_counts) == (4, 8) and info.buckets == 4

@@ -106,12 +106,13 @@ def h(text: str) -> bytes:
 
 # The session of docs/protocol.md, section 13: Camera(...), set_integration_time(47000),
 # set_frequency(3), capture_frame(3), write_register(SCRATCH, 0xDEADBEEF),
-# read_register(SCRATCH), read_register(0x0999), status(); then five raw requests (the
-# last three: protocol 1.1's BUCKETS and phase-shift registers).
+# read_register(SCRATCH), read_register(0x0999), status(); then seven raw requests (the
+# third to fifth: protocol 1.1's BUCKETS and phase-shift registers; the last two:
+# protocol 1.2's readout window).
 TRANSCRIPT = {
     "identify": (
         "a5 5a 01 01 01 00 00 00 f5 7f d1 c3 77 43",
-        "a5 5a 01 81 01 00 40 00 e9 50 01 01 07 00 00 01 01 00 45 4d 55 2d 30 30 30 30 30 30 30 31 00 00 00 00 04 00 02 00 04 10 01 00 4d 00 88 00 64 1c 0c 00 80 f0 fa 02 01 00 00 00 40 42 0f 00 00 4b 00 00 5a da 7f 89 02 00 00 00 df 35 de 38",
+        "a5 5a 01 81 01 00 40 00 e9 50 01 02 0f 00 00 02 01 00 45 4d 55 2d 30 30 30 30 30 30 30 31 00 00 00 00 04 00 02 00 04 10 01 00 4d 00 88 00 64 1c 0c 00 80 f0 fa 02 01 00 00 00 40 42 0f 00 00 4b 00 00 5a da 7f 89 02 00 00 00 ef 94 57 c2",
     ),
     "set_integration": (
         "a5 5a 01 05 02 00 04 00 eb a1 c0 29 cd 02 0c e9 d8 a2",
@@ -176,6 +177,14 @@ TRANSCRIPT = {
     "write_reg_phase_shift_out_of_range": (
         "a5 5a 01 03 11 00 08 00 78 a9 24 00 00 00 88 13 00 00 4d 9d 7b ac",
         "a5 5a 01 ff 11 00 57 00 84 03 04 03 00 00 70 68 61 73 65 20 73 68 69 66 74 20 35 30 30 30 20 73 74 65 70 73 20 69 73 20 62 65 79 6f 6e 64 20 74 68 65 20 50 4c 4c 27 73 20 72 65 61 63 68 20 61 74 20 6e 3d 33 20 28 30 2e 2e 32 30 31 35 20 73 74 65 70 73 20 6f 66 20 32 70 69 2f 32 30 31 36 29 91 4c ca 2b",
+    ),
+    "write_reg_window": (
+        "a5 5a 01 03 12 00 08 00 a4 32 32 00 00 00 01 00 03 00 45 84 3f c2",
+        "a5 5a 01 83 12 00 08 00 74 10 32 00 00 00 01 00 03 00 92 51 ae 7f",
+    ),
+    "write_reg_window_out_of_range": (
+        "a5 5a 01 03 13 00 08 00 10 44 33 00 00 00 00 00 03 00 d4 93 82 2f",
+        "a5 5a 01 ff 13 00 47 00 9f ed 04 03 00 00 72 65 61 64 6f 75 74 20 77 69 6e 64 6f 77 20 79 20 30 2e 2e 33 20 6f 75 74 73 69 64 65 20 74 68 65 20 73 65 6e 73 6f 72 27 73 20 30 2e 2e 32 20 28 6e 65 65 64 20 79 30 20 3c 20 79 31 20 3c 3d 20 32 29 cd b5 8f 3c",
     ),
 }
 CAMERA_SESSION = list(TRANSCRIPT)[:12]
@@ -348,7 +357,7 @@ def test_a_board_reporting_another_major_version_in_identify_is_refused():
     payload = bytearray(h(TRANSCRIPT["identify"][1])[10:-4])
     payload[0] = 2
     peer = ScriptedTransport([_identify_pair(encode_packet(PacketType.IDENTIFY_REPLY, 1, bytes(payload)))])
-    with pytest.raises(IncompatibleFirmware, match="protocol 2.1; this driver speaks 1.x"):
+    with pytest.raises(IncompatibleFirmware, match="protocol 2.2; this driver speaks 1.x"):
         Camera(peer)
 
 

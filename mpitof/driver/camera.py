@@ -260,6 +260,41 @@ class Camera:
         k = checks.check_phase_steps(self.info, steps)
         return self._recovery.run(lambda: self._sampling.apply_phase_shift(k))
 
+    def set_roi(self, roi: tuple[int, int, int, int] | None) -> tuple[int, int, int, int] | None:
+        """Read out only a window of the sensor (protocol 1.2), or all of it.
+
+        Parameters
+        ----------
+        roi : (int, int, int, int) or None
+            ``(x0, x1, y0, y1)`` in sensor pixels, half-open: columns ``x0..x1-1``
+            and rows ``y0..y1-1``.  None, or the whole sensor, reads out every
+            pixel.  Frames are then ``(N, y1 - y0, x1 - x0)``, and the board sends
+            only their bytes.  The window holds until changed, and is programmed
+            again after a board reset.
+
+        Returns
+        -------
+        (int, int, int, int) or None
+            The window set (None: the whole sensor).
+
+        Raises
+        ------
+        SettingError
+            If the window is not 4 integers, is empty, reaches outside the sensor
+            (the message names its size), or the board's firmware has no readout
+            window (protocol 1.1 or older); nothing is sent.
+        DeviceError
+            If the board cannot be reached or refuses.
+        """
+        self._check_open()
+        window = checks.check_roi(self.info, roi)
+        return self._recovery.run(lambda: self._sampling.apply_roi(window))
+
+    @property
+    def roi(self) -> tuple[int, int, int, int] | None:
+        """The readout window set through :meth:`set_roi`, ``(x0, x1, y0, y1)``; None: the whole sensor."""
+        return self._sampling.roi
+
     @property
     def phase_shift_steps(self) -> int:
         """The phase shift set through :meth:`set_phase_shift`, PLL steps."""

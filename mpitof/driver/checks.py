@@ -56,11 +56,44 @@ def check_integration(info: CameraInfo, us: Any) -> float:
     return value
 
 
-def needs_minor_1(info: CameraInfo, feature: str) -> errors.SettingError:
-    """The refusal of a protocol 1.1 feature by an older board, in one line."""
+def needs_minor_1(info: CameraInfo, feature: str, minor: str = "1.1") -> errors.SettingError:
+    """The refusal of a protocol 1.1 (or ``minor``) feature by an older board, in one line."""
     return errors.SettingError(
-        f"board firmware speaks protocol {info.protocol_version}; {feature} needs 1.1 — update the firmware"
+        f"board firmware speaks protocol {info.protocol_version}; {feature} needs {minor} — update the firmware"
     )
+
+
+def check_roi(info: CameraInfo, roi: Any) -> tuple[int, int, int, int] | None:
+    """A readout window ``(x0, x1, y0, y1)`` inside the sensor, half-open; None for all of it.
+
+    The whole sensor given as a window is returned as None.  A window smaller than
+    the sensor needs a board with protocol 1.2's readout window.
+    """
+    if roi is None:
+        return None
+    try:
+        values = tuple(roi)
+    except TypeError:
+        values = ()
+    if len(values) != 4 or any(isinstance(v, bool) or not isinstance(v, numbers.Integral) for v in values):
+        raise errors.SettingError(f"region of interest must be 4 integers (x0, x1, y0, y1), got {roi!r}")
+    x0, x1, y0, y1 = (int(v) for v in values)
+    for axis, start, stop in (("x", x0, x1), ("y", y0, y1)):
+        if stop <= start:
+            raise errors.SettingError(
+                f"region of interest {x0}:{x1},{y0}:{y1} is empty along {axis} ({start}:{stop}); "
+                f"give {axis}0 < {axis}1"
+            )
+    if not (0 <= x0 and x1 <= info.width and 0 <= y0 and y1 <= info.height):
+        raise errors.SettingError(
+            f"region of interest {x0}:{x1},{y0}:{y1} is outside the {info.width}x{info.height} sensor "
+            f"(x in 0:{info.width}, y in 0:{info.height})"
+        )
+    if (x0, x1, y0, y1) == (0, info.width, 0, info.height):
+        return None
+    if not info.window:
+        raise needs_minor_1(info, "a region of interest", "1.2")
+    return (x0, x1, y0, y1)
 
 
 def check_buckets(info: CameraInfo, n: Any) -> int:

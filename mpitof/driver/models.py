@@ -53,6 +53,8 @@ class CameraInfo(BaseModel):
     """The board has the BUCKETS register (protocol 1.1's BUCKETS flag)."""
     bucket_counts: tuple[int, ...] = (4,)
     """Bucket counts N the board samples (IDENTIFY's ``bucket_counts``; 4 only on a 1.0 board)."""
+    window: bool = False
+    """The board reads out a window of the sensor (protocol 1.2's WINDOW flag)."""
 
 
 class BoardStatus(BaseModel):
@@ -111,6 +113,10 @@ class Stats(BaseModel):
     """Frames lost and not recovered (always 0: the driver raises instead)."""
     corrupt_frames_passed: int = 0
     """Frames passed on although damaged (always 0: every frame is CRC-checked)."""
+    bytes_sent: int = 0
+    """Bytes of the requests written to the link (retransmissions included)."""
+    bytes_received: int = 0
+    """Bytes read from the link (replies, and anything the decoder skipped)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,6 +144,9 @@ class Frame:
         Delay of the illumination against the reference, PLL steps (read back; 0: none).
     phase_shift_rad : float
         The same as a phase of the fundamental, ``2 pi steps / (8 C)``, radians.
+    roi : (int, int, int, int) or None
+        The readout window ``(x0, x1, y0, y1)`` in sensor pixels, half-open, that
+        ``buckets`` covers (read back); None: the whole sensor.
     """
 
     buckets: np.ndarray
@@ -149,6 +158,7 @@ class Frame:
     temperature_c: float
     phase_shift_steps: int = 0
     phase_shift_rad: float = 0.0
+    roi: tuple[int, int, int, int] | None = None
 
     def __repr__(self) -> str:
         return (

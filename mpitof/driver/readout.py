@@ -64,6 +64,7 @@ class Shot:
     buckets: int = DEFAULT_BUCKETS
     phase_shift_steps: int = 0
     steps_per_period: int = 0
+    roi: tuple[int, int, int, int] | None = None
 
 
 class Readout:
@@ -179,6 +180,7 @@ class Readout:
         return Shot(
             index, reply.frame_counter, reply.integration_cycles, exposure_us, settings.frequency_hz,
             reply.start_time_us, sampling.buckets, sampling.applied_steps, sampling.steps_per_period,
+            sampling.roi,
         )
 
     def wait_complete(self, shot: Shot) -> None:
@@ -248,14 +250,18 @@ class Readout:
             temperature_c=header.temperature_mc / 1000.0,  # checked with the header
             phase_shift_steps=header.phase_shift_steps,
             phase_shift_rad=phase_shift_rad(header.phase_shift_steps, shot.steps_per_period),
+            roi=header.window,
         )
 
     def _check_header(self, shot: Shot, header: FrameHeader) -> None:
         settings = self._settings
         info = settings.info
+        width, height = info.width, info.height
+        if shot.roi is not None:
+            width, height = shot.roi[1] - shot.roi[0], shot.roi[3] - shot.roi[2]
         expected = (
-            shot.frame_counter, shot.index, shot.integration_cycles, info.width, info.height, shot.buckets, 2,
-            shot.phase_shift_steps,
+            shot.frame_counter, shot.index, shot.integration_cycles, width, height, shot.buckets, 2,
+            shot.phase_shift_steps, shot.roi,
         )
         got = (
             header.frame_counter,
@@ -266,11 +272,12 @@ class Readout:
             header.buckets,
             header.bytes_per_sample,
             header.phase_shift_steps,
+            header.window,
         )
         if got != expected:
             raise errors.ProtocolError(
                 f"{self.url}: frame header (counter, index, cycles, width, height, buckets, "
-                f"bytes/sample, phase steps) = {got}, expected {expected}"
+                f"bytes/sample, phase steps, window) = {got}, expected {expected}"
             )
         # The values stored with the frame: each must be the one the board reported
         # when the exposure was set up.

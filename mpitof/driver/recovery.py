@@ -15,7 +15,7 @@ session's, :mod:`.session`; the others are owned here, by :class:`Recovery`):
    and whether it reset while the link was down;
 4. a board that reset (new boot identifier, ``NO_SUCH_FRAME``, ``NOT_CONFIGURED``):
    :meth:`Recovery.recover` identifies it again and re-programs the integration
-   time and the bucket count (the phase shift follows each frequency); a command is then run again (:meth:`Recovery.run`), and :mod:`.readout`
+   time, the bucket count and the readout window (the phase shift follows each frequency); a command is then run again (:meth:`Recovery.run`), and :mod:`.readout`
    takes every exposure not yet read again;
 5. nothing works within the budget: a typed error that says what was lost.
 
@@ -151,8 +151,8 @@ class Recovery:
         raise errors.DeviceError(f"{self.url}: the board kept resetting ({lost})")
 
     def recover(self, lost: Lost) -> None:
-        """After a reset: identify the board again and re-program the integration time
-        and the bucket count.
+        """After a reset: identify the board again and re-program the integration time,
+        the bucket count and the readout window.
 
         The frequency is forgotten: each exposure programs its own, and its phase
         shift with it.  A frame that left the buffer without a reset needs nothing here.

@@ -1,12 +1,14 @@
-"""How the board samples: its bucket count and its phase shift (protocol 1.1).
+"""How the board samples: its bucket count and phase shift (protocol 1.1) and its
+readout window (protocol 1.2).
 
-:class:`Sampling` owns the bucket count and the phase shift set through one
-camera, the WRITE_REGs that program them (BUCKETS, PHASE_SHIFT_STEPS) and the
-check of each read-back.  The board forgets the phase shift whenever its
+:class:`Sampling` owns the bucket count, the phase shift and the readout window
+set through one camera, the WRITE_REGs that program them (BUCKETS,
+PHASE_SHIFT_STEPS, WINDOW_X and WINDOW_Y) and the check of each read-back.  The board forgets the phase shift whenever its
 frequency changes (``docs/protocol.md``, section 7), so :meth:`Sampling.program_frequency`
 programs a frequency and writes the shift again; and a board reset forgets both,
-so recovery (:mod:`.recovery`) calls :meth:`Sampling.reapply`.  On a 1.0 board a
-4-bucket, unshifted camera sends none of these requests.
+so recovery (:mod:`.recovery`) calls :meth:`Sampling.reapply` (which writes the
+window again too).  On a 1.0 board a 4-bucket, unshifted, full-sensor camera
+sends none of these requests.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import math
 from mpitof import errors
 from mpitof.driver.checks import phase_reach
 from mpitof.driver.settings import Settings
-from mpitof.protocol import DEFAULT_BUCKETS, PacketType, Register, RegisterValue, phase_shift_rad
+from mpitof.protocol import DEFAULT_BUCKETS, PacketType, Register, RegisterValue, pack_span, phase_shift_rad
 
 
 class Sampling:
@@ -35,6 +37,9 @@ class Sampling:
         The phase shift wanted at every frequency, PLL steps (0: none).
     applied_steps : int
         The phase shift the board holds now (0 after every frequency change).
+    roi : (int, int, int, int) or None
+        The readout window ``(x0, x1, y0, y1)`` the board was set to; None: the
+        whole sensor.
     """
 
     def __init__(self, settings: Settings):
@@ -42,6 +47,7 @@ class Sampling:
         self.buckets = DEFAULT_BUCKETS
         self.phase_shift_steps = 0
         self.applied_steps = 0
+        self.roi: tuple[int, int, int, int] | None = None
 
     @property
     def url(self) -> str:
@@ -67,6 +73,20 @@ class Sampling:
         self.buckets = n
         return n
 
+    def apply_roi(self, roi: tuple[int, int, int, int] | None) -> tuple[int, int, int, int] | None:
+        """Set the readout window (already checked; None: the whole sensor).  A board
+        without the window is sent nothing (it reads out the whole sensor)."""
+        if self._settings.info.window:
+            self._write_window(roi)
+        self.roi = roi
+        return roi
+
+    def _write_window(self, roi: tuple[int, int, int, int] | None) -> None:
+        info = self._settings.info
+        x0, x1, y0, y1 = roi if roi is not None else (0, info.width, 0, info.height)
+        self._write(Register.WINDOW_X, pack_span(x0, x1), "WINDOW_X")
+        self._write(Register.WINDOW_Y, pack_span(y0, y1), "WINDOW_Y")
+
     def apply_phase_shift(self, steps: int) -> tuple[int, float]:
         """Want ``steps`` at every frequency (already checked); apply it at the current one.
 
@@ -90,11 +110,14 @@ class Sampling:
         return hz
 
     def reapply(self, *, always: bool = False) -> None:
-        """Write the bucket count again: after a board reset (which set it to 4) if it
-        is not 4, and ``always`` when another program may have changed it."""
+        """Write the bucket count and the readout window again: after a board reset
+        (which set them to 4 and the whole sensor) if they are not that, and
+        ``always`` when another program may have changed them."""
         self.applied_steps = 0
         if self.buckets != DEFAULT_BUCKETS or (always and self._settings.info.buckets_settable):
             self._write(Register.BUCKETS, self.buckets, "BUCKETS")
+        if self.roi is not None or (always and self._settings.info.window):
+            self._write_window(self.roi)
 
     def _shift_now(self) -> None:
         steps = self.phase_shift_steps

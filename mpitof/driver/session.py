@@ -158,6 +158,7 @@ class Session:
             attempts += 1
             try:
                 self.transport.write(request)
+                self.counts["bytes_sent"] += len(request)
                 packet = self._receive(seq, expected, timeout_s)
                 if packet.type == PacketType.ERROR:
                     self._raise_refusal(ptype, packet)
@@ -208,6 +209,7 @@ class Session:
             if remaining <= 0:
                 raise errors.TransportTimeout(f"{self.url}: no reply within {timeout_s:.3g} s")
             data = self.transport.read_exact(decoder.bytes_needed(), remaining)
+            self.counts["bytes_received"] += len(data)
             for item in decoder.feed(data):
                 if isinstance(item, DamagedPacket):
                     if item.header.seq == seq:

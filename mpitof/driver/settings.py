@@ -176,6 +176,7 @@ class Settings:
                 boot_id=reply.boot_id,
                 phase_shift=bool(reply.flags & BoardFlag.PHASE_SHIFT),
                 buckets_settable=bool(reply.flags & BoardFlag.BUCKETS),
+                window=bool(reply.flags & BoardFlag.WINDOW),
                 bucket_counts=bucket_counts(reply.bucket_counts if reply.flags & BoardFlag.BUCKETS else 0,
                                             reply.buckets),
             )

@@ -9,7 +9,8 @@ board turns into an ERROR reply.
 
 The firmware version decides the protocol minor version the board speaks: 1.0.x
 is a protocol 1.0 board (no phase shift, 4 buckets: the 1.1 registers answer
-BAD_ADDRESS), 1.1.0 and later speak 1.1.
+BAD_ADDRESS), 1.1.x speaks 1.1 (no readout window: the 1.2 registers answer
+BAD_ADDRESS), 1.2.0 and later speak 1.2.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from mpitof.errors import SettingError
 from mpitof.protocol import (
     DEFAULT_BUCKETS,
     MINOR_1_REGISTERS,
+    MINOR_2_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     WRITABLE_REGISTERS,
@@ -38,7 +40,9 @@ from mpitof.protocol import (
     StatusFlag,
     StatusReply,
     bucket_mask,
+    pack_span,
     steps_per_period,
+    unpack_span,
 )
 
 #: Temperature above which STATUS sets OVER_TEMPERATURE, milli-degrees C.
@@ -141,9 +145,10 @@ class BoardCore:
         self.default_integration_cycles = self.cycles_for_ns(round(constants.DEFAULT_INTEGRATION_TIME_US * 1000))
         #: Exposures started since the board was built, across power-ons.
         self.exposures_started = 0
-        #: Protocol minor version: 0 for firmware 1.0.x, else 1.
-        self.protocol_minor = PROTOCOL_MINOR_VERSION if self.firmware_version[:2] >= (1, 1) else 0
-        self.bucket_choices = BUCKET_CHOICES if self.protocol_minor else (DEFAULT_BUCKETS,)
+        #: Protocol minor version: 0 for firmware 1.0.x, 1 for 1.1.x, else 2.
+        release = self.firmware_version[:2]
+        self.protocol_minor = PROTOCOL_MINOR_VERSION if release >= (1, 2) else 1 if release >= (1, 1) else 0
+        self.bucket_choices = BUCKET_CHOICES if self.protocol_minor >= 1 else (DEFAULT_BUCKETS,)
 
     def power_on(self, boot_id: int) -> None:
         """Start power-on ``boot_id``: settings to defaults, frame buffer emptied."""
@@ -157,6 +162,9 @@ class BoardCore:
         self.scratch = 0
         self.phase_shift_steps = 0
         self.buckets = DEFAULT_BUCKETS
+        #: The readout window, (x0, x1) and (y0, y1), half-open: the whole sensor after power-on.
+        self.window_x = (0, self.sensor.width)
+        self.window_y = (0, self.sensor.height)
         self.flags = StatusFlag.POWER_ON
         self.frames = FrameBuffer(
             self.sensor,
@@ -194,7 +202,9 @@ class BoardCore:
     def register(self, address: int) -> int:
         """The value of the register at ``address`` (BAD_ADDRESS if there is none)."""
         pll = self.pll
-        if address in MINOR_1_REGISTERS and not self.protocol_minor:
+        if (address in MINOR_1_REGISTERS and self.protocol_minor < 1) or (
+            address in MINOR_2_REGISTERS and self.protocol_minor < 2
+        ):
             raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
         if address == Register.FIRMWARE_VERSION:
             major, minor, patch = self.firmware_version
@@ -232,6 +242,10 @@ class BoardCore:
             return self.integration_cycles
         if address == Register.BUCKETS:
             return self.buckets
+        if address == Register.WINDOW_X:
+            return pack_span(*self.window_x)
+        if address == Register.WINDOW_Y:
+            return pack_span(*self.window_y)
         if address == Register.SCRATCH:
             return self.scratch
         raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
@@ -253,6 +267,8 @@ class BoardCore:
                 allowed = ", ".join(str(n) for n in self.bucket_choices)
                 raise Refusal(ErrorCode.OUT_OF_RANGE, f"{value} buckets not allowed (allowed: {allowed})")
             self.buckets = value
+        elif address in (Register.WINDOW_X, Register.WINDOW_Y):
+            self._set_window(Register(address), value)
         elif address == Register.INTEGRATION_CYCLES:
             self._check_idle("write INTEGRATION_CYCLES")
             lo = self.cycles_for_ns(self.min_integration_time_us * 1000)
@@ -275,6 +291,29 @@ class BoardCore:
                 f"(0..{per - 1} steps of 2pi/{per})",
             )
         self.phase_shift_steps = steps
+
+    def _set_window(self, address: Register, value: int) -> None:
+        self._check_idle("change the readout window")
+        start, stop = unpack_span(value)
+        axis, size = ("x", self.sensor.width) if address == Register.WINDOW_X else ("y", self.sensor.height)
+        if not start < stop <= size:
+            raise Refusal(
+                ErrorCode.OUT_OF_RANGE,
+                f"readout window {axis} {start}..{stop} outside the sensor's 0..{size} "
+                f"(need {axis}0 < {axis}1 <= {size})",
+            )
+        if address == Register.WINDOW_X:
+            self.window_x = (start, stop)
+        else:
+            self.window_y = (start, stop)
+
+    def window(self) -> tuple[int, int, int, int] | None:
+        """The readout window ``(x0, x1, y0, y1)``, or None when it is the whole sensor."""
+        x0, x1 = self.window_x
+        y0, y1 = self.window_y
+        if (x0, x1, y0, y1) == (0, self.sensor.width, 0, self.sensor.height):
+            return None
+        return (x0, x1, y0, y1)
 
     def _write_control(self, value: int) -> None:
         known = int(Control.TRIGGER | Control.CLEAR_FLAGS | Control.SOFT_RESET)
@@ -331,7 +370,7 @@ class BoardCore:
             raise Refusal(ErrorCode.NOT_CONFIGURED, "no frequency set since power-on; send SET_FREQUENCY first")
         exposure = self.frames.start(
             self.frequency_index, self.pll, self.integration_cycles, self.clock.now(),
-            buckets=self.buckets, phase_shift_steps=self.phase_shift_steps,
+            buckets=self.buckets, phase_shift_steps=self.phase_shift_steps, window=self.window(),
         )
         self.exposures_started += 1
         return exposure
@@ -357,10 +396,12 @@ class BoardCore:
     # -- replies that report the state -------------------------------------------------
 
     def board_flags(self) -> int:
-        """IDENTIFY's flags: EMULATOR, and the 1.1 features of a 1.1 board."""
+        """IDENTIFY's flags: EMULATOR, and the 1.1 and 1.2 features of a board that speaks them."""
         flags = BoardFlag.EMULATOR if self.emulator else BoardFlag(0)
-        if self.protocol_minor:
+        if self.protocol_minor >= 1:
             flags |= BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS
+        if self.protocol_minor >= 2:
+            flags |= BoardFlag.WINDOW
         return int(flags)
 
     def identify(self, serial_number: str) -> IdentifyReply:
@@ -378,7 +419,7 @@ class BoardCore:
             adc_bits=constants.ADC_BITS,
             min_frequency_index=self.min_frequency_index,
             max_frequency_index=self.max_frequency_index,
-            bucket_counts=bucket_mask(self.bucket_choices) if self.protocol_minor else 0,
+            bucket_counts=bucket_mask(self.bucket_choices) if self.protocol_minor >= 1 else 0,
             base_frequency_hz=self.base_frequency_hz,
             reference_clock_hz=self.reference_clock_hz,
             min_integration_time_us=self.min_integration_time_us,

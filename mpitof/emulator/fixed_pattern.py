@@ -211,6 +211,20 @@ class FixedPattern:
         if shape not in ((), (height, width)):
             raise SettingError(f"fixed pattern maps are {shape}, the frame is {(height, width)}")
 
+    def crop(self, window: tuple[int, int, int, int]) -> FixedPattern:
+        """The maps of the pixels of ``window`` (x0, x1, y0, y1, half-open) only
+        (a 0-d pattern, :meth:`none`, is its own crop)."""
+        if self.delay_m.ndim == 0:
+            return self
+        x0, x1, y0, y1 = window
+        return FixedPattern(
+            delay_m=self.delay_m[y0:y1, x0:x1],
+            gain=self.gain[y0:y1, x0:x1],
+            offset_counts=self.offset_counts[y0:y1, x0:x1],
+            tap_gain=self.tap_gain[y0:y1, x0:x1],
+            delay_temperature_coefficient_m_per_c=self.delay_temperature_coefficient_m_per_c,
+        )
+
     def delay_at(self, temperature_c: float | None = None) -> np.ndarray:
         """Each pixel's delay at board temperature ``temperature_c`` (None: 30 C), metres.
 

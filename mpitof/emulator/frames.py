@@ -8,7 +8,9 @@ decides when an exposure may start and what the host is told.
 
 An exposure of N buckets lasts ``N / 4`` integration times (the pixel's two taps
 take two buckets per sub-exposure, so 8 buckets need two more sub-exposures than
-4), and its phase shift is ``2 pi steps / (8 C)`` of the fundamental.
+4), and its phase shift is ``2 pi steps / (8 C)`` of the fundamental.  An
+exposure through a readout window (protocol 1.2) renders only the window's
+pixels, and its header's size, byte count and chunk count follow the window.
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ class Sensor(Protocol):
     """What the board needs from a sensor model (:class:`~mpitof.emulator.sensor.SensorModel`).
 
     The board passes ``phase_shift_rad`` and ``n_buckets`` only for a shifted or
-    non-4-bucket exposure, so a sensor that renders 4 unshifted buckets (a 1.0
-    board's) need not take them.
+    non-4-bucket exposure, and ``window`` (x0, x1, y0, y1, half-open) only for a
+    frame read out through a window smaller than the sensor (it then returns
+    ``(N, y1 - y0, x1 - x0)``), so a sensor that renders 4 unshifted buckets of
+    the whole array (a 1.0 board's) need not take them.
     """
 
     width: int
@@ -46,6 +50,7 @@ class Sensor(Protocol):
         phase_shift_rad: float = 0.0,
         n_buckets: int = DEFAULT_BUCKETS,
         temperature_c: float | None = None,
+        window: tuple[int, int, int, int] | None = None,
     ) -> np.ndarray: ...
 
 
@@ -62,6 +67,7 @@ class Exposure:
     exposure_number: int
     buckets: int = DEFAULT_BUCKETS
     phase_shift_steps: int = 0
+    window: tuple[int, int, int, int] | None = None
 
 
 @dataclass
@@ -147,12 +153,14 @@ class FrameBuffer:
         *,
         buckets: int = DEFAULT_BUCKETS,
         phase_shift_steps: int = 0,
+        window: tuple[int, int, int, int] | None = None,
     ) -> Exposure:
         """Start the next exposure at ``now_s`` (the caller checked that none is in flight).
 
         Its exposure number counts the earlier exposures of the same frequency and
         integration since power-on, so that a re-triggered frame gets fresh noise.
-        It lasts ``buckets / 4`` integration times.
+        It lasts ``buckets / 4`` integration times; ``window`` (x0, x1, y0, y1) is
+        the part of the sensor it reads out (None: all of it).
         """
         key = (frequency_index, integration_cycles)
         number = self._exposure_numbers[key]
@@ -167,6 +175,7 @@ class FrameBuffer:
             exposure_number=number,
             buckets=buckets,
             phase_shift_steps=phase_shift_steps,
+            window=window,
         )
         self.next_frame_counter += 1
         self.exposing = exposure
@@ -213,6 +222,12 @@ class FrameBuffer:
             extra["phase_shift_rad"] = phase_shift_rad(exposure.phase_shift_steps, steps_per_period(exposure.pll.c))
         if n != DEFAULT_BUCKETS:
             extra["n_buckets"] = n
+        window = exposure.window
+        width, height = self.sensor.width, self.sensor.height
+        render_extra: dict[str, object] = dict(extra)
+        if window is not None:
+            render_extra["window"] = window
+            width, height = window[1] - window[0], window[3] - window[2]
         buckets = self.sensor.render(
             exposure.pll.frequency_hz,
             integration_us,
@@ -220,9 +235,9 @@ class FrameBuffer:
             exposure_number=exposure.exposure_number,
             time_s=self.board_time_us(exposure.start_s) * 1e-6 + integration_us * n / DEFAULT_BUCKETS * 0.5e-6,
             temperature_c=stored.temperature_mc / 1000.0,  # as the header reports it
-            **extra,
+            **render_extra,  # type: ignore[arg-type]
         )
-        expected = (n, self.sensor.height, self.sensor.width)
+        expected = (n, height, width)
         if buckets.shape != expected or buckets.dtype != np.uint16:
             raise TypeError(
                 f"sensor rendered {buckets.dtype} {buckets.shape}, expected uint16 {expected}"
@@ -242,10 +257,11 @@ class FrameBuffer:
             temperature_mc=stored.temperature_mc,
             timestamp_us=self.board_time_us(exposure.start_s),
             integration_time_us=integration_us,
-            width=self.sensor.width,
-            height=self.sensor.height,
+            width=width,
+            height=height,
             buckets=n,
             bytes_per_sample=2,
             phase_shift_steps=exposure.phase_shift_steps,
+            window=window,
         )
         stored.header, stored.data = header, data

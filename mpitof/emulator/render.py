@@ -101,6 +101,23 @@ class SceneReturns:
             dc_relative = np.tensordot(spread[:, 0].real, gamma, axes=1).reshape(-1) + scene.ambient
         return cls(scene, depth, scene.layer_velocities(), gamma, covered, gamma_flat, dc_relative)
 
+    def crop(self, window: tuple[int, int, int, int]) -> SceneReturns:
+        """The returns of the pixels of ``window`` (x0, x1, y0, y1, half-open) only.
+
+        Every per-pixel value is the full frame's at the same sensor pixel, so a
+        frame rendered from the crop is the full frame's crop (but for the noise).
+        """
+        x0, x1, y0, y1 = window
+        gamma = np.ascontiguousarray(self.gamma[:, y0:y1, x0:x1])
+        covered = np.ascontiguousarray(self.covered[:, y0:y1, x0:x1])
+        height = self.gamma.shape[1]
+        width = self.gamma.shape[2]
+        dc = self.dc_relative.reshape(height, width)[y0:y1, x0:x1].reshape(-1).copy()
+        return SceneReturns(
+            self.scene, self.depth_m, self.velocity_m_s, gamma, covered,
+            np.ascontiguousarray(gamma.reshape(gamma.shape[0], -1)), dc,
+        )
+
     def depth_at(self, time_s: float) -> np.ndarray:
         """(K,) float64 ndarray: the layers' depths at board time ``time_s``, metres."""
         if time_s == 0.0 or not self.velocity_m_s.any():

@@ -156,6 +156,7 @@ class SensorModel:
         self.width = scene.width
         self.height = scene.height
         self._returns = SceneReturns.of(scene)
+        self._windows: dict[tuple[int, int, int, int], tuple[SceneReturns, FixedPattern]] = {}
         self.depth_m = self._returns.depth_m
         self.velocity_m_s = self._returns.velocity_m_s
 
@@ -172,6 +173,7 @@ class SensorModel:
         phase_shift_rad: float = 0.0,
         n_buckets: int = BUCKETS,
         temperature_c: float | None = None,
+        window: tuple[int, int, int, int] | None = None,
     ) -> np.ndarray:
         """One raw frame: the N buckets at one modulation frequency.
 
@@ -201,13 +203,20 @@ class SensorModel:
             Board temperature during the exposure, degrees C in [-60, 150]: the
             fixed pattern's delay drifts by ``alpha (T - 30)``.  None (default)
             is 30 C, no drift; without a fixed pattern it changes nothing.
+        window : (int, int, int, int), optional
+            Read out only the pixels ``x0 <= x < x1``, ``y0 <= y < y1`` (the
+            board's readout window, protocol 1.2); None (default) or the whole
+            sensor: every pixel.  Each pixel's mean (scene, fixed pattern, ADC) is
+            the full frame's at that pixel; the noise is drawn afresh.
 
         Returns
         -------
         buckets : (N, height, width) uint16 ndarray
-            Counts ``m_q``, saturating at 65535 (see module Notes).  The noise is
-            drawn from ``default_rng([seed, frequency_index, exposure_number,
-            round(integration_time_us * 1000)])``.
+            Counts ``m_q``, saturating at 65535 (see module Notes); with a window
+            ``(N, y1 - y0, x1 - x0)``.  The noise is drawn from
+            ``default_rng([seed, frequency_index, exposure_number,
+            round(integration_time_us * 1000)])``, with ``x0, x1, y0, y1``
+            appended for a window smaller than the sensor.
 
         Raises
         ------
@@ -216,10 +225,11 @@ class SensorModel:
         """
         check_request(frequency_hz, integration_time_us, n_buckets, temperature_c)
         check_exposure(frequency_index, exposure_number, time_s, phase_shift_rad)
+        cut = self._check_window(window)
         integration_us = float(integration_time_us)
-        rng = np.random.default_rng(
-            [self.seed, int(frequency_index), int(exposure_number), round(integration_us * 1000)]
-        )
+        key = [self.seed, int(frequency_index), int(exposure_number), round(integration_us * 1000)]
+        rng = np.random.default_rng(key if cut is None else key + list(cut))
+        returns, pattern = self._parts(cut)
         mean = self._mean_electrons(
             float(frequency_hz),
             integration_us,
@@ -227,9 +237,12 @@ class SensorModel:
             time_s=float(time_s),
             phase_shift_rad=float(phase_shift_rad),
             temperature_c=None if temperature_c is None else float(temperature_c),
+            returns=returns,
+            pattern=pattern,
         )
-        counts = digitize(rng, mean, self.settings, self.fixed_pattern, self.adc)
-        return counts.astype(np.uint16).reshape(int(n_buckets), self.height, self.width)
+        counts = digitize(rng, mean, self.settings, pattern, self.adc)
+        height, width = self._shape(cut)
+        return counts.astype(np.uint16).reshape(int(n_buckets), height, width)
 
     def expected_counts(
         self,
@@ -238,6 +251,7 @@ class SensorModel:
         *,
         n_buckets: int = BUCKETS,
         temperature_c: float | None = None,
+        window: tuple[int, int, int, int] | None = None,
     ) -> np.ndarray:
         """Noise-free mean of :meth:`render`.
 
@@ -253,6 +267,8 @@ class SensorModel:
             :mod:`mpitof.emulator.waveform`).
         temperature_c : float, optional
             Board temperature, degrees C (None: 30 C), as in :meth:`render`.
+        window : (int, int, int, int), optional
+            ``(x0, x1, y0, y1)``: only those pixels, as in :meth:`render`.
 
         Returns
         -------
@@ -269,14 +285,17 @@ class SensorModel:
             If an argument is out of its range.
         """
         check_request(frequency_hz, integration_time_us, n_buckets, temperature_c)
+        cut = self._check_window(window)
+        returns, pattern = self._parts(cut)
         electrons = self._mean_electrons(
-            float(frequency_hz), float(integration_time_us), int(n_buckets), temperature_c=temperature_c
+            float(frequency_hz), float(integration_time_us), int(n_buckets), temperature_c=temperature_c,
+            returns=returns, pattern=pattern,
         )
         counts = self.settings.offset_counts + electrons / self.settings.gain_e_per_count
-        self.fixed_pattern.apply_offsets(counts)
+        pattern.apply_offsets(counts)
         if self.adc is not None:
             self.adc.compress(counts)
-        return counts.reshape(-1, self.height, self.width)
+        return counts.reshape(-1, *self._shape(cut))
 
     def true_components(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground truth of every pixel: the depth and return amplitude of each layer.
@@ -400,20 +419,58 @@ class SensorModel:
 
     # -- private: act without checking ------------------------------------------------
 
+    def _check_window(self, window: tuple[int, int, int, int] | None) -> tuple[int, int, int, int] | None:
+        """The window as four ints, or None for the whole sensor (SettingError if outside it)."""
+        if window is None:
+            return None
+        try:
+            x0, x1, y0, y1 = (int(v) for v in window)
+        except (TypeError, ValueError):
+            raise SettingError(f"window must be (x0, x1, y0, y1), got {window!r}") from None
+        if not (0 <= x0 < x1 <= self.width and 0 <= y0 < y1 <= self.height):
+            raise SettingError(
+                f"window x {x0}..{x1}, y {y0}..{y1} is not inside the {self.width}x{self.height} sensor"
+            )
+        if (x0, x1, y0, y1) == (0, self.width, 0, self.height):
+            return None
+        return (x0, x1, y0, y1)
+
+    def _shape(self, cut: tuple[int, int, int, int] | None) -> tuple[int, int]:
+        return (self.height, self.width) if cut is None else (cut[3] - cut[2], cut[1] - cut[0])
+
+    def _parts(self, cut: tuple[int, int, int, int] | None) -> tuple[SceneReturns, FixedPattern]:
+        """The scene's returns and the fixed pattern of the window's pixels (cached)."""
+        if cut is None:
+            return self._returns, self.fixed_pattern
+        parts = self._windows.get(cut)
+        if parts is None:
+            if len(self._windows) >= 8:
+                self._windows.clear()
+            parts = self._windows[cut] = (self._returns.crop(cut), self.fixed_pattern.crop(cut))
+        return parts
+
     def _phasor_scale(self, integration_time_us: float) -> float:
         s = self.settings
         return s.signal_rate_e_per_s * integration_time_us * 1e-6 * s.modulation_depth**2 / s.gain_e_per_count
 
     def _mean_electrons(
-        self, frequency_hz: float, integration_time_us: float, n_buckets: int, **where: float | None
+        self,
+        frequency_hz: float,
+        integration_time_us: float,
+        n_buckets: int,
+        *,
+        returns: SceneReturns | None = None,
+        pattern: FixedPattern | None = None,
+        **where: float | None,
     ) -> np.ndarray:
-        """(N, H*W) float64 mean photo-electrons; ``where``: time_s, phase_shift_rad, temperature_c."""
+        """(N, P) float64 mean photo-electrons of ``returns`` (default: every pixel);
+        ``where``: time_s, phase_shift_rad, temperature_c."""
         return mean_electrons(
-            self._returns,
+            self._returns if returns is None else returns,
             settings=self.settings,
             response=self.response,
             waveform=self.waveform,
-            pattern=self.fixed_pattern,
+            pattern=self.fixed_pattern if pattern is None else pattern,
             frequency_hz=frequency_hz,
             integration_time_us=integration_time_us,
             n_buckets=n_buckets,

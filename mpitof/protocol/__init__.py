@@ -11,11 +11,15 @@ the bytes on the wire, documented in ``docs/protocol.md``.
 - :mod:`.variable`: the variable-length payloads (READ_CHUNK and ERROR replies);
 - :mod:`.chunks`: cutting a frame into chunks and reassembling it;
 - :mod:`.sampling`: the phase-step and bucket-count arithmetic of protocol 1.1.
+
+Protocol 1.2's readout window is two registers (:func:`pack_span`) and the
+frame header's window (:attr:`FrameHeader.window`).
 """
 
 from mpitof.protocol.chunks import FrameAssembler, chunk_bounds, chunk_count, split_frame
 from mpitof.protocol.codes import (
     MINOR_1_REGISTERS,
+    MINOR_2_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     REPLY_BIT,
@@ -29,7 +33,9 @@ from mpitof.protocol.codes import (
     PacketType,
     Register,
     StatusFlag,
+    pack_span,
     reply_type,
+    unpack_span,
 )
 from mpitof.protocol.framing import (
     HEADER_SIZE,
@@ -98,6 +104,7 @@ __all__ = [
     "MAX_SEQ",
     "MAX_STATUS_WAIT_US",
     "MINOR_1_REGISTERS",
+    "MINOR_2_REGISTERS",
     "PHASE_STEPS_PER_VCO_PERIOD",
     "PROTOCOL_MINOR_VERSION",
     "PROTOCOL_VERSION",
@@ -131,9 +138,11 @@ __all__ = [
     "crc16_ccitt",
     "crc32",
     "encode_packet",
+    "pack_span",
     "parse_header",
     "phase_shift_rad",
     "reply_type",
     "split_frame",
     "steps_per_period",
+    "unpack_span",
 ]

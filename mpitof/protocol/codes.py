@@ -13,8 +13,9 @@ import enum
 PROTOCOL_VERSION = 1
 #: Minor protocol version, reported by IDENTIFY.  Minor versions only add things a
 #: host of the same major version may ignore.  1.1 added the phase shift
-#: (PHASE_SHIFT_STEPS, PHASE_STEPS_PER_PERIOD) and N-bucket sampling (BUCKETS).
-PROTOCOL_MINOR_VERSION = 1
+#: (PHASE_SHIFT_STEPS, PHASE_STEPS_PER_PERIOD) and N-bucket sampling (BUCKETS);
+#: 1.2 the readout window (WINDOW_X, WINDOW_Y).
+PROTOCOL_MINOR_VERSION = 2
 
 #: Bit set in a packet type to mark the reply to the request of the same low bits.
 REPLY_BIT = 0x80
@@ -139,6 +140,8 @@ class BoardFlag(enum.IntFlag):
     """The board has PHASE_SHIFT_STEPS and PHASE_STEPS_PER_PERIOD (protocol 1.1)."""
     BUCKETS = 0x0004
     """The board has the BUCKETS register; IDENTIFY's ``bucket_counts`` lists what it takes (1.1)."""
+    WINDOW = 0x0008
+    """The board reads out a window of the sensor (WINDOW_X, WINDOW_Y; protocol 1.2)."""
 
 
 class Register(enum.IntEnum):
@@ -161,6 +164,8 @@ class Register(enum.IntEnum):
     PHASE_STEPS_PER_PERIOD = 0x0025
     INTEGRATION_CYCLES = 0x0030
     BUCKETS = 0x0031
+    WINDOW_X = 0x0032
+    WINDOW_Y = 0x0033
     SCRATCH = 0x0040
 
 
@@ -172,12 +177,26 @@ WRITABLE_REGISTERS = frozenset(
         Register.PHASE_SHIFT_STEPS,
         Register.INTEGRATION_CYCLES,
         Register.BUCKETS,
+        Register.WINDOW_X,
+        Register.WINDOW_Y,
         Register.SCRATCH,
     }
 )
 
 #: Registers that protocol 1.1 added (a 1.0 board answers BAD_ADDRESS to them).
 MINOR_1_REGISTERS = frozenset({Register.PHASE_SHIFT_STEPS, Register.PHASE_STEPS_PER_PERIOD, Register.BUCKETS})
+#: Registers that protocol 1.2 added (a 1.0 or 1.1 board answers BAD_ADDRESS to them).
+MINOR_2_REGISTERS = frozenset({Register.WINDOW_X, Register.WINDOW_Y})
+
+
+def pack_span(start: int, stop: int) -> int:
+    """A WINDOW_X or WINDOW_Y value: the half-open span ``start..stop``, ``start | stop << 16``."""
+    return (int(start) & 0xFFFF) | (int(stop) & 0xFFFF) << 16
+
+
+def unpack_span(value: int) -> tuple[int, int]:
+    """``(start, stop)`` of a WINDOW_X or WINDOW_Y value."""
+    return int(value) & 0xFFFF, int(value) >> 16 & 0xFFFF
 
 
 class Control(enum.IntFlag):

@@ -310,8 +310,9 @@ class FrameHeader(_Fixed):
 
     The frame's data is ``buckets * height * width`` samples of ``bytes_per_sample``
     bytes, little-endian unsigned, bucket-major then row-major: sample ``(q, y, x)``
-    starts at byte ``bytes_per_sample * ((q * height + y) * width + x)``.  The last
-    field has a default (0, no shift), so that 1.0 code building headers still works.
+    starts at byte ``bytes_per_sample * ((q * height + y) * width + x)``, ``(y, x)``
+    counted from the window's corner.  The last fields have defaults (no shift, the
+    whole sensor), so that 1.0 code building headers still works.
     """
 
     _STRUCT: ClassVar[struct.Struct] = struct.Struct("<IIHHIIIdIiQdHHBBH")
@@ -351,6 +352,38 @@ class FrameHeader(_Fixed):
     phase_shift_steps: int = 0
     """Phase shift of the exposure, PLL steps of ``2 pi / (8 C)`` (0: none; reserved
     in 1.0)."""
+    window: tuple[int, int, int, int] | None = None
+    """Readout window of the frame, ``(x0, x1, y0, y1)`` in sensor pixels, half-open
+    (protocol 1.2): bytes 64-71 of the reply, sent only for a frame read out through
+    a window smaller than the sensor.  None: the whole sensor (a 64-byte reply)."""
+
+    #: The four u16 of the window that follow the 64 bytes of 1.1.
+    _WINDOW: ClassVar[struct.Struct] = struct.Struct("<HHHH")
+
+    def pack(self) -> bytes:
+        values = [getattr(self, f.name) for f in fields(self)][:-1]
+        try:
+            base = self._STRUCT.pack(*values)
+            return base if self.window is None else base + self._WINDOW.pack(*self.window)
+        except (struct.error, TypeError) as exc:
+            raise ProtocolError(f"cannot encode FrameHeader{tuple(values)} window {self.window}: {exc}") from exc
+
+    @classmethod
+    def unpack(cls, payload: bytes | bytearray | memoryview) -> Self:
+        size = cls._STRUCT.size
+        if len(payload) not in (size, size + cls._WINDOW.size):
+            raise ProtocolError(
+                f"FrameHeader payload must be {size} bytes ({size + cls._WINDOW.size} with a window), "
+                f"got {len(payload)}"
+            )
+        values = cls._STRUCT.unpack(payload[:size])
+        window = cls._WINDOW.unpack(payload[size:]) if len(payload) > size else None
+        return cls(*values, window=window)
+
+    @classmethod
+    def size(cls) -> int:
+        """The payload size without a window, bytes (72 with one)."""
+        return cls._STRUCT.size
 
 
 @dataclass(frozen=True, slots=True)
