@@ -35,6 +35,8 @@ def plot_components(
     amplitude: np.ndarray,
     count: np.ndarray,
     out: str | Path,
+    *,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> list[Path]:
     """Depth and amplitude maps of every path (paper Fig. 3) and the path count.
 
@@ -50,6 +52,9 @@ def plot_components(
         A directory (created if needed), which receives ``components.png`` and
         ``count.png``; or a file name ending in ``.png`` for the component figure
         alone.
+    roi : (int, int, int, int), optional
+        The readout window ``(x0, x1, y0, y1)`` the maps cover: the figures say
+        so in their title, in sensor pixels.
 
     Returns
     -------
@@ -82,19 +87,21 @@ def plot_components(
     fig = Figure(figsize=(7.0, 2.3 * k_count + 0.4))
     axes = fig.subplots(k_count, 2, squeeze=False)
     for k in range(k_count):
-        _map(fig, axes[k, 0], depth[:, :, k], 0.0, max(d_max, 1e-9), "viridis", "m")
+        _map(fig, axes[k, 0], depth[:, :, k], 0.0, max(d_max, 1e-9), "viridis", "m", roi)
         axes[k, 0].set_title(f"path {k + 1}: depth")
-        _map(fig, axes[k, 1], amp[:, :, k], 0.0, max(a_max, 1e-12), "gray", "a.u.")
+        _map(fig, axes[k, 1], amp[:, :, k], 0.0, max(a_max, 1e-12), "gray", "a.u.", roi)
         axes[k, 1].set_title(f"path {k + 1}: amplitude")
+    _window_title(fig, roi)
     fig.tight_layout()
     paths = [target if single else target / "components.png"]
     _save(fig, paths[0])
     if not single:
         fig = Figure(figsize=(4.0, 3.0))
         ax = fig.subplots()
-        img = ax.imshow(count, cmap="magma", vmin=0, vmax=max(k_count, 1), interpolation="nearest")
+        img = ax.imshow(count, cmap="magma", vmin=0, vmax=max(k_count, 1), interpolation="nearest",
+                        extent=_extent(roi))
         fig.colorbar(img, ax=ax, ticks=range(k_count + 1), label="paths")
-        ax.set_title("paths per pixel")
+        ax.set_title("paths per pixel" if roi is None else f"paths per pixel, {_window_text(roi)}", fontsize=9)
         ax.set_axis_off()
         fig.tight_layout()
         paths.append(target / "count.png")
@@ -106,6 +113,8 @@ def plot_mixed(
     z_at_one_frequency: np.ndarray,
     frequency_hz: float,
     path: str | Path,
+    *,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> Path:
     """Depth and amplitude as one frequency measures them (paper Fig. 2, right).
 
@@ -117,6 +126,9 @@ def plot_mixed(
         That frequency, Hz (> 0).
     path : str or Path
         PNG file to write.
+    roi : (int, int, int, int), optional
+        The readout window ``(x0, x1, y0, y1)`` that ``z`` covers (named in the
+        title, in sensor pixels).
 
     Returns
     -------
@@ -145,10 +157,11 @@ def plot_mixed(
         lo, hi = 0.0, SPEED_OF_LIGHT_M_S / (2.0 * frequency_hz)
     if hi - lo < 1e-3:
         lo, hi = lo - 0.5, hi + 0.5
-    _map(fig, axes[0], depth, lo, hi, "viridis", "m")
+    _map(fig, axes[0], depth, lo, hi, "viridis", "m", roi)
     axes[0].set_title(f"depth at {frequency_hz / 1e6:.4g} MHz")
-    _map(fig, axes[1], amp, 0.0, float(np.percentile(amp, 99.5)) or 1.0, "gray", "counts")
+    _map(fig, axes[1], amp, 0.0, float(np.percentile(amp, 99.5)) or 1.0, "gray", "counts", roi)
     axes[1].set_title("amplitude")
+    _window_title(fig, roi)
     fig.tight_layout()
     out = Path(path)
     _save(fig, out)
@@ -232,9 +245,31 @@ def plot_histogram(
     return out
 
 
-def _map(fig: Figure, ax, data: np.ndarray, vmin: float, vmax: float, cmap: str, unit: str) -> None:
+def _window_text(roi: tuple[int, int, int, int]) -> str:
+    x0, x1, y0, y1 = roi
+    return f"sensor window x {x0}:{x1}, y {y0}:{y1}"
+
+
+def _window_title(fig: Figure, roi: tuple[int, int, int, int] | None) -> None:
+    """Name the readout window a figure's maps cover, in sensor pixels."""
+    if roi is not None:
+        fig.suptitle(_window_text(roi), fontsize=9)
+
+
+def _extent(roi: tuple[int, int, int, int] | None) -> tuple[float, float, float, float] | None:
+    """imshow's extent that puts each pixel at its sensor coordinates."""
+    if roi is None:
+        return None
+    x0, x1, y0, y1 = roi
+    return (x0 - 0.5, x1 - 0.5, y1 - 0.5, y0 - 0.5)
+
+
+def _map(
+    fig: Figure, ax, data: np.ndarray, vmin: float, vmax: float, cmap: str, unit: str,
+    roi: tuple[int, int, int, int] | None = None,
+) -> None:
     img = ax.imshow(np.ma.masked_invalid(data), cmap=cmap, vmin=vmin, vmax=vmax,
-                    interpolation="nearest")
+                    interpolation="nearest", extent=_extent(roi))
     fig.colorbar(img, ax=ax, label=unit, fraction=0.046, pad=0.04)
     ax.set_axis_off()
 

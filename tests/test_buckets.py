@@ -216,7 +216,7 @@ def test_an_8_bucket_file_round_trips_capture_solve_inspect(tmp_path):
     assert shown.returncode == 0, shown.stderr
     info = json.loads(shown.stdout)
     assert (info["buckets"], info["shape"], info["phase_shift_steps"]) == (8, [9, 8, 120, 160], [2])
-    assert info["file_format"] == "1.1" and "decomposition" in info
+    assert info["file_format"] == "1.2" and "decomposition" in info
     text = _mpitof("inspect", str(path)).stdout
     assert "buckets:     8 per frame (file format 1.1)" in text and "phase shift: 2 PLL steps" in text
 

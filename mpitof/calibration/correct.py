@@ -65,6 +65,10 @@ class CalibratedSweep:
         (:func:`~mpitof.calibration.apply.calibration_attributes` plus
         ``calibration_harmonics``, ``calibration_pixel_maps`` and
         ``calibration_thermal_offset_m``).
+    gain : (H, W) float64 ndarray or None
+        The gain map applied to ``z``, cropped to the sweep's window (None when
+        the pixel maps were not applied): the raw phasor noise in ``z`` is
+        divided by it.
     """
 
     z: np.ndarray
@@ -75,6 +79,7 @@ class CalibratedSweep:
     thermal_offset_m: float
     temperature_c: float
     attributes: dict[str, Any]
+    gain: np.ndarray | None = None
 
     @property
     def z_calibrated(self) -> np.ndarray:
@@ -101,7 +106,9 @@ def prepare(
         A :class:`~mpitof.capture.reader.Sweep`, or anything with its attributes
         (or keys): ``raw`` (F, N, H, W) counts, ``frequency_index`` (F,),
         ``frequency_hz`` (F,), ``temperature_c`` (F,) and ``metadata`` (its
-        ``device`` record names the board).
+        ``device`` record names the board); optionally ``roi``, the readout
+        window ``(x0, x1, y0, y1)`` its frames cover, to which the
+        calibration's full-sensor pixel maps are cropped.
     calibration : Calibration
     harmonics : bool, optional
         True: harmonic correction is required (refused without harmonic data);
@@ -119,10 +126,12 @@ def prepare(
         If the calibration is from another board or does not cover the sweep's
         frequencies (:func:`~mpitof.calibration.apply.response_for_sweep`), if
         harmonic correction or maps are required and the calibration has none, if
-        its maps do not have the frames' shape, or if it was made with another
-        number of buckets.  One line, naming the fix.
+        its maps do not have the frames' shape (or, for a windowed sweep, do not
+        contain its window), or if it was made with another number of buckets.
+        One line, naming the fix.
     """
     raw, index, hz, temperature, metadata = _unpack(sweep)
+    roi = sweep.get("roi") if isinstance(sweep, dict) else getattr(sweep, "roi", None)
     response = response_for_sweep(calibration, frequency_index=index, frequency_hz=hz, metadata=metadata)
     label = str(calibration.path) if calibration.path else f"calibration {calibration.calibration_id}"
     height, width = raw.shape[2], raw.shape[3]
@@ -138,11 +147,14 @@ def prepare(
         chosen = _fold(calibration.harmonics, rows, n_buckets, label)
     use_maps = calibration.pixel_maps is not None if pixel_maps is None else bool(pixel_maps)
     z = bucket_phasors(raw)  # (F, H, W)
+    gain: np.ndarray | None = None
     depth_offset = np.zeros((height, width))
     if use_maps:
         maps = calibration.pixel_maps
         if maps is None:
             raise CalibrationError(f"{label} has no pixel maps (made without phase steps); {_FIX}")
+        if roi is not None and maps.shape != (height, width):
+            maps = _crop(maps, roi, label)
         if maps.shape != (height, width):
             raise CalibrationError(
                 f"{label} has pixel maps of {maps.shape[1]}x{maps.shape[0]} pixels but the sweep's frames "
@@ -156,6 +168,7 @@ def prepare(
         level = raw.astype(np.float64).mean(axis=1)
         z = (z - maps.leak(level)) / maps.gain
         depth_offset = depth_offset + maps.delay_m
+        gain = np.asarray(maps.gain, dtype=np.float64)
     finite = temperature[np.isfinite(temperature)]
     sweep_t = float(np.median(finite)) if finite.size else math.nan
     thermal = 0.0
@@ -177,7 +190,20 @@ def prepare(
         thermal_offset_m=float(thermal),
         temperature_c=sweep_t,
         attributes=attributes,
+        gain=gain,
     )
+
+
+def _crop(maps: Any, roi: Any, label: str) -> Any:
+    """The full-sensor pixel maps cut to a sweep's readout window ``(x0, x1, y0, y1)``."""
+    x0, x1, y0, y1 = (int(v) for v in roi)
+    try:
+        return maps.crop((x0, x1, y0, y1))
+    except ValueError:
+        raise CalibrationError(
+            f"{label} has pixel maps of {maps.shape[1]}x{maps.shape[0]} pixels, which do not contain the "
+            f"sweep's window x {x0}:{x1}, y {y0}:{y1}; calibrate at the full sensor size"
+        ) from None
 
 
 def _fold(measured: Harmonics, rows: np.ndarray, n_buckets: int, label: str) -> Harmonics:

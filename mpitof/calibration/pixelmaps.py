@@ -89,6 +89,20 @@ class PixelMaps:
         """(H, W)."""
         return int(self.delay_m.shape[0]), int(self.delay_m.shape[1])
 
+    def crop(self, roi: tuple[int, int, int, int]) -> PixelMaps:
+        """The maps of the pixels ``x0 <= x < x1``, ``y0 <= y < y1`` of ``roi = (x0, x1, y0, y1)``.
+
+        Raises
+        ------
+        ValueError
+            If the window is not inside the maps.
+        """
+        x0, x1, y0, y1 = (int(v) for v in roi)
+        height, width = self.shape
+        if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+            raise ValueError(f"window x {x0}:{x1}, y {y0}:{y1} is not inside maps of {width}x{height} pixels")
+        return PixelMaps(*(np.asarray(getattr(self, name))[y0:y1, x0:x1] for name in self.FIELDS))
+
     def leak(self, dc_counts: np.ndarray) -> np.ndarray:
         """(..., H, W) complex leak for pixel levels ``dc_counts`` (..., H, W)."""
         return self.dark_phasor + self.leak_coefficient * (dc_counts - self.offset_counts)

@@ -94,11 +94,14 @@ def build_layout(
     config: dict[str, Any],
     compression_level: int,
     phase_shift_steps: int = 0,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> None:
     """Create every group, dataset and attribute of a new sweep in ``h5``, at full size.
 
     ``shape`` is (buckets, height, width) of one frame; ``phase_shift_steps`` the
-    shift the sweep was planned with (each slot records its own).
+    shift the sweep was planned with (each slot records its own); ``roi`` the
+    readout window ``(x0, x1, y0, y1)`` the frames cover (``/entry@roi``, and the
+    ``x`` and ``y`` axes in sensor pixels), None for the whole sensor.
     """
     n_freq = int(indices.size)
     h5.attrs["NX_class"] = "NXroot"
@@ -116,6 +119,8 @@ def build_layout(
     entry.attrs["file_format_minor"] = FILE_FORMAT_MINOR_VERSION
     entry.attrs["buckets"] = int(shape[0])
     entry.attrs["planned_phase_shift_steps"] = int(phase_shift_steps)
+    if roi is not None:
+        entry.attrs["roi"] = np.asarray(roi, dtype=np.int32)
     entry.attrs["config"] = json_attr(config)
     entry.attrs["device"] = json_attr(device)
     entry.attrs["devices"] = json_attr([device])
@@ -150,8 +155,9 @@ def build_layout(
     for name, (dtype, fill) in FRAME_FIELDS.items():
         ds = sweep.create_dataset(name, shape=(n_freq,), dtype=dtype, fillvalue=fill, chunks=(n_freq,))
         ds.attrs["units"] = FRAME_UNITS.get(name, "")
-    for axis, size in (("bucket", shape[0]), ("y", shape[1]), ("x", shape[2])):
-        sweep.create_dataset(axis, data=np.arange(size, dtype=np.int32))
+    x0, y0 = (0, 0) if roi is None else (int(roi[0]), int(roi[2]))
+    for axis, start, size in (("bucket", 0, shape[0]), ("y", y0, shape[1]), ("x", x0, shape[2])):
+        sweep.create_dataset(axis, data=np.arange(start, start + size, dtype=np.int32))
 
     # NeXus view of the raw frames, so that silx view / h5web show a picture.
     frames = entry.create_group("raw_frames")

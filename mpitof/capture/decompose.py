@@ -130,7 +130,9 @@ def solver_inputs(
     calibration : Calibration or (F,) array_like of complex, optional
         A loaded :class:`~mpitof.calibration.Calibration` (checked against the sweep
         and applied whole: leak, gain and delay maps, thermal drift, h(f),
-        harmonics), or a bare response ``h(f)`` in the sweep's frequency order.
+        harmonics; its full-sensor pixel maps are cropped to the window of a sweep
+        captured through one, :attr:`Sweep.roi <mpitof.capture.reader.Sweep.roi>`),
+        or a bare response ``h(f)`` in the sweep's frequency order.
     harmonics : {"auto", "on", "off"}
         Harmonic atoms: ``auto`` uses them when the calibration measured them,
         ``on`` requires them (a calibration without them is refused), ``off``
@@ -177,8 +179,8 @@ def solver_inputs(
 
     prepared = prepare(sweep, calibration, harmonics={"auto": None, "on": True, "off": False}[harmonics])
     scale: Any = 1.0
-    if prepared.attributes.get("calibration_pixel_maps") and calibration.pixel_maps is not None:
-        scale = 1.0 / np.asarray(calibration.pixel_maps.gain, dtype=np.float64)
+    if prepared.gain is not None:  # the gain map as applied: cropped to a windowed sweep's pixels
+        scale = 1.0 / prepared.gain
     attributes = dict(prepared.attributes)
     return SolverInputs(
         prepared.z, prepared.response, prepared.harmonics, model, scale, prepared.depth_offset_m, attributes

@@ -16,6 +16,7 @@ import numpy as np
 
 from mpitof.capture.fileformat import STATUS_COMPLETE
 from mpitof.capture.layout import open_sweep_file
+from mpitof.capture.sampling import file_roi_of
 from mpitof.capture.swmr import hdf5_reason
 from mpitof.capture.validate import DECOMPOSITION_ARRAYS
 from mpitof.errors import DamagedSweepFile
@@ -51,6 +52,10 @@ class Sweep:
         Phase shift of each frame, PLL steps (0 for a file from before format 1.1).
     phase_shift_rad : (F,) float64 ndarray
         The same as a phase of the fundamental at the frame's frequency, radians.
+    roi : (int, int, int, int) or None
+        The readout window ``(x0, x1, y0, y1)`` in sensor pixels, half-open, that
+        ``raw``'s (H, W) cover (``/entry@roi``); None: the whole sensor (a file
+        without ``@roi``, from before format 1.2 or captured without a window).
     """
 
     raw: np.ndarray
@@ -65,6 +70,7 @@ class Sweep:
     decomposition: dict[str, np.ndarray] | None = None
     phase_shift_steps: np.ndarray | None = None
     phase_shift_rad: np.ndarray | None = None
+    roi: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
         n = int(self.raw.shape[0])
@@ -77,6 +83,11 @@ class Sweep:
     def buckets(self) -> int:
         """Buckets per frame, N."""
         return int(self.raw.shape[1])
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        """(x0, y0): the sensor pixel of ``raw[..., 0, 0]`` ((0, 0) for the whole sensor)."""
+        return (0, 0) if self.roi is None else (int(self.roi[0]), int(self.roi[2]))
 
     @property
     def status(self) -> str:
@@ -179,4 +190,5 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         decomposition=decomposition,
         phase_shift_steps=col("phase_shift_steps", "i4"),
         phase_shift_rad=col("phase_shift_rad", "f8"),
+        roi=file_roi_of(entry.attrs),
     )

@@ -2,9 +2,10 @@
 
 Owns :func:`prepare_sampling`, which sets both on the camera and checks that the
 phase shift is within the PLL's reach at every frequency of the plan, before a
-file is created or a frame captured, and :func:`sampling_of`, what the camera
+file is created or a frame captured, :func:`sampling_of`, what the camera
 samples now (a camera without the protocol 1.1 settings samples 4 buckets,
-unshifted).
+unshifted), and :func:`roi_of` and :func:`file_roi_of`, the readout window
+(protocol 1.2) of a camera and of a sweep file.
 """
 
 from __future__ import annotations
@@ -20,6 +21,20 @@ def sampling_of(camera: Any) -> tuple[int, int]:
     info = getattr(camera, "info", None)
     buckets = getattr(camera, "buckets", getattr(info, "buckets", 4))
     return int(buckets), int(getattr(camera, "phase_shift_steps", 0))
+
+
+def roi_of(camera: Any) -> tuple[int, int, int, int] | None:
+    """The readout window the camera is set to, ``(x0, x1, y0, y1)``; None: the whole sensor."""
+    roi = getattr(camera, "roi", None)
+    return None if roi is None else (int(roi[0]), int(roi[1]), int(roi[2]), int(roi[3]))
+
+
+def file_roi_of(attrs: Any) -> tuple[int, int, int, int] | None:
+    """The readout window a sweep file's ``/entry`` attributes record (``@roi``); None: the whole sensor."""
+    if "roi" not in attrs:
+        return None
+    values = [int(v) for v in attrs["roi"]]
+    return (values[0], values[1], values[2], values[3])
 
 
 def prepare_sampling(

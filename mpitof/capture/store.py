@@ -145,6 +145,7 @@ class SweepWriter:
         config: dict[str, Any],
         compression_level: int = 4,
         phase_shift_steps: int = 0,
+        roi: tuple[int, int, int, int] | None = None,
     ) -> "SweepWriter":
         """Create a new sweep file and return its writer.
 
@@ -160,6 +161,9 @@ class SweepWriter:
             Frame geometry; raw frames are (buckets, height, width) uint16.
         phase_shift_steps : int
             The phase shift the sweep is planned with, PLL steps (``@planned_phase_shift_steps``).
+        roi : (int, int, int, int), optional
+            The readout window ``(x0, x1, y0, y1)`` the frames cover (``@roi``);
+            its size must be ``width`` x ``height``.  None: the whole sensor.
         source : {"emulator", "hardware"}
             Where the frames come from.
         device, config : dict
@@ -187,6 +191,8 @@ class SweepWriter:
         indices = np.asarray(list(frequency_indices), dtype=np.int32)
         if indices.ndim != 1 or indices.size == 0:
             raise ValueError("frequency_indices must be a non-empty sequence")
+        if roi is not None and (roi[1] - roi[0], roi[3] - roi[2]) != (int(width), int(height)):
+            raise ValueError(f"roi {roi} is not {width} x {height} pixels")
         if path.parent.exists() and not os.access(path.parent, os.W_OK):
             raise StorageError(f"cannot create {path}: directory {path.parent} is not writable")
         lock = SweepLock.acquire(path, action="create")
@@ -201,6 +207,7 @@ class SweepWriter:
                 config=config,
                 compression_level=compression_level,
                 phase_shift_steps=int(phase_shift_steps),
+                roi=None if roi is None else tuple(int(v) for v in roi),  # type: ignore[arg-type]
             ))
             return cls(path, h5, indices, lock, 0)
         except BaseException:

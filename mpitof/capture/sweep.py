@@ -23,7 +23,7 @@ import numpy as np
 from mpitof.capture.fileformat import STATUS_ABORTED, STATUS_COMPLETE, STATUS_IN_PROGRESS
 from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.reader import Sweep, load_sweep
-from mpitof.capture.sampling import prepare_sampling, sampling_of
+from mpitof.capture.sampling import file_roi_of, prepare_sampling, roi_of, sampling_of
 from mpitof.capture.store import SweepWriter
 from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
 
@@ -69,6 +69,7 @@ def _frames_to_sweep(frames: list[Any], metadata: dict[str, Any], path: Path | N
         raw = np.stack([np.asarray(f.buckets) for f in frames])
     else:
         raw = np.zeros((0, 4, 0, 0), dtype=np.uint16)
+    roi = getattr(frames[0], "roi", None) if frames else None
 
     def col(attr: str, dtype: str) -> np.ndarray:
         return np.array([getattr(f, attr) for f in frames], dtype=dtype)
@@ -85,6 +86,7 @@ def _frames_to_sweep(frames: list[Any], metadata: dict[str, Any], path: Path | N
         path=path,
         phase_shift_steps=np.array([getattr(f, "phase_shift_steps", 0) for f in frames], dtype="i4"),
         phase_shift_rad=np.array([getattr(f, "phase_shift_rad", 0.0) for f in frames], dtype="f8"),
+        roi=None if roi is None else tuple(int(v) for v in roi),  # type: ignore[arg-type]
     )
 
 
@@ -134,8 +136,9 @@ def open_sweep_writer(
 ) -> SweepWriter:
     """Check a plan against the board, then create its sweep file.
 
-    Its frames have the bucket count the camera samples now, and it records the
-    camera's phase shift as planned.
+    Its frames have the bucket count the camera samples now and the size of its
+    readout window (:attr:`Camera.roi <mpitof.driver.Camera.roi>`, recorded as
+    ``/entry@roi``), and it records the camera's phase shift as planned.
 
     Raises
     ------
@@ -149,12 +152,15 @@ def open_sweep_writer(
     device = _device_metadata(camera)
     info = camera.info
     buckets, steps = sampling_of(camera)
+    roi = roi_of(camera)
+    height, width = (int(info.height), int(info.width)) if roi is None else (roi[3] - roi[2], roi[1] - roi[0])
     return SweepWriter.create(
         path,
         frequency_indices=indices,
         integration_time_us=integration_time_us,
-        height=int(info.height),
-        width=int(info.width),
+        height=height,
+        width=width,
+        roi=roi,
         buckets=buckets,
         source=_source(device),
         device=device,
@@ -170,8 +176,9 @@ def reopen_sweep_writer(
 
     The writer holds the file's lock until it is finished or closed.  The camera's
     device is added to the file's ``@devices`` and recorded for each slot it
-    captures.  The camera is set to the file's bucket count and planned phase
-    shift first (a file from before format 1.1: 4 buckets, unshifted).
+    captures.  The camera is set to the file's bucket count, planned phase shift
+    and readout window first (a file from before format 1.1: 4 buckets, unshifted;
+    without ``@roi``: the whole sensor).
 
     Returns
     -------
@@ -192,8 +199,8 @@ def reopen_sweep_writer(
         camera does not sample.
     SettingError
         If its missing frequencies are outside the board's limits, or the board
-        cannot sample the file's bucket count or phase shift (the file is then
-        marked ``aborted``, its frames kept).
+        cannot sample the file's bucket count, phase shift or window (the file is
+        then marked ``aborted``, its frames kept).
     """
     path = Path(path)
     with open_sweep_file(path) as h5:
@@ -202,6 +209,7 @@ def reopen_sweep_writer(
         source = str(entry.attrs.get("source", ""))
         buckets = int(h5["entry/sweep/raw"].shape[1])
         steps = int(entry.attrs.get("planned_phase_shift_steps", 0))
+        file_roi = file_roi_of(entry.attrs)
     device = _device_metadata(camera)
     now_source = _source(device)
     if now_source != source:
@@ -215,6 +223,8 @@ def reopen_sweep_writer(
         try:
             check_plan(camera, missing, integration)
             now = prepare_sampling(camera, missing, buckets, steps)
+            if file_roi is not None or roi_of(camera) is not None:
+                camera.set_roi(file_roi)
             if now[0] != buckets:
                 raise StorageError(
                     f"{path} holds {buckets}-bucket frames, but the camera samples {now[0]}; "
@@ -238,6 +248,7 @@ def run_sweep(
     stop: threading.Event | None = None,
     buckets: int | None = None,
     phase_shift_steps: int | None = None,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> Sweep:
     """Capture one frame per frequency index, writing each to disk as it arrives.
 
@@ -270,6 +281,12 @@ def run_sweep(
         Phase shift at every frequency, PLL steps (:meth:`Camera.set_phase_shift
         <mpitof.driver.Camera.set_phase_shift>`); default: as the camera is set.
         Each frame records its steps and radians.
+    roi : (int, int, int, int), optional
+        Read out only the window ``(x0, x1, y0, y1)`` of the sensor, in sensor
+        pixels, half-open (:meth:`Camera.set_roi <mpitof.driver.Camera.set_roi>`,
+        protocol 1.2): raw is then (F, N, y1 - y0, x1 - x0) and the file records
+        the window as ``/entry@roi``.  Default: as the camera is set (the whole
+        sensor unless ``set_roi`` was called).
 
     Returns
     -------
@@ -281,8 +298,9 @@ def run_sweep(
     ------
     SettingError
         If the plan is outside the board's limits, the board does not sample
-        ``buckets``, or the phase shift is beyond the PLL's reach at a frequency
-        of the plan (all checked before capturing, in one line each).
+        ``buckets``, the phase shift is beyond the PLL's reach at a frequency of
+        the plan, or the window is empty, outside the sensor or needs a newer
+        firmware (all checked before capturing, in one line each).
     CaptureInterrupted
         If ``stop`` was set; the file keeps every frame captured and is ``aborted``.
     DeviceError, StorageError
@@ -291,6 +309,8 @@ def run_sweep(
     """
     indices = [int(n) for n in frequencies]
     check_plan(camera, indices, integration_time_us)
+    if roi is not None:
+        camera.set_roi(roi)
     if buckets is not None or phase_shift_steps is not None:
         prepare_sampling(camera, indices, buckets, phase_shift_steps)
     device = _device_metadata(camera)
@@ -378,6 +398,7 @@ def camera_sweep(
     config: dict[str, Any] | None = None,
     buckets: int | None = None,
     phase_shift_steps: int | None = None,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> Sweep:
     """The body of :meth:`Camera.sweep <mpitof.driver.Camera.sweep>`.
 
@@ -394,6 +415,8 @@ def camera_sweep(
         Called with a :class:`SweepProgress` after each frame.
     buckets, phase_shift_steps : int, optional
         As :func:`run_sweep` takes them.
+    roi : (int, int, int, int), optional
+        The readout window ``(x0, x1, y0, y1)``, as :func:`run_sweep` takes it.
     """
     from mpitof.config import parse_frequencies
     from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
@@ -410,5 +433,5 @@ def camera_sweep(
     t_us = DEFAULT_INTEGRATION_TIME_US if integration_time_us is None else float(integration_time_us)
     return run_sweep(
         camera, indices, t_us, path=path, progress=progress, stop=stop, config=config,
-        buckets=buckets, phase_shift_steps=phase_shift_steps,
+        buckets=buckets, phase_shift_steps=phase_shift_steps, roi=roi,
     )

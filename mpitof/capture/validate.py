@@ -170,6 +170,8 @@ def check_layout(h5: h5py.File, path: Path, *, repairable: bool = False) -> None
     n_slots, height, width = _check_raw(raw, path)
     if "buckets" in entry.attrs and _number_attr(entry.attrs, "buckets", "/entry", path) != raw.shape[1]:
         raise _invalid(path, f"/entry@buckets is {_shown(entry.attrs['buckets'])}, but raw has {raw.shape[1]}")
+    if "roi" in entry.attrs:
+        _check_roi(entry.attrs["roi"], path, height, width)
     vectors = {name: _dataset(sweep, name, path) for name in SLOT_VECTORS}
     for name in OPTIONAL_SLOT_VECTORS:
         if sweep.get(name, getlink=True) is not None:
@@ -204,6 +206,21 @@ def check_layout(h5: h5py.File, path: Path, *, repairable: bool = False) -> None
     if entry.get("decomposition", getlink=True) is not None:
         _check_decomposition(_group(entry, "decomposition", path), path, n_slots, height, width)
     _check_links(h5, path)
+
+
+def _check_roi(value: Any, path: Path, height: int, width: int) -> None:
+    """``/entry@roi``: four integers x0 < x1, y0 < y1 within the sensor, the size of raw's frames."""
+    roi = np.asarray(value)
+    if roi.shape != (4,) or roi.dtype.kind not in "iu":
+        raise _invalid(path, f"/entry@roi is {_shown(value)}, not 4 integers (x0, x1, y0, y1)")
+    x0, x1, y0, y1 = (int(v) for v in roi)
+    if not (0 <= x0 < x1 <= SENSOR_WIDTH and 0 <= y0 < y1 <= SENSOR_HEIGHT):
+        raise _invalid(
+            path, f"/entry@roi {x0}:{x1},{y0}:{y1} is not a window of the {SENSOR_WIDTH}x{SENSOR_HEIGHT} sensor"
+        )
+    if (x1 - x0, y1 - y0) != (width, height):
+        raise _invalid(path, f"/entry@roi {x0}:{x1},{y0}:{y1} is {x1 - x0}x{y1 - y0} pixels, but raw's frames "
+                       f"are {width}x{height}")
 
 
 def _check_device_index(sweep: h5py.Group, entry: h5py.Group, path: Path, n_slots: int) -> None:

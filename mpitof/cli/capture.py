@@ -26,6 +26,7 @@ examples:
   mpitof capture -f 3:40 -t 10ms -o scan.h5       # a range, 10 ms frames
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
   mpitof capture -f 77 --buckets 8                # 8 buckets: no 3rd/5th-harmonic ghosts
+  mpitof capture -f 77 --roi 40:120,30:90         # read out only that window (x0:x1,y0:y1)
   mpitof capture --resume captures/sweep-20261213-0003.h5
 
 K paths per pixel need 2K+1 frequencies: with fewer, K is lowered (and said so);
@@ -58,6 +59,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=int,
         metavar="STEPS",
         help="delay the illumination by STEPS PLL steps of 2pi/(8C) at every frequency (protocol 1.1 boards)",
+    )
+    p.add_argument(
+        "--roi",
+        metavar="X0:X1,Y0:Y1",
+        help="read out only this window of the sensor, in sensor pixels, half-open (e.g. 40:120,30:90; "
+        "protocol 1.2 boards): fewer bytes, a smaller file, a faster solve",
     )
     p.add_argument("-o", "--output", metavar="PATH", help="output file, or a directory for an auto-numbered file")
     p.add_argument("--resume", metavar="FILE", help="finish an aborted or incomplete sweep file")
@@ -105,6 +112,12 @@ def run(args: argparse.Namespace) -> int:
             "the capture daemon captures 4 buckets, unshifted; pass --no-daemon to capture "
             "with --buckets or --phase-shift directly"
         )
+    if daemon is not None and config.sweep.roi is not None:
+        raise SettingError(  # never a silent fall-back to the whole sensor
+            "the capture daemon reads out the whole sensor; pass --no-daemon to capture with --roi directly"
+        )
+    if args.resume and args.roi is not None:
+        raise SettingError("--roi does not go with --resume: a resumed sweep keeps the window its file records")
     if daemon is not None:
         from mpitof.daemon.follow import capture_through_daemon
 
@@ -166,6 +179,9 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
                 from mpitof.calibration import check_plan
 
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
+            roi = config.sweep.roi_window
+            if roi is not None:  # refused in one line before a file is created
+                cam.set_roi(roi)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
             start = time.perf_counter()
             with FrameProgress(len(indices), quiet=args.quiet, desc="capture") as progress, stop_on_signals() as stop:

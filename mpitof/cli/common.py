@@ -68,6 +68,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides.setdefault("sweep", {})["buckets"] = args.buckets
     if getattr(args, "phase_shift", None) is not None:
         overrides.setdefault("sweep", {})["phase_shift_steps"] = args.phase_shift
+    if getattr(args, "roi", None) is not None:
+        overrides.setdefault("sweep", {})["roi"] = args.roi
     if getattr(args, "max_components", None) is not None:
         overrides.setdefault("solver", {})["max_components"] = args.max_components
     if getattr(args, "noise_sigma", None) is not None:

@@ -51,6 +51,7 @@ def summary(path: str) -> dict:
         else None,
         "shape": list(sweep.raw.shape),
         "buckets": sweep.buckets,
+        "roi": list(sweep.roi) if sweep.roi is not None else None,
         "file_format": f"{meta.get('file_format')}.{meta.get('file_format_minor', 0)}",
         "phase_shift_steps": sorted({int(k) for k in sweep.phase_shift_steps}),
         "phase_shift_rad": [float(sweep.phase_shift_rad.min()), float(sweep.phase_shift_rad.max())]
@@ -109,6 +110,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"resumed:     {', '.join(info['resumed'])}")
     print(f"frames:      {info['frames_captured']} of {info['frames_planned']} captured; raw {tuple(info['shape'])} uint16")
     print(f"buckets:     {info['buckets']} per frame (file format {info['file_format']})")
+    if info["roi"] is not None:
+        x0, x1, y0, y1 = info["roi"]
+        print(f"window:      x {x0}:{x1}, y {y0}:{y1} of the sensor ({x1 - x0} x {y1 - y0} pixels; --roi {x0}:{x1},{y0}:{y1})")
     if any(info["phase_shift_steps"]):
         lo, hi = info["phase_shift_rad"]
         steps = ", ".join(str(k) for k in info["phase_shift_steps"])

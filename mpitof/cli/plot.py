@@ -127,10 +127,12 @@ def plot_file(
     for name in figures:
         target = out / f"{stem}-{name}.png"
         if name == "fig2":
-            written.append(plots.plot_mixed(z, f_hz, target))
+            written.append(plots.plot_mixed(z, f_hz, target, roi=sweep.roi))
         elif name == "fig3":
             written.extend(
-                plots.plot_components(decomposition["depth"], decomposition["amplitude"], decomposition["count"], target)
+                plots.plot_components(
+                    decomposition["depth"], decomposition["amplitude"], decomposition["count"], target, roi=sweep.roi
+                )
             )
         else:
             written.append(plots.plot_histogram(plots.mixed_depth(z, f_hz), decomposition["depth"], target))

@@ -43,6 +43,7 @@ from mpitof.config.parsing import (
     frequency_spec_text,
     parse_duration_us,
     parse_frequencies,
+    parse_roi,
 )
 
 __all__ = [
@@ -67,4 +68,5 @@ __all__ = [
     "load_config",
     "parse_duration_us",
     "parse_frequencies",
+    "parse_roi",
 ]

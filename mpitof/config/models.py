@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from mpitof.config.parsing import frequency_spec_text, parse_frequencies
+from mpitof.config.parsing import frequency_spec_text, parse_frequencies, parse_roi
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
 from mpitof.errors import ConfigError
 
@@ -56,6 +56,23 @@ class SweepConfig(_Model):
     """Buckets per frame: 4, or 8 on a protocol 1.1 board (the board's allowed counts are checked at capture)."""
     phase_shift_steps: int = Field(0, ge=0, le=65535)
     """Phase shift of the illumination at every frequency, PLL steps of 2pi/(8C) (checked against each frequency's reach at capture)."""
+    roi: str | None = None
+    """Region of interest read out at the sensor, ``x0:x1,y0:y1`` in sensor pixels, half-open (protocol 1.2 boards; unset: the whole sensor; checked against the sensor's size at capture)."""
+
+    @field_validator("roi")
+    @classmethod
+    def _roi_check(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                parse_roi(value)
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @property
+    def roi_window(self) -> tuple[int, int, int, int] | None:
+        """:attr:`roi` as ``(x0, x1, y0, y1)``, or None for the whole sensor."""
+        return None if self.roi is None else parse_roi(self.roi)
 
     @field_validator("frequencies", mode="before")
     @classmethod

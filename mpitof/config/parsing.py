@@ -1,7 +1,8 @@
 """Reading numbers and frequency plans from text, with bounded work.
 
 Owns the frequency grammar (:func:`parse_frequencies`, :func:`frequency_spec_text`),
-integration times with units (:func:`parse_duration_us`) and the ASCII-only number
+integration times with units (:func:`parse_duration_us`), regions of interest
+(:func:`parse_roi`) and the ASCII-only number
 readers (:func:`ascii_int`, :func:`ascii_float`) that every number mpitof reads from
 text goes through.  Every error is one line.
 """
@@ -199,6 +200,41 @@ def parse_duration_us(text: str) -> float:
     if not math.isfinite(value):
         raise ConfigError(f"integration time: {_short_text(str(text))} is too large; write e.g. 47ms")
     return value
+
+
+#: Example of a region of interest, for messages (the quarter-area window of the 160x120 sensor).
+ROI_EXAMPLE = "40:120,30:90"
+
+
+def parse_roi(text: str) -> tuple[int, int, int, int]:
+    """Parse a region of interest ``x0:x1,y0:y1`` in sensor pixels, half-open.
+
+    Returns ``(x0, x1, y0, y1)``.  Whether the window lies inside the sensor is
+    checked against the board at capture (:meth:`Camera.set_roi
+    <mpitof.driver.Camera.set_roi>`), which knows its size.
+
+    Raises
+    ------
+    ConfigError
+        If the text is not two ``start:stop`` spans of ASCII digits, or a span is
+        empty (``stop <= start``); one line that says how to write it.
+    """
+    raw = str(text)
+    m = re.fullmatch(r"\s*([0-9]{1,5})\s*:\s*([0-9]{1,5})\s*,\s*([0-9]{1,5})\s*:\s*([0-9]{1,5})\s*", raw, flags=re.ASCII)
+    if not m:
+        shown = "an empty value" if not raw.strip() else _short_text(raw)
+        raise ConfigError(
+            f"region of interest: cannot read {shown}; write x0:x1,y0:y1 in sensor pixels, half-open "
+            f"(e.g. {ROI_EXAMPLE}, the middle quarter of a 160x120 sensor)"
+        )
+    x0, x1, y0, y1 = (int(g, 10) for g in m.groups())
+    for axis, start, stop in (("x", x0, x1), ("y", y0, y1)):
+        if stop <= start:
+            raise ConfigError(
+                f"region of interest {x0}:{x1},{y0}:{y1} is empty along {axis} ({start}:{stop}); "
+                f"give {axis}0 < {axis}1 (e.g. {ROI_EXAMPLE})"
+            )
+    return (x0, x1, y0, y1)
 
 
 def ascii_int(text: str) -> int:

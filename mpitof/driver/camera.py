@@ -393,7 +393,8 @@ class Camera:
         return self._frame_stream(plan, t)
 
     def sweep(self, frequencies: Any = 77, integration_time_us: float | None = None, **kwargs: Any) -> Sweep:
-        """Capture a sweep (see :func:`mpitof.capture.sweep.camera_sweep`)."""
+        """Capture a sweep (see :func:`mpitof.capture.sweep.camera_sweep`; ``roi=(x0, x1,
+        y0, y1)`` reads out only that window of the sensor)."""
         from mpitof.capture.sweep import camera_sweep
 
         return camera_sweep(self, frequencies, integration_time_us, **kwargs)

@@ -376,9 +376,9 @@ class FrameHeader(_Fixed):
                 f"FrameHeader payload must be {size} bytes ({size + cls._WINDOW.size} with a window), "
                 f"got {len(payload)}"
             )
-        values = cls._STRUCT.unpack(payload[:size])
-        window = cls._WINDOW.unpack(payload[size:]) if len(payload) > size else None
-        return cls(*values, window=window)
+        values = list(cls._STRUCT.unpack(payload[:size]))
+        values.append(cls._WINDOW.unpack(payload[size:]) if len(payload) > size else None)
+        return cls(*values)
 
     @classmethod
     def size(cls) -> int:
