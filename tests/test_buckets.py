@@ -207,7 +207,7 @@ def test_an_8_bucket_file_round_trips_capture_solve_inspect(tmp_path):
     assert done.returncode == 0, done.stderr
     sweep = mpitof.load_sweep(path)
     assert sweep.buckets == 8 and sweep.raw.shape == (9, 8, 120, 160)
-    assert sweep.metadata["buckets"] == 8 and sweep.metadata["file_format_minor"] == 1
+    assert sweep.metadata["buckets"] == 8 and sweep.metadata["file_format_minor"] == 2
     assert sweep.phase_shift_steps.tolist() == [2] * 9 and np.all(sweep.phase_shift_rad > 0)
     assert sweep.decomposition is not None and int(sweep.decomposition["count"].max()) == 1
     again = _mpitof("solve", str(path), "--max-components", "1")
@@ -218,7 +218,7 @@ def test_an_8_bucket_file_round_trips_capture_solve_inspect(tmp_path):
     assert (info["buckets"], info["shape"], info["phase_shift_steps"]) == (8, [9, 8, 120, 160], [2])
     assert info["file_format"] == "1.2" and "decomposition" in info
     text = _mpitof("inspect", str(path)).stdout
-    assert "buckets:     8 per frame (file format 1.1)" in text and "phase shift: 2 PLL steps" in text
+    assert "buckets:     8 per frame (file format 1.2)" in text and "phase shift: 2 PLL steps" in text
 
 
 def _interrupted(path, url, **kwargs):
