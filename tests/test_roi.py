@@ -378,3 +378,19 @@ def test_a_calibrated_windowed_sweep_has_the_full_sweeps_depths(calibration_file
     sigma = np.moveaxis(part["depth_std"], -1, 0)[0][same]
     assert np.median(difference / sigma) < 1.5 and np.max(difference / sigma) < 6
     assert np.median(difference) < 0.01  # metres: both are calibrated (no 18.5 m cable delay)
+
+
+# -- every link, and the real board (--device-url) ------------------------------------------------
+
+
+def test_contract_a_window_is_read_out_through_every_link(contract_url):
+    with mpitof.open_camera(contract_url) as cam:
+        if not cam.info.window:
+            pytest.skip(f"{contract_url}: the board's firmware {cam.info.firmware_version} has no readout window")
+        width, height = cam.info.width, cam.info.height
+        window = (width // 4, width // 4 + width // 2, height // 4, height // 4 + height // 2)
+        cam.set_roi(window)
+        frame = cam.capture_frame(3)
+        assert frame.roi == window and frame.buckets.shape == (4, height // 2, width // 2)
+        cam.set_roi(None)
+        assert cam.capture_frame(3).buckets.shape == (4, height, width)
