@@ -82,9 +82,25 @@ def _plan(args: argparse.Namespace, config: Config, data_root: Path) -> dict[str
         output = _relative_output(args.output, config, data_root)
         if output is not None:
             plan["output"] = output
+        adaptive = _adaptive_plan(args, config)
+        if adaptive is not None:
+            plan["adaptive"] = adaptive
     plan["max_components"] = config.solver.max_components
     plan["method"] = config.solver.method
     return plan
+
+
+def _adaptive_plan(args: argparse.Namespace, config: Config) -> dict[str, Any] | None:
+    """The request's ``adaptive`` object for ``--adaptive`` (or ``[adaptive] enabled``), else None."""
+    section = getattr(config, "adaptive", None)
+    if not (getattr(args, "adaptive", False) or getattr(section, "enabled", False)):
+        return None
+    fields = {
+        "target_depth_std_m": getattr(section, "target_depth_std_m", None),
+        "max_frames": getattr(section, "max_frames", None),
+        "max_time_s": getattr(section, "max_time_s", None),
+    }
+    return {key: value for key, value in fields.items() if value is not None}
 
 
 def capture_through_daemon(args: argparse.Namespace, config: Config, client: DaemonClient) -> int:
@@ -132,6 +148,8 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
     path = Path(run["path"])
     shown = path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path
     print_summary(shown, load_sweep(path), run["frames_captured"], float(run["capture_time_s"] or 0.0), stats)
+    if run.get("finished_reason"):
+        print(f"adaptive: {run['stages']} stages, {run['frames_total']} frames; {run['finished_reason']}")
     solve = run["solve"]
     if solve["state"] == "failed":
         raise SolverError(f"decomposition failed on the daemon: {solve['error']}")
@@ -177,7 +195,8 @@ def _follow(
         job = _poll(client, job_id, run)
         run = job["runs"][-1] if job["runs"] else None
         if run is not None:
-            plan = job["plan"]["frequency_index"]
+            # An adaptive plan's candidates are not its capture order: show the latest frame.
+            plan = [] if job["plan"].get("adaptive") else job["plan"]["frequency_index"]
             while shown < run["frames_done"] - on_disk:
                 shown += 1
                 progress(types.SimpleNamespace(done=shown, frame=_frame_seen(run, plan, on_disk, shown)))

@@ -62,6 +62,10 @@ class Run:
     attempts: int = 0
     error: str | None = None
     solve: Solve = dataclasses.field(default_factory=Solve)
+    finished_reason: str | None = None
+    """Why an adaptive sweep ended."""
+    stages: int | None = None
+    """Stages an adaptive sweep has captured."""
     needs_resume: bool = False
     """The file exists with some frames: the next attempt resumes it."""
     stalled_attempts: int = dataclasses.field(default=0, compare=False)
@@ -113,6 +117,8 @@ class Run:
             frames_captured=self.frames_captured,
             attempts=self.attempts,
             error=self.error,
+            finished_reason=self.finished_reason,
+            stages=self.stages,
             solve=solve,
         )
 

@@ -21,6 +21,27 @@ class _Model(BaseModel):
 # --------------------------------------------------------------------------- requests
 
 
+class AdaptiveRequest(_Model):
+    """Capture only the frequencies the scene needs (``docs/adaptive.md``): in stages,
+    until every pixel's path count is settled and its depths meet the target, or a
+    budget is spent.  Unset fields take the daemon's ``[adaptive]`` configuration.
+
+    The plan's ``frequencies`` are the candidates it may capture, each at most once.
+    A sweep whose budget runs out ends ``complete``, with the reason in its run's
+    ``finished_reason``.
+    """
+
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True, strict=True)
+
+    target_depth_std_m: float | None = Field(None, gt=0, le=10.0)
+    """The one-sigma depth uncertainty every settled pixel must reach, metres."""
+    max_frames: int | None = Field(None, ge=1, le=MAX_FREQUENCY_INDEX * 4)
+    """The most frames one sweep may capture."""
+    max_time_s: float | None = Field(None, gt=0, le=86_400.0)
+    """The most capture time one sweep may spend, seconds."""
+
+
+
 class SweepRequest(_Model):
     """A sweep plan to queue: one sweep, N repetitions, or continuous repetition.
 
@@ -55,6 +76,9 @@ class SweepRequest(_Model):
     data root), capturing only its missing frequencies."""
     label: str | None = Field(None, max_length=200)
     """Free text shown in listings."""
+    adaptive: AdaptiveRequest | None = None
+    """Capture adaptively: ``frequencies`` are then the candidates (``{}``: the
+    configured target and budgets)."""
 
     @field_validator("frequencies", mode="before")
     @classmethod
@@ -68,7 +92,7 @@ class SweepRequest(_Model):
         if self.resume is not None:
             clash = [
                 name
-                for name in ("frequencies", "integration_time_us", "output")
+                for name in ("frequencies", "integration_time_us", "output", "adaptive")
                 if getattr(self, name) is not None
             ]
             if clash or self.repeat != 1 or self.continuous:
@@ -108,6 +132,17 @@ class ErrorBody(_Model):
     error: ErrorDetail
 
 
+class AdaptivePlan(_Model):
+    """An adaptive plan's settings, with the configuration's defaults filled in."""
+
+    target_depth_std_m: float
+    """The depth target, metres."""
+    max_frames: int | None = None
+    """Frame budget per sweep; null: none."""
+    max_time_s: float | None = None
+    """Time budget per sweep, seconds; null: none."""
+
+
 class ResolvedPlan(_Model):
     """A sweep plan with every default filled in."""
 
@@ -131,6 +166,8 @@ class ResolvedPlan(_Model):
     """Requested file or directory (relative to the data root); null: auto-numbered."""
     resume: str | None = None
     """The file this plan finishes, for a resume plan."""
+    adaptive: AdaptivePlan | None = None
+    """For an adaptive plan: its target and budgets (``frequency_index`` are its candidates)."""
 
 
 class SolveInfo(_Model):
@@ -163,7 +200,8 @@ class RunInfo(_Model):
     frames_done: int
     """Frames of this sweep on disk."""
     frames_total: int
-    """Frames the sweep plans."""
+    """Frames the sweep plans (for an adaptive sweep: its candidates until it ends,
+    then the frames it captured)."""
     frequency_index: int | None = None
     """Index n of the last frame captured."""
     frequency_hz: float | None = None
@@ -181,6 +219,11 @@ class RunInfo(_Model):
     """Capture attempts (more than 1 after device errors, a full disk or a restart)."""
     error: str | None = None
     """The last error seen by this sweep."""
+    finished_reason: str | None = None
+    """For an adaptive sweep that ended: why (every pixel met the target, or which
+    budget was spent)."""
+    stages: int | None = None
+    """For an adaptive sweep: stages captured so far."""
     solve: SolveInfo
     """Its decomposition."""
 

@@ -15,7 +15,7 @@ from typing import Any
 from mpitof.config import Config, parse_frequencies
 from mpitof.constants import MAX_FREQUENCY_INDEX, MAX_INTEGRATION_TIME_US, MIN_INTEGRATION_TIME_US
 from mpitof.daemon.jobs import Plan, Run
-from mpitof.daemon.models import SweepRequest
+from mpitof.daemon.models import AdaptivePlan, SweepRequest
 from mpitof.daemon.security import resolve_output_path
 from mpitof.errors import CalibrationError, ConfigError, DaemonError, StorageError
 
@@ -38,6 +38,17 @@ def file_status(path: Path) -> tuple[str, int, int] | None:
             return status, int(captured.sum()), int(captured.size)
     except (StorageError, OSError, KeyError):
         return None
+
+
+def file_is_adaptive(path: Path) -> bool:
+    """Whether ``path`` is an adaptive sweep file (False if it cannot be read)."""
+    from mpitof.capture.layout import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            return "adaptive" in h5["entry"]
+    except (StorageError, OSError, KeyError):
+        return False
 
 
 def explicit_output(data_root: Path, plan: Plan, reserved: tuple[Path, ...] = ()) -> Path | None:
@@ -148,6 +159,7 @@ def resolve_plan(
     if not lo <= t_us <= hi:
         raise refuse(400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us")
     _check_components(solve, k, len(indices))
+    adaptive = _resolve_adaptive(request, config, k, len(indices))
     if solve and calibration is not None and device.get("serial_number"):
         from mpitof.calibration import check_plan
 
@@ -165,6 +177,7 @@ def resolve_plan(
         max_components=int(k),
         method=str(method),
         output=request.output,
+        adaptive=adaptive,
     )
     if request.output is not None:
         directory = request.output.endswith("/")
@@ -175,6 +188,49 @@ def resolve_plan(
             if claimed and path in claimed:
                 raise refuse(409, "exists", f"{request.output} is already claimed by queued plan {claimed[path]}")
     return plan, None
+
+
+def _resolve_adaptive(request: SweepRequest, config: Config, k: int, n_candidates: int) -> AdaptivePlan | None:
+    """An adaptive request's settings, with ``[adaptive]``'s defaults; None for a plain plan."""
+    if request.adaptive is None:
+        return None
+    from mpitof.capture.adaptive import AdaptiveSettings
+
+    defaults = getattr(config, "adaptive", None)
+    ask = request.adaptive
+    target = ask.target_depth_std_m or getattr(defaults, "target_depth_std_m", None)
+    plan = AdaptivePlan(
+        target_depth_std_m=float(target or AdaptiveSettings().target_depth_std_m),
+        max_frames=ask.max_frames if ask.max_frames is not None else getattr(defaults, "max_frames", None),
+        max_time_s=ask.max_time_s if ask.max_time_s is not None else getattr(defaults, "max_time_s", None),
+    )
+    if n_candidates < 2 * k + 1:
+        raise refuse(
+            400, "invalid_plan",
+            f"an adaptive plan for {k} paths needs at least {2 * k + 1} candidate frequencies, it has {n_candidates}",
+        )
+    if plan.max_frames is not None and plan.max_frames < 2 * k + 1:
+        raise refuse(
+            400, "invalid_plan",
+            f"max_frames {plan.max_frames} is below the {2 * k + 1} frames {k} paths need (2K+1); "
+            "raise max_frames or lower max_components",
+        )
+    return plan
+
+
+def adaptive_settings(plan: Plan) -> Any:
+    """The :class:`~mpitof.capture.adaptive.AdaptiveSettings` of an adaptive plan."""
+    from mpitof.capture.adaptive import AdaptiveSettings
+
+    assert plan.adaptive is not None
+    return AdaptiveSettings(
+        target_depth_std_m=plan.adaptive.target_depth_std_m,
+        max_frames=plan.adaptive.max_frames,
+        max_time_s=plan.adaptive.max_time_s,
+        max_components=plan.max_components,
+        candidates=tuple(plan.frequency_index),
+        integration_time_us=plan.integration_time_us,
+    )
 
 
 def _check_components(solve: bool, k: int, n_freq: int) -> None:

@@ -30,7 +30,7 @@ from mpitof.daemon.device import DeviceOwner
 from mpitof.daemon.jobqueue import JobQueue
 from mpitof.daemon.jobs import Job, Run
 from mpitof.daemon.logs import log_event
-from mpitof.daemon.plans import file_config, file_status, next_run_path
+from mpitof.daemon.plans import adaptive_settings, file_config, file_is_adaptive, file_status, next_run_path
 from mpitof.daemon.solving import SolveHandoff
 from mpitof.daemon.writer import detach_file
 from mpitof.errors import (
@@ -90,6 +90,9 @@ class CaptureRunner:
         self.solving = solving
         self.counters = counters
         self._stopping = stopping
+        #: The loaded ``[solver] calibration`` (set by the service once read): an
+        #: adaptive sweep's planner decomposes with it between stages.
+        self.calibration: Any = None
 
     def main(self) -> None:
         """The capture thread: open the device, capture plans, until the daemon stops."""
@@ -158,15 +161,18 @@ class CaptureRunner:
         outcome: str = "complete"
         error: Exception | None = None
         try:
-            if run.needs_resume:
-                writer, indices, t_us = reopen_sweep_writer(camera, run.path)
-                if not indices:
-                    writer.finish(STATUS_COMPLETE)
+            if job.plan.adaptive is not None or (run.needs_resume and file_is_adaptive(run.path)):
+                self._adaptive(job, run, camera, progress, stop)
             else:
-                indices, t_us = job.plan.frequency_index, job.plan.integration_time_us
-                writer = open_sweep_writer(camera, indices, t_us, run.path, file_config(self.config, job.plan))
-            if indices:
-                run_sweep(camera, indices, t_us, writer=writer, progress=progress, stop=stop)
+                if run.needs_resume:
+                    writer, indices, t_us = reopen_sweep_writer(camera, run.path)
+                    if not indices:
+                        writer.finish(STATUS_COMPLETE)
+                else:
+                    indices, t_us = job.plan.frequency_index, job.plan.integration_time_us
+                    writer = open_sweep_writer(camera, indices, t_us, run.path, file_config(self.config, job.plan))
+                if indices:
+                    run_sweep(camera, indices, t_us, writer=writer, progress=progress, stop=stop)
         except CaptureInterrupted as exc:
             outcome, error = "interrupted", exc
         except DeviceError as exc:
@@ -187,6 +193,32 @@ class CaptureRunner:
                 run.capture_time_s += time.perf_counter() - start
                 self.device.note_stats(camera)
         self._ended(job, run, outcome, error, on_disk)
+
+    def _adaptive(self, job: Job, run: Run, camera: Any, progress: Any, stop: threading.Event) -> None:
+        """Capture (or finish) one adaptive sweep of ``job`` into ``run.path``.
+
+        A budget that runs out ends it ``complete``; the reason goes to the run.
+        """
+        from mpitof.capture.adaptive import adaptive_sweep, resume_adaptive_sweep
+
+        solver = self.config.solver
+        kwargs: dict[str, Any] = {
+            "calibration": self.calibration,
+            "harmonics": solver.harmonics,
+            "amplitudes": solver.amplitudes,
+            "progress": progress,
+            "stop": stop,
+        }
+        if run.needs_resume:
+            result = resume_adaptive_sweep(camera, run.path, **kwargs)
+        else:
+            result = adaptive_sweep(
+                camera, adaptive_settings(job.plan), path=run.path, config=file_config(self.config, job.plan), **kwargs
+            )
+        with self._lock:
+            run.finished_reason = result.reason
+            run.stages = len(result.stages)
+            run.frames_total = len(result.sweep)
 
     def _ended(self, job: Job, run: Run | None, outcome: str, error: Exception | None, on_disk: int) -> None:
         """Record how the attempt ended; close the camera after a device error."""

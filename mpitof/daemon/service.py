@@ -153,6 +153,7 @@ class CaptureService:
             from mpitof.calibration import load_calibration
 
             self._calibration = load_calibration(self.config.solver.calibration)
+            self._runner.calibration = self._calibration
         self._recover()
         self._journal.start()
         self._capture_thread.start()
