@@ -2,8 +2,9 @@
 
 A scene is a stack of flat layers facing the camera, front to back.  Each layer
 returns a fraction of the light that reaches it (``reflectance``, which may vary
-over the layer: the paper's wall carries dark "MIT" lettering) and passes a fraction
-on (``transmittance``; 0 for an opaque wall).  A layer may cover only part of the
+over the layer: the paper's wall carries dark "MIT" lettering; a retro-reflective
+layer returns ``retroreflective_gain`` times more) and passes a fraction on
+(``transmittance``; 0 for an opaque wall).  A layer may cover only part of the
 field of view (the paper's second sheet covers the left half).
 
 A scene file looks like::
@@ -172,6 +173,12 @@ class Layer(BaseModel):
     """The part of the field the layer covers: a named region or a :class:`Region`."""
     text: TextPattern | None = None
     """Optional lettering whose ink changes the reflectance inside the glyphs."""
+    retroreflective_gain: float = Field(default=1.0, ge=1.0, le=100.0)
+    """How many times brighter than a white diffuse surface of the same reflectance
+    the layer returns the light, 1..100: a retro-reflector (road-sign sheeting, a
+    cat's eye) sends the light back towards its source, and the camera sits beside
+    its lasers, so its return ``reflectance * retroreflective_gain`` exceeds 1.
+    1 (default) is a diffuse (Lambertian) layer."""
     interreflection: float = Field(default=0.0, ge=0.0, le=1.0)
     """Light that reaches the camera from this layer after bouncing off the scene
     around it (a concave corner's walls), as a fraction of the direct return.  It
@@ -198,7 +205,8 @@ class Layer(BaseModel):
         return Region(x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max)
 
     def reflectance_map(self, height: int, width: int) -> np.ndarray:
-        """(height, width) float64 ndarray of the layer's reflectance (text included)."""
+        """(height, width) float64 ndarray of the layer's reflectance (text included),
+        times its ``retroreflective_gain``."""
         refl = np.full((height, width), self.reflectance, dtype=np.float64)
         if self.text is not None:
             ink = text_mask(
@@ -210,6 +218,8 @@ class Layer(BaseModel):
                 text_height=self.text.text_height,
             )
             refl[ink] = self.text.reflectance
+        if self.retroreflective_gain != 1.0:
+            refl *= self.retroreflective_gain
         return refl
 
 
