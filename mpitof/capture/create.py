@@ -94,11 +94,14 @@ def build_layout(
     config: dict[str, Any],
     compression_level: int,
     phase_shift_steps: int = 0,
+    attributes: dict[str, str] | None = None,
 ) -> None:
     """Create every group, dataset and attribute of a new sweep in ``h5``, at full size.
 
     ``shape`` is (buckets, height, width) of one frame; ``phase_shift_steps`` the
-    shift the sweep was planned with (each slot records its own).
+    shift the sweep was planned with (each slot records its own).  ``attributes``
+    are more text attributes of ``/entry`` (e.g. ``auto_exposure``, JSON), written
+    before the file is in SWMR mode.
     """
     n_freq = int(indices.size)
     h5.attrs["NX_class"] = "NXroot"
@@ -125,6 +128,8 @@ def build_layout(
     entry.attrs["writer_pid"] = os.getpid()
     entry.attrs["writer_host"] = socket.gethostname()
     entry.attrs["resumed"] = np.array([], dtype=h5py.string_dtype())
+    for key, value in (attributes or {}).items():
+        entry.attrs[key] = value
 
     sweep = entry.create_group("sweep")
     sweep.attrs["NX_class"] = "NXcollection"

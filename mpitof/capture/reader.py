@@ -150,6 +150,11 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
             value = value.decode()
         if key in ("config", "device", "devices"):
             value = json.loads(value)  # a JSON object: checked by the layout
+        elif key == "auto_exposure":  # JSON written by auto-exposure; kept as text if unreadable
+            try:
+                value = json.loads(value)
+            except ValueError:
+                pass
         elif isinstance(value, np.ndarray):
             value = [v.decode() if isinstance(v, bytes) else v for v in value.tolist()]
         elif isinstance(value, np.generic):

@@ -145,6 +145,7 @@ class SweepWriter:
         config: dict[str, Any],
         compression_level: int = 4,
         phase_shift_steps: int = 0,
+        attributes: dict[str, str] | None = None,
     ) -> "SweepWriter":
         """Create a new sweep file and return its writer.
 
@@ -168,6 +169,8 @@ class SweepWriter:
         compression_level : int
             gzip level 1..9 of the raw stack (with shuffle); 0 stores it
             uncompressed (for benchmarks; files are then 2-3x larger).
+        attributes : dict of str to str, optional
+            More text attributes of ``/entry``, such as ``auto_exposure`` (JSON).
 
         A file that exists already is refused, except an empty (0-byte) one, which
         never held a frame (a create that failed on a full disk, or was killed, left
@@ -201,6 +204,7 @@ class SweepWriter:
                 config=config,
                 compression_level=compression_level,
                 phase_shift_steps=int(phase_shift_steps),
+                attributes=attributes,
             ))
             return cls(path, h5, indices, lock, 0)
         except BaseException:

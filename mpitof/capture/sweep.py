@@ -16,7 +16,7 @@ import json
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from mpitof.capture.reader import Sweep, load_sweep
 from mpitof.capture.sampling import prepare_sampling, sampling_of
 from mpitof.capture.store import SweepWriter
 from mpitof.errors import CaptureInterrupted, MpitofError, SettingError, StorageError
+
+if TYPE_CHECKING:
+    from mpitof.capture.exposure import ExposureChoice
 
 __all__ = [
     "ProgressCallback",
@@ -131,11 +134,14 @@ def open_sweep_writer(
     integration_time_us: float,
     path: str | Path,
     config: dict[str, Any] | None = None,
+    *,
+    auto_exposure: ExposureChoice | None = None,
 ) -> SweepWriter:
     """Check a plan against the board, then create its sweep file.
 
     Its frames have the bucket count the camera samples now, and it records the
-    camera's phase shift as planned.
+    camera's phase shift as planned, and ``auto_exposure`` (the choice of the
+    integration time, if it was chosen so) as ``/entry@auto_exposure``.
 
     Raises
     ------
@@ -160,6 +166,7 @@ def open_sweep_writer(
         device=device,
         config=config or {},
         phase_shift_steps=steps,
+        attributes=None if auto_exposure is None else {"auto_exposure": auto_exposure.to_json()},
     )
 
 
@@ -238,6 +245,7 @@ def run_sweep(
     stop: threading.Event | None = None,
     buckets: int | None = None,
     phase_shift_steps: int | None = None,
+    auto_exposure: ExposureChoice | None = None,
 ) -> Sweep:
     """Capture one frame per frequency index, writing each to disk as it arrives.
 
@@ -270,6 +278,11 @@ def run_sweep(
         Phase shift at every frequency, PLL steps (:meth:`Camera.set_phase_shift
         <mpitof.driver.Camera.set_phase_shift>`); default: as the camera is set.
         Each frame records its steps and radians.
+    auto_exposure : ExposureChoice, optional
+        How :func:`~mpitof.capture.exposure.auto_exposure` chose
+        ``integration_time_us``: stored in a new file as ``/entry@auto_exposure``
+        and in the metadata.  A frame that still comes back saturated is kept
+        like any other (the solver leaves its saturated samples out).
 
     Returns
     -------
@@ -296,7 +309,7 @@ def run_sweep(
     device = _device_metadata(camera)
     source = _source(device)
     if writer is None and path is not None:
-        writer = open_sweep_writer(camera, indices, integration_time_us, path, config)
+        writer = open_sweep_writer(camera, indices, integration_time_us, path, config, auto_exposure=auto_exposure)
     frames: list[Any] = []
     status = STATUS_ABORTED
     try:
@@ -331,6 +344,8 @@ def run_sweep(
         "config": config or {},
         "missing_indices": [] if status == STATUS_COMPLETE else indices[len(frames):],
     }
+    if auto_exposure is not None:
+        metadata["auto_exposure"] = auto_exposure.to_dict()
     sweep = _frames_to_sweep(frames, metadata, writer.path if writer else None)
     if status != STATUS_COMPLETE:
         where = f"; resume with: mpitof capture --resume {writer.path}" if writer else ""
@@ -370,7 +385,7 @@ def resume_sweep(
 def camera_sweep(
     camera: Any,
     frequencies: int | str | Sequence[int] = 77,
-    integration_time_us: float | None = None,
+    integration_time_us: float | str | None = None,
     *,
     path: str | Path | None = None,
     progress: ProgressCallback | None = None,
@@ -386,8 +401,11 @@ def camera_sweep(
     frequencies : int, str or sequence of int
         A count N (indices 1..N), a specification string (``"3:40"``,
         ``"1,2,5,9"``) or explicit indices.
-    integration_time_us : float, optional
-        Default: the paper's 47 ms.
+    integration_time_us : float or "auto", optional
+        Default: the paper's 47 ms.  ``"auto"``: chosen by
+        :func:`~mpitof.capture.exposure.auto_exposure` from a short pre-exposure
+        (its frames are not part of the sweep), which the file records as
+        ``/entry@auto_exposure`` and the sweep's metadata as ``auto_exposure``.
     path : path-like, optional
         Write a crash-safe sweep file there (it must not exist).
     progress : callable, optional
@@ -407,8 +425,22 @@ def camera_sweep(
             indices = [int(n) for n in frequencies]
     except ConfigError as exc:
         raise SettingError(str(exc)) from None
-    t_us = DEFAULT_INTEGRATION_TIME_US if integration_time_us is None else float(integration_time_us)
+    choice = None
+    if isinstance(integration_time_us, str):
+        if integration_time_us.strip().lower() != "auto":
+            raise SettingError(
+                f"integration_time_us must be a number of microseconds or 'auto', got {integration_time_us!r}"
+            )
+        check_plan(camera, indices, float(camera.info.min_integration_time_us))
+        if buckets is not None or phase_shift_steps is not None:  # the pre-exposure samples as the sweep will
+            prepare_sampling(camera, indices, buckets, phase_shift_steps)
+        from mpitof.capture.exposure import auto_exposure
+
+        choice = auto_exposure(camera, indices)
+        t_us = choice.integration_time_us
+    else:
+        t_us = DEFAULT_INTEGRATION_TIME_US if integration_time_us is None else float(integration_time_us)
     return run_sweep(
         camera, indices, t_us, path=path, progress=progress, stop=stop, config=config,
-        buckets=buckets, phase_shift_steps=phase_shift_steps,
+        buckets=buckets, phase_shift_steps=phase_shift_steps, auto_exposure=choice,
     )

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     from mpitof.calibration import PhaseStepFrames, calibrate_phase_steps, calibrate_sweeps, save_calibration
     from mpitof.calibration.capture import TARGET_SCENE, emulator_target_url, is_emulator_url
     from mpitof.capture.output import check_can_create
-    from mpitof.errors import CalibrationError, ConfigError, StorageError
+    from mpitof.errors import CalibrationError, ConfigError, SettingError, StorageError
 
     distances = [float(d) for d in args.distance]
     for d in distances:
@@ -106,6 +106,11 @@ def run(args: argparse.Namespace) -> int:
         raise StorageError(f"cannot write {output}: directory {output.parent} does not exist; create it first")
     check_can_create(output)  # before capturing: a read-only place is refused now, not after the sweeps
     config = config_from_args(args)
+    if config.sweep.auto_exposure and not args.sweep:
+        raise SettingError(
+            "mpitof calibrate takes its sweeps at one given integration time, not auto; "
+            "give it with -t (e.g. -t 47ms)"
+        )
     if args.sweep:
         if len(args.sweep) != len(distances):
             raise ConfigError(

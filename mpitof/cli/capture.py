@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ EPILOG = """\
 examples:
   mpitof capture --frequencies 77                 # the paper's sweep, 1..77
   mpitof capture -f 3:40 -t 10ms -o scan.h5       # a range, 10 ms frames
+  mpitof capture -f 77 -t auto                    # the time from a short pre-exposure
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
   mpitof capture -f 77 --buckets 8                # 8 buckets: no 3rd/5th-harmonic ghosts
   mpitof capture --resume captures/sweep-20261213-0003.h5
@@ -100,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
             "the capture daemon never resumes a file on another board; "
             "pass --no-daemon to resume it directly with --force-other-board"
         )
+    if daemon is not None and config.sweep.auto_exposure and not args.resume:
+        raise SettingError(  # never a silent fall-back to a fixed time
+            "the capture daemon takes a given integration time, not auto; pass --no-daemon to "
+            "capture with auto-exposure directly, or give the time (-t 47ms)"
+        )
     if daemon is not None and (config.sweep.buckets != 4 or config.sweep.phase_shift_steps):
         raise SettingError(  # never a silent fall-back to 4 unshifted buckets
             "the capture daemon captures 4 buckets, unshifted; pass --no-daemon to capture "
@@ -168,20 +175,25 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
                 check_plan(calibration, serial_number=info.serial_number, frequency_index=indices)
             path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
             start = time.perf_counter()
+            choice = _auto_exposure(cam, indices, config) if config.sweep.auto_exposure else None
+            t_us = config.sweep.integration_time_us if choice is None else choice.integration_time_us
             with FrameProgress(len(indices), quiet=args.quiet, desc="capture") as progress, stop_on_signals() as stop:
                 run_sweep(
                     cam,
                     indices,
-                    config.sweep.integration_time_us,
+                    t_us,
                     path=path,
                     config=config.model_dump(mode="json"),
                     progress=progress,
                     stop=stop,
                     buckets=config.sweep.buckets,
                     phase_shift_steps=config.sweep.phase_shift_steps,
+                    auto_exposure=choice,
                 )
             where.update(path=path, phase="solve" if solving else "capture")
             sweep = load_sweep(path)
+            if choice is not None:
+                _report_saturation(sweep, choice)
             captured_now = len(indices)
         elapsed = time.perf_counter() - start
         stats = getattr(cam, "stats", None)
@@ -195,6 +207,39 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
     if solving:
         _decompose(path, config, k, calibration)
     return 0
+
+
+def _auto_exposure(cam, indices: list[int], config):
+    """Choose the integration time from a pre-exposure, sampled as the sweep will be."""
+    from mpitof.capture.exposure import auto_exposure
+    from mpitof.capture.sampling import prepare_sampling
+    from mpitof.capture.sweep import check_plan
+
+    check_plan(cam, indices, float(cam.info.min_integration_time_us))
+    prepare_sampling(cam, indices, config.sweep.buckets, config.sweep.phase_shift_steps)
+    choice = auto_exposure(cam, indices)
+    print(
+        f"auto-exposure: {choice.reason}; {choice.frames} frames, {choice.elapsed_s:.2f} s",
+        file=sys.stderr,
+    )
+    return choice
+
+
+def _report_saturation(sweep, choice) -> None:
+    """Say on stderr which frames came back saturated at the choice's percentile (they are kept)."""
+    from mpitof.capture.exposure import saturated_frames
+
+    if len(sweep) == 0:
+        return
+    hit = saturated_frames(sweep.raw, full_scale=choice.full_scale_counts, percentile=choice.percentile)
+    if hit.any():
+        shown = ", ".join(str(int(n)) for n in sweep.frequency_index[hit][:8])
+        print(
+            f"auto-exposure: {int(hit.sum())} of {hit.size} frames came back saturated at the "
+            f"{choice.percentile:g}th percentile (n = {shown}{', ...' if hit.sum() > 8 else ''}); "
+            "they are kept, and the solver leaves their saturated samples out",
+            file=sys.stderr,
+        )
 
 
 def _components(config, args: argparse.Namespace, n_frequencies: int) -> int:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from mpitof.config import Config, load_config, parse_duration_us
+from mpitof.config import Config, load_config, parse_integration_time
 from mpitof.errors import ConfigError, SettingError
 
 
@@ -36,7 +36,8 @@ def add_config_flags(parser: argparse.ArgumentParser, *, sweep: bool = False) ->
             "-t",
             metavar="TIME",
             help="integration time per frame, e.g. 47ms, 47000us, 0.047s; a bare number is "
-            "microseconds (-t 47 is 47 us, not 47 ms)",
+            "microseconds (-t 47 is 47 us, not 47 ms); auto: chosen from a short pre-exposure so that "
+            "the 99.9th-percentile bucket is at most 80%% of full scale",
         )
 
 
@@ -63,7 +64,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
     if getattr(args, "frequencies", None) is not None:
         overrides.setdefault("sweep", {})["frequencies"] = args.frequencies
     if getattr(args, "integration_time", None) is not None:
-        overrides.setdefault("sweep", {})["integration_time_us"] = parse_duration_us(args.integration_time)
+        t_us = parse_integration_time(args.integration_time)
+        overrides.setdefault("sweep", {})["integration_time_us"] = t_us
+        if t_us != "auto":  # a time on the command line overrides a file's "auto"
+            overrides["sweep"]["auto_exposure"] = False
     if getattr(args, "buckets", None) is not None:
         overrides.setdefault("sweep", {})["buckets"] = args.buckets
     if getattr(args, "phase_shift", None) is not None:

@@ -43,6 +43,7 @@ from mpitof.config.parsing import (
     frequency_spec_text,
     parse_duration_us,
     parse_frequencies,
+    parse_integration_time,
 )
 
 __all__ = [
@@ -66,5 +67,6 @@ __all__ = [
     "frequency_spec_text",
     "load_config",
     "parse_duration_us",
+    "parse_integration_time",
     "parse_frequencies",
 ]

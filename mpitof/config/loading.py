@@ -16,7 +16,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from mpitof.config.models import Config
-from mpitof.config.parsing import parse_duration_us
+from mpitof.config.parsing import parse_integration_time
 from mpitof.errors import ConfigError
 
 ENV_PREFIX = "MPITOF_"
@@ -128,9 +128,11 @@ def _env_overrides(environ: dict[str, str]) -> dict[str, dict[str, Any]]:
             raise ConfigError(f"{ENV_PREFIX}{name} is set but empty; unset it or give a value")
         if field == "integration_time_us":
             try:
-                value = parse_duration_us(value)
+                value = parse_integration_time(value)
             except ConfigError as exc:
                 raise ConfigError(f"{ENV_PREFIX}{name}: {exc}") from None
+            if value != "auto":  # a time given here overrides a file's "auto"
+                out.setdefault(section, {})["auto_exposure"] = False
         out.setdefault(section, {})[field] = value
     return out
 

@@ -13,7 +13,7 @@ import re
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpitof.config.parsing import frequency_spec_text, parse_frequencies
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
@@ -51,11 +51,31 @@ class SweepConfig(_Model):
     frequencies: str = "77"
     """Frequency indices n (f = n*f0): a count N (1..N), a range ``3:40`` or a list ``1,2,5,9``."""
     integration_time_us: float = Field(DEFAULT_INTEGRATION_TIME_US, gt=0)
-    """Integration time per frame, microseconds (the board's limits are checked at capture)."""
+    """Integration time per frame, microseconds (the board's limits are checked at capture).
+    ``"auto"`` in a file, ``MPITOF_INTEGRATION_TIME=auto`` or ``-t auto`` sets
+    :attr:`auto_exposure` instead, and leaves this at its default."""
+    auto_exposure: bool = False
+    """Choose the integration time from a short pre-exposure before each sweep
+    (:func:`mpitof.capture.exposure.auto_exposure`); ``integration_time_us`` is then unused."""
     buckets: int = Field(4, ge=1, le=16)
     """Buckets per frame: 4, or 8 on a protocol 1.1 board (the board's allowed counts are checked at capture)."""
     phase_shift_steps: int = Field(0, ge=0, le=65535)
     """Phase shift of the illumination at every frequency, PLL steps of 2pi/(8C) (checked against each frequency's reach at capture)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _auto_time(cls, data: Any) -> Any:
+        """``integration_time_us = "auto"`` is ``auto_exposure = true``; a number, ``false``."""
+        if not isinstance(data, dict) or "integration_time_us" not in data:
+            return data
+        value = data["integration_time_us"]
+        data = dict(data)
+        if isinstance(value, str) and value.strip().lower() == "auto":
+            del data["integration_time_us"]
+            data["auto_exposure"] = True
+        elif "auto_exposure" not in data:
+            data["auto_exposure"] = False
+        return data
 
     @field_validator("frequencies", mode="before")
     @classmethod

@@ -201,6 +201,30 @@ def parse_duration_us(text: str) -> float:
     return value
 
 
+def parse_integration_time(text: str) -> float | str:
+    """Parse an integration time as :func:`parse_duration_us` does, or ``auto``.
+
+    Returns
+    -------
+    float or "auto"
+        Microseconds, or ``"auto"`` (any case) for a time chosen by auto-exposure
+        (:func:`mpitof.capture.exposure.auto_exposure`).
+
+    Raises
+    ------
+    ConfigError
+        For anything else; the message says that ``auto`` is allowed too.
+    """
+    if str(text).strip().lower() == "auto":
+        return "auto"
+    try:
+        return parse_duration_us(text)
+    except ConfigError as exc:
+        if "cannot read" in str(exc):
+            raise ConfigError(f"{exc}, or auto") from None
+        raise
+
+
 def ascii_int(text: str) -> int:
     """``int(text)`` for ASCII decimal digits only (an optional sign, no ``_``).
 

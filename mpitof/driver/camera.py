@@ -357,8 +357,9 @@ class Camera:
         t = None if integration_time_us is None else checks.check_integration(self.info, integration_time_us)
         return self._frame_stream(plan, t)
 
-    def sweep(self, frequencies: Any = 77, integration_time_us: float | None = None, **kwargs: Any) -> Sweep:
-        """Capture a sweep (see :func:`mpitof.capture.sweep.camera_sweep`)."""
+    def sweep(self, frequencies: Any = 77, integration_time_us: float | str | None = None, **kwargs: Any) -> Sweep:
+        """Capture a sweep (see :func:`mpitof.capture.sweep.camera_sweep`); ``integration_time_us="auto"``
+        chooses the time from a short pre-exposure (:func:`mpitof.capture.exposure.auto_exposure`)."""
         from mpitof.capture.sweep import camera_sweep
 
         return camera_sweep(self, frequencies, integration_time_us, **kwargs)
