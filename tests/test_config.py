@@ -124,7 +124,7 @@ def test_search_path_and_env_config(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     ("text", "pattern"),
     [
-        ("[sweep]\nfreqs = 3\n", r"c\.toml: unknown key 'freqs' in \[sweep\]; known keys: buckets, frequencies"),
+        ("[sweep]\nfreqs = 3\n", r"c\.toml: unknown key 'freqs' in \[sweep\]; known keys: auto_exposure, buckets, frequencies"),
         ("[bogus]\nx = 1\n", r"c\.toml: unknown key 'bogus'"),
         ("[sweep]\nintegration_time_us = -3\n", r"c\.toml: sweep\.integration_time_us: .*greater than 0"),
         ("[sweep]\nintegration_time_us = 'long'\n", r"c\.toml: sweep\.integration_time_us: .*number"),
