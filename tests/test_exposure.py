@@ -253,6 +253,10 @@ def test_cli_capture_t_auto_writes_the_choice_and_says_it(capsys, monkeypatch, t
     assert sweep.metadata["config"]["sweep"]["auto_exposure"] is True
     assert sweep.integration_time_us[0] == sweep.metadata["auto_exposure"]["integration_time_us"]
     assert not saturated_frames(sweep.raw).any()
+    code, out, _ = run_cli(capsys, monkeypatch, tmp_path, "inspect", "a.h5")
+    assert code == 0 and "auto-exposure: " + sweep.metadata["auto_exposure"]["reason"] in out
+    code, out, _ = run_cli(capsys, monkeypatch, tmp_path, "inspect", "--json", "a.h5")
+    assert json.loads(out)["auto_exposure"]["frames"] == 2
 
 
 def test_cli_a_time_on_the_command_line_beats_auto_in_the_file(capsys, monkeypatch, tmp_path):

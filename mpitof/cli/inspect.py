@@ -58,6 +58,8 @@ def summary(path: str) -> dict:
         else None,
         "saturated_samples": int((sweep.raw == 65535).sum()),
     }
+    if "auto_exposure" in meta:
+        out["auto_exposure"] = meta["auto_exposure"]
     if sweep.decomposition is not None:
         dec = sweep.decomposition
         out["decomposition"] = {
@@ -119,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
     if info["missing_indices"]:
         print(f"missing:     n = {_fmt_range(info['missing_indices'])}")
     print(f"integration: {', '.join(f'{t:g} us' for t in info['integration_time_us'])}")
+    auto = info.get("auto_exposure")
+    if isinstance(auto, dict):
+        print(f"             auto-exposure: {auto.get('reason')}")
     if info["temperature_c"]:
         print(f"temperature: {info['temperature_c'][0]:.2f} .. {info['temperature_c'][1]:.2f} C")
     if info["saturated_samples"]:
