@@ -1,10 +1,10 @@
 """Auto-exposure on a scene with a bright retro-reflective patch, against a fixed 47 ms.
 
-    python benchmarks/exposure.py [--frequencies 77] [--seed 1] [--phase-steps 32] [--json]
+    python benchmarks/exposure.py [--quick] [--frequencies 77] [--seed 1] [--phase-steps 32] [--json]
 
 Everything runs on the default board, ``model=real`` (``docs/urls.md``), full
 frame.  The board is first calibrated as a lab does it (``mpitof calibrate``:
-phase steps on the flat target at 2 m, at 47 ms).  Then, in the same run, the
+phase steps on the flat target at 2 m, at 47 ms; ``--quick``: 16 instead of 32).  Then, in the same run, the
 ``retro`` scene (``configs/scenes/retro.toml``: a diffuse wall at 3.00 m, a
 retro-reflective patch 4x as bright at 2.95 m over 8 % of the field) is swept at
 the paper's fixed 47 ms and with auto-exposure (``mpitof capture -t auto``), and
@@ -170,9 +170,10 @@ def main() -> None:
     parser.add_argument("--frequencies", type=int, default=77)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--phase-steps", type=int, default=32)
+    parser.add_argument("--quick", action="store_true", help="calibrate with 16 phase steps instead of 32")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
-    figures = measure(args.frequencies, args.seed, args.phase_steps)
+    figures = measure(args.frequencies, args.seed, 16 if args.quick else args.phase_steps)
     if args.json:
         print(json.dumps(figures, indent=2))
     else:
