@@ -81,3 +81,17 @@ def test_bad_adaptive_plans_are_refused(daemon, plan, status, words):
         response = http.post("/v1/sweeps", json=plan)
     assert response.status_code == status, response.text
     assert words in response.text
+
+
+def test_auto_exposure_through_the_daemon_records_the_choice(daemon):
+    with daemon.client() as client:
+        job = client.submit({"frequencies": "1:4", "auto_exposure": True, "output": "auto.h5", "solve": False})
+        assert job["plan"]["auto_exposure"] is True
+        job = wait_sweep(client, job["id"])
+    assert job["state"] == "done", job
+    sweep = load_sweep(daemon.data / "auto.h5")
+    choice = sweep.metadata["auto_exposure"]
+    assert sweep.complete and set(sweep.integration_time_us) == {choice["integration_time_us"]}
+    with daemon.http() as http:
+        both = http.post("/v1/sweeps", json={"auto_exposure": True, "integration_time_us": 1000.0})
+    assert both.status_code == 422 and "not both" in both.text

@@ -102,11 +102,6 @@ def run(args: argparse.Namespace) -> int:
             "the capture daemon never resumes a file on another board; "
             "pass --no-daemon to resume it directly with --force-other-board"
         )
-    if daemon is not None and config.sweep.auto_exposure and not args.resume:
-        raise SettingError(  # never a silent fall-back to a fixed time
-            "the capture daemon takes a given integration time, not auto; pass --no-daemon to "
-            "capture with auto-exposure directly, or give the time (-t 47ms)"
-        )
     if daemon is not None and (config.sweep.buckets != 4 or config.sweep.phase_shift_steps):
         raise SettingError(  # never a silent fall-back to 4 unshifted buckets
             "the capture daemon captures 4 buckets, unshifted; pass --no-daemon to capture "

@@ -78,7 +78,10 @@ def _plan(args: argparse.Namespace, config: Config, data_root: Path) -> dict[str
         plan["resume"] = str(resume.relative_to(data_root))
     else:
         plan["frequencies"] = config.sweep.frequencies
-        plan["integration_time_us"] = config.sweep.integration_time_us
+        if config.sweep.auto_exposure:
+            plan["auto_exposure"] = True
+        else:
+            plan["integration_time_us"] = config.sweep.integration_time_us
         output = _relative_output(args.output, config, data_root)
         if output is not None:
             plan["output"] = output

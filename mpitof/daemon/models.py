@@ -56,6 +56,9 @@ class SweepRequest(_Model):
     """Frequency indices n (f = n*f0): a count N (1..N), a range ``3:40`` or a list ``1,2,5,9``."""
     integration_time_us: float | None = Field(None, gt=0, le=MAX_INTEGRATION_TIME_US)
     """Integration time per frame, microseconds (checked against the board's limits)."""
+    auto_exposure: bool | None = None
+    """Choose the integration time from a short pre-exposure before each sweep (default:
+    ``[sweep] integration_time_us = "auto"``, unless ``integration_time_us`` is given)."""
     output: str | None = Field(None, max_length=1_024, examples=["run1.h5", "night/"])
     """Sweep file relative to the data root, or a directory ending in ``/`` for
     auto-numbered files; unset: auto-numbered in the data root."""
@@ -92,7 +95,7 @@ class SweepRequest(_Model):
         if self.resume is not None:
             clash = [
                 name
-                for name in ("frequencies", "integration_time_us", "output", "adaptive")
+                for name in ("frequencies", "integration_time_us", "auto_exposure", "output", "adaptive")
                 if getattr(self, name) is not None
             ]
             if clash or self.repeat != 1 or self.continuous:
@@ -100,6 +103,8 @@ class SweepRequest(_Model):
                     "resume finishes an existing file with its own plan; do not combine it with "
                     + ", ".join(clash or ["repeat/continuous"])
                 )
+        if self.auto_exposure and self.integration_time_us is not None:
+            raise ValueError("give either integration_time_us or auto_exposure=true, not both")
         many = self.continuous or self.repeat > 1
         if many and self.output is not None and not self.output.endswith("/"):
             raise ValueError(
@@ -151,7 +156,10 @@ class ResolvedPlan(_Model):
     frequency_index: list[int]
     """Indices n to capture, in order."""
     integration_time_us: float
-    """Planned integration time, microseconds."""
+    """Planned integration time, microseconds (with ``auto_exposure``, each sweep's
+    pre-exposure chooses its own; its file records it)."""
+    auto_exposure: bool = False
+    """The integration time is chosen by a short pre-exposure before each sweep."""
     repeat: int | None
     """Number of sweeps; null when continuous."""
     interval_s: float

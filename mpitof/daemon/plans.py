@@ -87,7 +87,11 @@ def next_run_path(data_root: Path, plan: Plan, template: str, reserved: tuple[Pa
 def file_config(config: Config, plan: Plan) -> dict[str, Any]:
     """The configuration a sweep file of ``plan`` records (the plan's sweep and solver)."""
     data = config.model_dump(mode="json")
-    data["sweep"] = {"frequencies": plan.frequencies, "integration_time_us": plan.integration_time_us}
+    data["sweep"] = {
+        "frequencies": plan.frequencies,
+        "integration_time_us": plan.integration_time_us,
+        "auto_exposure": plan.auto_exposure,
+    }
     data["solver"].update(enabled=plan.solve, max_components=plan.max_components, method=plan.method)
     return data
 
@@ -154,6 +158,9 @@ def resolve_plan(
             f"({type(exc).__name__}); the board's indices are 1..{top}",
         ) from None
     t_us = request.integration_time_us or config.sweep.integration_time_us
+    auto = request.auto_exposure if request.auto_exposure is not None else (
+        config.sweep.auto_exposure and request.integration_time_us is None
+    )
     lo = float(device.get("min_integration_time_us") or MIN_INTEGRATION_TIME_US)
     hi = float(device.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
     if not lo <= t_us <= hi:
@@ -178,6 +185,7 @@ def resolve_plan(
         method=str(method),
         output=request.output,
         adaptive=adaptive,
+        auto_exposure=bool(auto),
     )
     if request.output is not None:
         directory = request.output.endswith("/")
@@ -230,6 +238,7 @@ def adaptive_settings(plan: Plan) -> Any:
         max_components=plan.max_components,
         candidates=tuple(plan.frequency_index),
         integration_time_us=plan.integration_time_us,
+        auto_exposure=plan.auto_exposure,
     )
 
 

@@ -170,7 +170,17 @@ class CaptureRunner:
                         writer.finish(STATUS_COMPLETE)
                 else:
                     indices, t_us = job.plan.frequency_index, job.plan.integration_time_us
-                    writer = open_sweep_writer(camera, indices, t_us, run.path, file_config(self.config, job.plan))
+                    choice = None
+                    if job.plan.auto_exposure:
+                        from mpitof.capture.exposure import auto_exposure
+
+                        choice = auto_exposure(camera, indices)
+                        t_us = choice.integration_time_us
+                        log_event("auto_exposure", job=job.id, run=run.number, integration_time_us=t_us,
+                                  reason=choice.reason)
+                    writer = open_sweep_writer(
+                        camera, indices, t_us, run.path, file_config(self.config, job.plan), auto_exposure=choice
+                    )
                 if indices:
                     run_sweep(camera, indices, t_us, writer=writer, progress=progress, stop=stop)
         except CaptureInterrupted as exc:
