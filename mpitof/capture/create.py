@@ -95,13 +95,16 @@ def build_layout(
     compression_level: int,
     phase_shift_steps: int = 0,
     roi: tuple[int, int, int, int] | None = None,
+    attributes: dict[str, str] | None = None,
 ) -> None:
     """Create every group, dataset and attribute of a new sweep in ``h5``, at full size.
 
     ``shape`` is (buckets, height, width) of one frame; ``phase_shift_steps`` the
     shift the sweep was planned with (each slot records its own); ``roi`` the
     readout window ``(x0, x1, y0, y1)`` the frames cover (``/entry@roi``, and the
-    ``x`` and ``y`` axes in sensor pixels), None for the whole sensor.
+    ``x`` and ``y`` axes in sensor pixels), None for the whole sensor.  ``attributes``
+    are more text attributes of ``/entry`` (e.g. ``auto_exposure``, JSON), written
+    before the file is in SWMR mode.
     """
     n_freq = int(indices.size)
     h5.attrs["NX_class"] = "NXroot"
@@ -130,6 +133,8 @@ def build_layout(
     entry.attrs["writer_pid"] = os.getpid()
     entry.attrs["writer_host"] = socket.gethostname()
     entry.attrs["resumed"] = np.array([], dtype=h5py.string_dtype())
+    for key, value in (attributes or {}).items():
+        entry.attrs[key] = value
 
     sweep = entry.create_group("sweep")
     sweep.attrs["NX_class"] = "NXcollection"

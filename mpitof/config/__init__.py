@@ -43,6 +43,7 @@ from mpitof.config.parsing import (
     frequency_spec_text,
     parse_duration_us,
     parse_frequencies,
+    parse_integration_time,
     parse_roi,
 )
 
@@ -67,6 +68,7 @@ __all__ = [
     "frequency_spec_text",
     "load_config",
     "parse_duration_us",
+    "parse_integration_time",
     "parse_frequencies",
     "parse_roi",
 ]
