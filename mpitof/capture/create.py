@@ -20,14 +20,18 @@ import numpy as np
 
 from mpitof import __version__
 from mpitof.capture.fileformat import (
+    ADAPTIVE_SLOT_FIELDS,
     FILE_FORMAT_MINOR_VERSION,
     FILE_FORMAT_VERSION,
     FRAME_FIELDS,
     FRAME_UNITS,
+    MODE_ADAPTIVE,
     NO_DEVICE,
+    STAGE_LOG_ROW_BYTES,
     STATUS_IN_PROGRESS,
     json_attr,
     now_iso,
+    stage_log_rows,
 )
 from mpitof.capture.files import file_identity, keep_damaged, never_held_a_frame, storage_error
 from mpitof.errors import StorageError
@@ -94,11 +98,15 @@ def build_layout(
     config: dict[str, Any],
     compression_level: int,
     phase_shift_steps: int = 0,
+    adaptive_settings: str | None = None,
 ) -> None:
     """Create every group, dataset and attribute of a new sweep in ``h5``, at full size.
 
     ``shape`` is (buckets, height, width) of one frame; ``phase_shift_steps`` the
-    shift the sweep was planned with (each slot records its own).
+    shift the sweep was planned with (each slot records its own).  With
+    ``adaptive_settings`` (the settings as JSON) the sweep is adaptive: one slot per
+    candidate, ``/entry@mode = "adaptive"`` and the ``/entry/adaptive`` group
+    (:func:`build_adaptive_layout`).
     """
     n_freq = int(indices.size)
     h5.attrs["NX_class"] = "NXroot"
@@ -160,3 +168,39 @@ def build_layout(
     frames.attrs["axes"] = ["frequency_index", "bucket", "y", "x"]
     for name in ("raw", "frequency_index", "bucket", "y", "x"):
         frames[name] = sweep[name]
+    if adaptive_settings is not None:
+        entry.attrs["mode"] = MODE_ADAPTIVE
+        build_adaptive_layout(entry, n_freq, adaptive_settings)
+
+
+def build_adaptive_layout(entry: h5py.Group, n_slots: int, settings: str) -> None:
+    """Create ``/entry/adaptive`` at full size: the per-slot capture order, stage and
+    skipped flag, and the stage log (one fixed-length row per possible decision).
+
+    What is only known at the end (``@finished``, ``@finished_reason``,
+    ``@budget_exhausted``, ``skipped``) is set when the writer finishes the file,
+    on a copy (:mod:`mpitof.capture.rewrite`).
+    """
+    group = entry.create_group("adaptive")
+    group.attrs["NX_class"] = "NXcollection"
+    group.attrs["settings"] = settings
+    group.attrs["finished"] = False
+    group.attrs["finished_reason"] = ""
+    group.attrs["budget_exhausted"] = False
+    long_names = {
+        "capture_order": "position of the slot in capture order, 0 first (-1: not captured)",
+        "stage": "stage that captured the slot, 0 first (-1: not captured)",
+        "skipped": "1 where the finished plan never captured the slot (skipped on purpose)",
+    }
+    for name, (dtype, fill) in ADAPTIVE_SLOT_FIELDS.items():
+        ds = group.create_dataset(name, shape=(n_slots,), dtype=dtype, fillvalue=fill, chunks=(n_slots,))
+        ds.attrs["long_name"] = long_names[name]
+    rows = stage_log_rows(n_slots)
+    log = group.create_dataset(
+        "stage_log", shape=(rows,), dtype=f"S{STAGE_LOG_ROW_BYTES}", fillvalue=b"", chunks=(rows,),
+        compression="gzip", compression_opts=4,
+    )
+    log.attrs["long_name"] = "each stage's decision as JSON (StageDecision), in order; empty rows unused"
+    elapsed = group.create_dataset("stage_elapsed_s", shape=(rows,), dtype="f8", fillvalue=np.nan, chunks=(rows,))
+    elapsed.attrs["units"] = "s"
+    elapsed.attrs["long_name"] = "capture time spent when the stage was decided (NaN: unused row)"

@@ -67,3 +67,24 @@ def json_attr(value: Any) -> str:
 def attr_text(value: Any) -> Any:
     """An attribute's value with bytes decoded to ``str``."""
     return value.decode() if isinstance(value, bytes) else value
+
+#: ``/entry@mode`` of an adaptive sweep (``docs/file-format.md``, "Adaptive sweeps");
+#: a plain sweep has no ``@mode``.
+MODE_ADAPTIVE = "adaptive"
+#: Bytes of one row of ``/entry/adaptive/stage_log`` (a stage's decision as JSON).
+STAGE_LOG_ROW_BYTES = 4096
+#: Per-slot datasets of ``/entry/adaptive``: name -> (dtype, fill value).
+ADAPTIVE_SLOT_FIELDS: dict[str, tuple[str, Any]] = {
+    "capture_order": ("i4", -1),
+    "stage": ("i4", -1),
+    "skipped": ("u1", 0),
+}
+
+
+def stage_log_rows(n_slots: int) -> int:
+    """Rows of the stage log of an adaptive sweep with ``n_slots`` candidates.
+
+    Every stage but the last captures at least one new slot, so a plan has at most
+    ``n_slots + 1`` decisions; one row more is spare.
+    """
+    return int(n_slots) + 2

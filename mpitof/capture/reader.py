@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from mpitof.capture.fileformat import STATUS_COMPLETE
+from mpitof.capture.fileformat import MODE_ADAPTIVE, STATUS_COMPLETE
 from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.swmr import hdf5_reason
 from mpitof.capture.validate import DECOMPOSITION_ARRAYS
@@ -29,7 +29,8 @@ class Sweep:
     ----------
     raw : (F, N, H, W) uint16 ndarray
         Raw N-bucket counts of the captured frames, ordered as planned (N = 4, or
-        8 for a sweep captured so; :attr:`buckets`).
+        8 for a sweep captured so; :attr:`buckets`); an adaptive sweep's frames
+        are in capture order.
     frequency_index : (F,) int ndarray
         Index n of each frame.
     frequency_hz : (F,) float64 ndarray
@@ -136,7 +137,14 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
     sweep = entry["sweep"]
     captured = np.asarray(sweep["captured"][...], dtype=bool)
     positions = np.flatnonzero(captured)
-    raw = sweep["raw"][positions] if positions.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
+    adaptive = entry.get("adaptive") if entry.attrs.get("mode") in (MODE_ADAPTIVE, MODE_ADAPTIVE.encode()) else None
+    if adaptive is not None:  # frames in capture order
+        order = np.asarray(adaptive["capture_order"][...], dtype=np.int64)[positions]
+        positions = positions[np.argsort(np.where(order >= 0, order, np.iinfo(np.int64).max), kind="stable")]
+    slots = np.sort(positions)  # h5py reads ascending slots; reordered after
+    raw = sweep["raw"][slots] if slots.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
+    if adaptive is not None and slots.size:
+        raw = np.asarray(raw)[np.searchsorted(slots, positions)]
     indices = np.asarray(sweep["frequency_index"][...])
 
     def col(name: str, dtype: str, absent: float = 0) -> np.ndarray:
@@ -156,6 +164,11 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
             value = value.item()
         metadata[key] = value
     metadata["missing_indices"] = [int(n) for n in indices[~captured]]
+    if adaptive is not None:
+        metadata["adaptive"] = _adaptive_metadata(adaptive, indices, captured, positions)
+        metadata["missing_indices"] = (
+            [] if metadata.get("status") == STATUS_COMPLETE else metadata["adaptive"]["pending_indices"]
+        )
     metadata["path"] = str(path)
     decomposition = None
     if "decomposition" in entry:
@@ -180,3 +193,44 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         phase_shift_steps=col("phase_shift_steps", "i4"),
         phase_shift_rad=col("phase_shift_rad", "f8"),
     )
+
+
+def _adaptive_metadata(group: Any, indices: np.ndarray, captured: np.ndarray, positions: np.ndarray) -> dict[str, Any]:
+    """``metadata["adaptive"]`` of an adaptive file (``docs/file-format.md``)."""
+    log = [bytes(row).decode(errors="replace") for row in group["stage_log"][...]]
+    elapsed = np.asarray(group["stage_elapsed_s"][...], dtype=np.float64)
+    stages: list[dict[str, Any]] = []
+    stage_elapsed: list[float] = []
+    for text, seconds in zip(log, elapsed, strict=True):
+        if not text:
+            break
+        try:
+            row = json.loads(text)
+        except ValueError:  # a row cut by a kill mid-write: the log ends before it
+            break
+        if not isinstance(row, dict):
+            break
+        stages.append(row)
+        stage_elapsed.append(float(seconds))
+    skipped = np.asarray(group["skipped"][...], dtype=bool)
+    stage = np.asarray(group["stage"][...], dtype=np.int64)
+    planned = {int(n) for row in stages if not row.get("finished") for n in row.get("frequencies", ())}
+    pending = [int(n) for n, done in zip(indices, captured, strict=True) if not done and int(n) in planned]
+    attrs = group.attrs
+    return {
+        "settings": json.loads(_text(attrs.get("settings", "{}"))),
+        "candidates": [int(n) for n in indices],
+        "stages": stages,
+        "stage_elapsed_s": stage_elapsed,
+        "capture_order": [int(n) for n in indices[positions]],
+        "stage_of_frame": [int(s) for s in stage[positions]],
+        "skipped_indices": [int(n) for n in indices[skipped & ~captured]],
+        "pending_indices": pending,
+        "finished": bool(attrs.get("finished", False)),
+        "finished_reason": _text(attrs.get("finished_reason", "")),
+        "budget_exhausted": bool(attrs.get("budget_exhausted", False)),
+    }
+
+
+def _text(value: Any) -> str:
+    return value.decode(errors="replace") if isinstance(value, bytes) else str(value)

@@ -35,6 +35,33 @@ def clear_unfinished_slots(h5: h5py.File) -> list[int]:
     return [int(n) for n in np.asarray(sweep["frequency_index"][...])[missing]]
 
 
+def finish_adaptive_plan(h5: h5py.File, reason: str, budget_exhausted: bool) -> list[int]:
+    """Record that an adaptive sweep's plan finished: mark every slot it never
+    captured ``skipped``, and store why it ended.
+
+    A slot flagged captured without a finite read-back frequency is cleared first;
+    if there is one, nothing is marked and its indices are returned (the file is
+    then not complete: a resume captures them).
+
+    Returns
+    -------
+    list of int
+        The indices n of slots flagged captured without their header (usually none).
+    """
+    sweep = h5["entry/sweep"]
+    captured = np.asarray(sweep["captured"][...], dtype=bool)
+    headless = captured & ~np.isfinite(np.asarray(sweep["frequency_hz"][...], dtype=float))
+    if headless.any():
+        sweep["captured"][...] = (captured & ~headless).astype("u1")
+        return [int(n) for n in np.asarray(sweep["frequency_index"][...])[headless]]
+    group = h5["entry/adaptive"]
+    group["skipped"][...] = (~captured).astype("u1")
+    group.attrs["finished"] = True
+    group.attrs["finished_reason"] = str(reason)
+    group.attrs["budget_exhausted"] = bool(budget_exhausted)
+    return []
+
+
 def _copy_attrs(src: h5py.AttributeManager, dst: h5py.AttributeManager) -> None:
     for key, value in src.items():
         dst[key] = value

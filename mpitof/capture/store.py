@@ -55,9 +55,11 @@ import numpy as np
 
 from mpitof.capture.create import build_layout, create_file
 from mpitof.capture.fileformat import (
+    ADAPTIVE_SLOT_FIELDS,
     FILE_FORMAT_VERSION,
     FRAME_FIELDS,
     NO_DEVICE,
+    STAGE_LOG_ROW_BYTES,
     STATUS_ABORTED,
     STATUS_COMPLETE,
     STATUS_IN_PROGRESS,
@@ -75,7 +77,12 @@ from mpitof.capture.files import (
 from mpitof.capture.layout import open_sweep_file, read_status
 from mpitof.capture.lock import SweepLock
 from mpitof.capture.resume import reopen_for_resume
-from mpitof.capture.rewrite import clear_unfinished_slots, rewrite_sweep_file, write_decomposition
+from mpitof.capture.rewrite import (
+    clear_unfinished_slots,
+    finish_adaptive_plan,
+    rewrite_sweep_file,
+    write_decomposition,
+)
 from mpitof.errors import StorageError
 
 #: Names that importers find here; each lives in the module named above.
@@ -120,6 +127,15 @@ class SweepWriter:
         self._captured = sweep["captured"]
         self._fields = {name: sweep[name] for name in FRAME_FIELDS}
         self._device_index = sweep["device_index"]
+        adaptive = h5["entry"].get("adaptive")
+        #: Whether the file is an adaptive sweep (``/entry/adaptive``).
+        self.adaptive = adaptive is not None
+        self._adaptive: dict[str, Any] = {}
+        self._next_order = 0
+        if adaptive is not None:
+            self._adaptive = {name: adaptive[name] for name in (*ADAPTIVE_SLOT_FIELDS, "stage_log", "stage_elapsed_s")}
+            order = np.asarray(self._adaptive["capture_order"][...], dtype=np.int64)
+            self._next_order = int(order.max()) + 1 if order.size and order.max() >= 0 else 0
         #: Position of this writer's device in ``/entry@devices``.
         self.device_index = int(device_index)
         self.captured = np.asarray(self._captured[...], dtype=bool)
@@ -145,6 +161,7 @@ class SweepWriter:
         config: dict[str, Any],
         compression_level: int = 4,
         phase_shift_steps: int = 0,
+        adaptive_settings: str | None = None,
     ) -> "SweepWriter":
         """Create a new sweep file and return its writer.
 
@@ -168,6 +185,11 @@ class SweepWriter:
         compression_level : int
             gzip level 1..9 of the raw stack (with shuffle); 0 stores it
             uncompressed (for benchmarks; files are then 2-3x larger).
+        adaptive_settings : str, optional
+            An adaptive sweep's settings as JSON: the file is then adaptive, with
+            one slot per candidate in ``frequency_indices`` and ``/entry/adaptive``
+            (write frames with their ``stage``, log each decision with
+            :meth:`log_stage`, end with ``finish(..., adaptive_end=...)``).
 
         A file that exists already is refused, except an empty (0-byte) one, which
         never held a frame (a create that failed on a full disk, or was killed, left
@@ -201,6 +223,7 @@ class SweepWriter:
                 config=config,
                 compression_level=compression_level,
                 phase_shift_steps=int(phase_shift_steps),
+                adaptive_settings=adaptive_settings,
             ))
             return cls(path, h5, indices, lock, 0)
         except BaseException:
@@ -258,8 +281,11 @@ class SweepWriter:
         """Planned indices whose frame is not on disk yet, in plan order."""
         return [int(n) for n, done in zip(self.indices, self.captured, strict=False) if not done]
 
-    def write_frame(self, frame: Any) -> None:
+    def write_frame(self, frame: Any, *, stage: int | None = None) -> None:
         """Write one frame into its slot and flush it to disk.
+
+        In an adaptive file the slot's capture order and ``stage`` (the stage that
+        captured it) are written and flushed with the header, before ``captured``.
 
         ``frame`` has ``buckets`` (B, H, W) uint16 and the header attributes
         ``frequency_index``, ``frequency_hz``, ``integration_time_us``,
@@ -303,6 +329,11 @@ class SweepWriter:
                 ds.flush()
             self._device_index[pos] = self.device_index
             self._device_index.flush()
+            if self.adaptive:
+                for name, value in (("capture_order", self._next_order), ("stage", -1 if stage is None else stage)):
+                    ds = self._adaptive[name]
+                    ds[pos] = value
+                    ds.flush()
             self._captured[pos] = 1
             self._captured.flush()
         except (OSError, RuntimeError) as exc:  # h5py reports failed flushes as RuntimeError
@@ -315,6 +346,44 @@ class SweepWriter:
             self._abandon()
             raise self.failure from None
         self.captured[pos] = True
+        self._next_order += 1
+
+    def log_stage(self, row: int, decision: str, elapsed_s: float) -> None:
+        """Write an adaptive sweep's decision (its JSON) into row ``row`` of the stage
+        log, with the capture time spent when it was made, and flush both.
+
+        Raises
+        ------
+        StorageError
+            On a write error (frames written before stay readable).
+        ValueError
+            If the file is not adaptive, the row is beyond the log or the text
+            longer than a row.
+        """
+        if self.failure is not None:
+            raise self.failure
+        if not self.adaptive:
+            raise ValueError(f"{self.path} is not an adaptive sweep")
+        log, elapsed = self._adaptive["stage_log"], self._adaptive["stage_elapsed_s"]
+        data = decision.encode()
+        if not 0 <= row < log.shape[0]:
+            raise ValueError(f"stage {row} is beyond the stage log's {log.shape[0]} rows")
+        if len(data) > STAGE_LOG_ROW_BYTES:
+            raise ValueError(f"the decision of stage {row} is {len(data)} bytes, more than {STAGE_LOG_ROW_BYTES}")
+        try:
+            elapsed[row] = float(elapsed_s)
+            elapsed.flush()
+            log[row] = data
+            log.flush()
+        except (OSError, RuntimeError) as exc:
+            done = int(self.captured.sum())
+            err = storage_error("write stage %d to" % row, self.path, exc)
+            self.failure = StorageError(
+                f"{err}; the {done} frame(s) written before are safe in the file; "
+                f"free space and run: mpitof capture --resume {self.path}"
+            )
+            self._abandon()
+            raise self.failure from None
 
     # ------------------------------------------------------------------ closing
 
@@ -372,17 +441,24 @@ class SweepWriter:
             f"it was left alone, and this capture's {done} frame(s) are in {orphan}"
         )
 
-    def finish(self, status: str) -> None:
+    def finish(self, status: str, *, adaptive_end: tuple[str, bool] | None = None) -> None:
         """Close the SWMR writer and set ``/entry@status`` and ``@end_time``.
 
         Parameters
         ----------
         status : {"complete", "aborted", "in_progress"}
-            ``complete`` is refused while frames are missing.
+            ``complete`` is refused while frames are missing (in an adaptive file,
+            unless ``adaptive_end`` says the plan finished).
+        adaptive_end : (reason, budget_exhausted), optional
+            An adaptive sweep whose plan finished: its uncaptured slots are marked
+            ``skipped`` and the reason recorded (``/entry/adaptive@finished_reason``,
+            ``@budget_exhausted``, ``@finished``).
         """
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}")
-        if status == STATUS_COMPLETE and not self.captured.all():
+        if adaptive_end is not None and (status != STATUS_COMPLETE or not self.adaptive):
+            raise ValueError("adaptive_end goes with status 'complete' in an adaptive file")
+        if status == STATUS_COMPLETE and adaptive_end is None and not self.captured.all():
             raise StorageError(
                 f"{self.path}: cannot mark complete, frames {self.missing_indices} are missing"
             )
@@ -392,7 +468,11 @@ class SweepWriter:
 
         def mark(h5: h5py.File) -> None:
             final = status
-            if status == STATUS_COMPLETE:
+            if adaptive_end is not None:
+                unfinished[:] = finish_adaptive_plan(h5, *adaptive_end)
+                if unfinished:
+                    final = STATUS_ABORTED
+            elif status == STATUS_COMPLETE:
                 unfinished[:] = clear_unfinished_slots(h5)
                 if unfinished:
                     final = STATUS_ABORTED

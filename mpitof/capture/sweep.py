@@ -20,7 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from mpitof.capture.fileformat import STATUS_ABORTED, STATUS_COMPLETE, STATUS_IN_PROGRESS
+from mpitof.capture.fileformat import (
+    MODE_ADAPTIVE,
+    STATUS_ABORTED,
+    STATUS_COMPLETE,
+    STATUS_IN_PROGRESS,
+    attr_text,
+)
 from mpitof.capture.layout import open_sweep_file
 from mpitof.capture.reader import Sweep, load_sweep
 from mpitof.capture.sampling import prepare_sampling, sampling_of
@@ -131,11 +137,15 @@ def open_sweep_writer(
     integration_time_us: float,
     path: str | Path,
     config: dict[str, Any] | None = None,
+    *,
+    adaptive_settings: str | None = None,
 ) -> SweepWriter:
     """Check a plan against the board, then create its sweep file.
 
     Its frames have the bucket count the camera samples now, and it records the
-    camera's phase shift as planned.
+    camera's phase shift as planned.  With ``adaptive_settings`` (JSON) the file is
+    an adaptive sweep whose slots are the candidate ``frequencies``
+    (:mod:`mpitof.capture.adaptive.sweep`).
 
     Raises
     ------
@@ -160,11 +170,12 @@ def open_sweep_writer(
         device=device,
         config=config or {},
         phase_shift_steps=steps,
+        adaptive_settings=adaptive_settings,
     )
 
 
 def reopen_sweep_writer(
-    camera: Any, path: str | Path, *, allow_other_board: bool = False
+    camera: Any, path: str | Path, *, allow_other_board: bool = False, adaptive: bool = False
 ) -> tuple[SweepWriter, list[int], float]:
     """Reopen an aborted or incomplete sweep file for its missing frequencies.
 
@@ -178,6 +189,8 @@ def reopen_sweep_writer(
     (writer, missing, integration_time_us)
         ``missing`` is in plan order and may be empty (every frame is on disk, only
         the final status was never written): then finish the writer ``complete``.
+        With ``adaptive`` (the file must be an adaptive sweep) it is every slot
+        not captured yet; the adaptive resume chooses among them.
 
     Raises
     ------
@@ -189,7 +202,8 @@ def reopen_sweep_writer(
     StorageError
         If the file is complete, not a sweep, was captured from another kind of
         device (emulator or hardware) than ``camera``, or with a bucket count the
-        camera does not sample.
+        camera does not sample; or if it is an adaptive sweep and ``adaptive`` is
+        false (or the other way round).
     SettingError
         If its missing frequencies are outside the board's limits, or the board
         cannot sample the file's bucket count or phase shift (the file is then
@@ -202,6 +216,13 @@ def reopen_sweep_writer(
         source = str(entry.attrs.get("source", ""))
         buckets = int(h5["entry/sweep/raw"].shape[1])
         steps = int(entry.attrs.get("planned_phase_shift_steps", 0))
+        is_adaptive = "adaptive" in entry and str(attr_text(entry.attrs.get("mode", ""))) == MODE_ADAPTIVE
+    if is_adaptive != adaptive:
+        raise StorageError(
+            f"{path} is an adaptive sweep; resume it with mpitof capture --resume (resume_adaptive_sweep)"
+            if is_adaptive
+            else f"{path} is not an adaptive sweep; resume it with mpitof capture --resume (resume_sweep)"
+        )
     device = _device_metadata(camera)
     now_source = _source(device)
     if now_source != source:

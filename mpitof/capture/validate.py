@@ -17,6 +17,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from mpitof.capture.fileformat import ADAPTIVE_SLOT_FIELDS, MODE_ADAPTIVE, stage_log_rows
 from mpitof.capture.swmr import hdf5_reason
 from mpitof.constants import MAX_FREQUENCY_INDEX, SENSOR_HEIGHT, SENSOR_WIDTH
 from mpitof.errors import DamagedSweepFile, InvalidSweepFile
@@ -201,8 +202,10 @@ def check_layout(h5: h5py.File, path: Path, *, repairable: bool = False) -> None
             f"mpitof capture --resume {path} captures it again",
         )
     _check_device_index(sweep, entry, path, n_slots)
+    _check_adaptive(entry, path, n_slots)
     if entry.get("decomposition", getlink=True) is not None:
-        _check_decomposition(_group(entry, "decomposition", path), path, n_slots, height, width)
+        n_frames = int(captured.astype(bool).sum())
+        _check_decomposition(_group(entry, "decomposition", path), path, n_slots, height, width, n_frames)
     _check_links(h5, path)
 
 
@@ -304,7 +307,42 @@ def _check_raw(raw: h5py.Dataset, path: Path) -> tuple[int, int, int]:
     return n_slots, height, width
 
 
-def _check_decomposition(group: h5py.Group, path: Path, n_slots: int, height: int, width: int) -> None:
+def _check_adaptive(entry: h5py.Group, path: Path, n_slots: int) -> None:
+    """An adaptive sweep (``/entry@mode = "adaptive"``): ``/entry/adaptive`` with its
+    per-slot vectors, the stage log and its elapsed times, and the settings as JSON."""
+    mode = _text_attr(entry.attrs, "mode", "/entry", path, required=False)
+    if mode is None:
+        return
+    if mode != MODE_ADAPTIVE:
+        raise _invalid(path, f"/entry@mode is {mode!r}; this mpitof knows {MODE_ADAPTIVE!r} (or no @mode)")
+    group = _group(entry, "adaptive", path)
+    for name in ADAPTIVE_SLOT_FIELDS:
+        ds = _dataset(group, name, path)
+        if _kind(ds) not in "iub" or ds.shape != (n_slots,):
+            raise _invalid(path, f"{ds.name} has type {ds.dtype} and shape {ds.shape}, not ({n_slots},) integers")
+        _check_filters(ds, path)
+    log = _dataset(group, "stage_log", path)
+    elapsed = _dataset(group, "stage_elapsed_s", path)
+    rows = stage_log_rows(n_slots)
+    if log.dtype.kind != "S" or log.shape != (rows,):
+        raise _invalid(path, f"{log.name} has type {log.dtype} and shape {log.shape}, not ({rows},) fixed-length strings")
+    if _kind(elapsed) != "f" or elapsed.shape != (rows,):
+        raise _invalid(path, f"{elapsed.name} has type {elapsed.dtype} and shape {elapsed.shape}, not ({rows},) floats")
+    for ds in (log, elapsed):
+        _check_filters(ds, path)
+    for name in ("settings", "finished_reason"):
+        _text_attr(group.attrs, name, group.name, path, required=True)
+    try:
+        settings = json.loads(_text_attr(group.attrs, "settings", group.name, path, required=True) or "")
+    except ValueError:
+        raise _invalid(path, f"{group.name}@settings is not JSON") from None
+    if not isinstance(settings, dict):
+        raise _invalid(path, f"{group.name}@settings is not a JSON object")
+
+
+def _check_decomposition(
+    group: h5py.Group, path: Path, n_slots: int, height: int, width: int, n_frames: int | None = None
+) -> None:
     components: int | None = None
     for name, (rank, kinds, required) in DECOMPOSITION_ARRAYS.items():
         ds = _dataset(group, name, path, required=required)
@@ -327,7 +365,8 @@ def _check_decomposition(group: h5py.Group, path: Path, n_slots: int, height: in
     for name in ("calibration_amplitude", "calibration_phase_rad"):
         if name in group.attrs:
             value = np.asarray(group.attrs[name])
-            if value.shape != (n_slots,) or value.dtype.kind not in "iuf":
+            # one per slot, or one per captured frame (an adaptive sweep's skipped slots have none)
+            if value.shape not in ((n_slots,), (n_frames,)) or value.dtype.kind not in "iuf":
                 raise _invalid(path, f"{group.name}@{name} is not {n_slots} numbers")
 
 
