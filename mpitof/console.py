@@ -76,6 +76,15 @@ class FrameProgress:
                 self._next_tenth += 1
             print(self.line(), file=self.stream)
 
+    def set_total(self, total: int) -> None:
+        """Change the frames this capture takes (an adaptive sweep's grow with each stage).
+
+        In line mode the next line is printed at the next tenth of the new total.
+        """
+        self.total = int(total)
+        self.bar.total = self.total
+        self._next_tenth = int(10 * self.bar.n // max(self.total, 1)) + 1
+
     def line(self) -> str:
         """The progress so far as one line of text (:data:`LINE_FORMAT`)."""
         fields = {**self.bar.format_dict, "bar_format": LINE_FORMAT, "unit": " frames"}

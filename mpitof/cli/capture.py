@@ -27,6 +27,13 @@ examples:
   mpitof capture -f 1,2,5,9 --device usb://1209:0001
   mpitof capture -f 77 --buckets 8                # 8 buckets: no 3rd/5th-harmonic ghosts
   mpitof capture --resume captures/sweep-20261213-0003.h5
+  mpitof capture --adaptive --target-depth-std 1cm --max-frames 30
+                                                  # only the frequencies the scene needs
+
+--adaptive captures a first stage spanning the candidates (--frequencies, default
+1..77), decomposes it, and captures more only for the pixels whose path count is not
+settled or whose depth std is above the target, until every pixel meets it or a
+budget (--max-frames, --max-time) is spent; --resume finishes an interrupted one.
 
 K paths per pixel need 2K+1 frequencies: with fewer, K is lowered (and said so);
 an explicit --max-components they cannot carry is refused before capturing.
@@ -67,6 +74,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="with --resume: resume even on another board (serial number) than the one that "
         "started the file; each frame records which board captured it",
     )
+    p.add_argument(
+        "--adaptive",
+        action="store_true",
+        help="capture adaptively: a first stage spanning --frequencies (the candidates), then only "
+        "what the pixels short of the target need ([adaptive] enabled)",
+    )
+    p.add_argument(
+        "--target-depth-std",
+        metavar="LENGTH",
+        help="with --adaptive: the depth std every pixel must reach, with its unit: 1cm (default), 5mm, 0.02m",
+    )
+    p.add_argument(
+        "--max-frames",
+        metavar="N",
+        help="with --adaptive: capture at most N frames, the first stage included",
+    )
+    p.add_argument(
+        "--max-time",
+        metavar="S",
+        help="with --adaptive: spend at most this capture time (exposure plus the time between "
+        "stages): 2s, 500ms, or a bare number of seconds",
+    )
     p.add_argument("--no-solve", action="store_true", help="do not decompose the sweep after capture")
     p.add_argument("--max-components", type=int, metavar="K", help="most paths per pixel (default 3)")
     p.add_argument("--method", choices=("auto", "omp"), help="decomposition method (default auto)")
@@ -91,10 +120,19 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in (("--output", args.output), ("--resume", args.resume)):
         if value is not None and not value.strip():  # never a silent fall-back
             raise ConfigError(f"{flag} is empty; give a file name")
-    config = config_from_args(args)
+    config = _with_adaptive_flags(args, config_from_args(args))
     if args.force_other_board and not args.resume:
         raise SettingError("--force-other-board goes with --resume FILE")
+    adaptive = config.adaptive.enabled and not args.resume
+    if args.resume and _is_adaptive_file(args.resume):
+        adaptive = True
     daemon = None if args.no_daemon else _daemon_client(config)
+    if daemon is not None and adaptive:
+        raise SettingError(
+            "the capture daemon does not capture adaptive sweeps; pass --no-daemon to capture "
+            + ("or resume it " if args.resume else "")
+            + "directly"
+        )
     if daemon is not None and args.force_other_board:
         raise SettingError(
             "the capture daemon never resumes a file on another board; "
@@ -120,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     # the sweep is complete on disk (its path is then set), then "solve".
     where: dict[str, Any] = {"phase": "capture", "path": None}
     try:
-        return _capture_and_solve(args, config, solving, calibration, where)
+        return _capture_and_solve(args, config, solving, calibration, where, adaptive=adaptive)
     except KeyboardInterrupt:
         path = where["path"]
         if path is None:
@@ -136,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) {phase}: {path} is {state}") from None
 
 
-def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str, Any]) -> int:
+def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str, Any], *, adaptive: bool = False) -> int:
     import mpitof
     from mpitof.capture.output import resolve_output
     from mpitof.capture.reader import load_sweep
@@ -147,6 +185,10 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
         config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
     ) as cam:
         info = cam.info
+        if args.resume and adaptive:
+            return _resume_adaptive(args, config, solving, calibration, where, cam)
+        if adaptive:
+            return _capture_adaptive(args, config, solving, calibration, where, cam)
         if args.resume:
             path = Path(args.resume)
             before = load_sweep(path)
@@ -194,6 +236,170 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
         raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is {state}")
     if solving:
         _decompose(path, config, k, calibration)
+    return 0
+
+
+def _with_adaptive_flags(args: argparse.Namespace, config):
+    """The config with ``--adaptive`` and its budget flags applied (each checked, in one line)."""
+    from mpitof.config import ascii_int, parse_length_m, parse_time_s
+
+    flags = {"--target-depth-std": args.target_depth_std, "--max-frames": args.max_frames, "--max-time": args.max_time}
+    given = [flag for flag, value in flags.items() if value is not None]
+    if given and not (args.adaptive or config.adaptive.enabled):
+        raise SettingError(f"{given[0]} goes with --adaptive")
+    if given and args.resume:
+        raise SettingError(f"{given[0]} cannot change an adaptive sweep being resumed; it keeps its own settings")
+    changes: dict[str, Any] = {}
+    if args.adaptive:
+        changes["enabled"] = True
+    if args.target_depth_std is not None:
+        target = parse_length_m(args.target_depth_std, what="--target-depth-std")
+        if not target > 0:
+            raise SettingError(f"--target-depth-std must be more than 0, got {args.target_depth_std!r}; e.g. 1cm")
+        changes["target_depth_std"] = target
+    if args.max_frames is not None:
+        try:
+            frames = ascii_int(args.max_frames)
+        except ValueError:
+            raise SettingError(f"--max-frames must be a whole number of frames, got {args.max_frames!r}") from None
+        if frames < 1:
+            raise SettingError(f"--max-frames must be at least 1, got {frames}; leave it out for no limit")
+        changes["max_frames"] = frames
+    if args.max_time is not None:
+        seconds = parse_time_s(args.max_time, what="--max-time")
+        if not seconds > 0:
+            raise SettingError(f"--max-time must be more than 0, got {args.max_time!r}; e.g. 2s")
+        changes["max_time"] = seconds
+    if not changes:
+        return config
+    return config.model_copy(update={"adaptive": config.adaptive.model_copy(update=changes)})
+
+
+def _is_adaptive_file(path: str) -> bool:
+    """Whether ``path`` is an adaptive sweep file (False for anything unreadable:
+    the resume then says what is wrong with it)."""
+    from mpitof.capture.layout import open_sweep_file
+
+    try:
+        with open_sweep_file(path) as h5:
+            return "adaptive" in h5["entry"]
+    except (MpitofError, OSError, KeyError):
+        return False
+
+
+class _GrowingProgress:
+    """A :class:`FrameProgress` whose total grows with each stage of an adaptive sweep."""
+
+    def __init__(self, bar: FrameProgress) -> None:
+        self.bar = bar
+
+    def __call__(self, event: Any) -> None:
+        if event.total != self.bar.total:
+            self.bar.set_total(event.total)
+        self.bar(event)
+
+
+def _adaptive_settings(config, candidates: list[int], k: int):
+    from mpitof.capture.adaptive import AdaptiveSettings
+
+    a = config.adaptive
+    return AdaptiveSettings(
+        target_depth_std_m=float(a.target_depth_std),
+        max_frames=a.max_frames,
+        max_time_s=a.max_time,
+        max_components=k,
+        candidates=tuple(candidates),
+        integration_time_us=float(config.sweep.integration_time_us),
+    )
+
+
+def _print_adaptive(sweep) -> None:
+    info = sweep.metadata.get("adaptive") or {}
+    stages = info.get("stages", [])
+    candidates = len(info.get("candidates", [])) or len(sweep)
+    budget = " (a budget ended it)" if info.get("budget_exhausted") else ""
+    print(
+        f"adaptive: {len(sweep)} of {candidates} candidate frequencies in {max(len(stages) - 1, 0)} stage(s); "
+        f"ended: {info.get('finished_reason') or '-'}{budget}"
+    )
+
+
+def _capture_adaptive(args, config, solving: bool, calibration, where: dict[str, Any], cam) -> int:
+    from mpitof.capture.adaptive import adaptive_sweep
+    from mpitof.capture.output import resolve_output
+    from mpitof.capture.reader import load_sweep
+    from mpitof.capture.sampling import prepare_sampling
+
+    info = cam.info
+    candidates = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
+    most = len(candidates) if config.adaptive.max_frames is None else min(len(candidates), config.adaptive.max_frames)
+    k = _components(config, args, most)
+    if calibration is not None:
+        from mpitof.calibration import check_plan
+
+        check_plan(calibration, serial_number=info.serial_number, frequency_index=candidates)
+    settings = _adaptive_settings(config, candidates, k)
+    if config.sweep.buckets != 4 or config.sweep.phase_shift_steps:
+        prepare_sampling(cam, candidates, config.sweep.buckets, config.sweep.phase_shift_steps)
+    path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
+    start = time.perf_counter()
+    with FrameProgress(0, quiet=args.quiet, desc="adaptive") as bar, stop_on_signals() as stop:
+        try:
+            adaptive_sweep(
+                cam,
+                settings,
+                path=path,
+                config=config.model_dump(mode="json"),
+                calibration=calibration,
+                harmonics=config.solver.harmonics,
+                amplitudes=config.solver.amplitudes,
+                progress=_GrowingProgress(bar),
+                stop=stop,
+            )
+        except SettingError as exc:
+            if not path.exists():
+                raise
+            raise SettingError(f"{exc}; the frames captured so far are kept in {path} (aborted)") from None
+    where.update(path=path, phase="solve" if solving else "capture")
+    sweep = load_sweep(path)
+    return _after_adaptive(args, config, solving, calibration, path, sweep, len(sweep), start, cam, stop)
+
+
+def _resume_adaptive(args, config, solving: bool, calibration, where: dict[str, Any], cam) -> int:
+    from mpitof.capture.adaptive import resume_adaptive_sweep
+    from mpitof.capture.reader import load_sweep
+
+    path = Path(args.resume)
+    before = len(load_sweep(path))
+    start = time.perf_counter()
+    with FrameProgress(0, quiet=args.quiet, desc="resume") as bar, stop_on_signals() as stop:
+        resume_adaptive_sweep(
+            cam,
+            path,
+            calibration=calibration,
+            harmonics=config.solver.harmonics,
+            amplitudes=config.solver.amplitudes,
+            progress=_GrowingProgress(bar),
+            stop=stop,
+            allow_other_board=args.force_other_board,
+        )
+    where.update(path=path, phase="solve" if solving else "capture")
+    sweep = load_sweep(path)
+    return _after_adaptive(args, config, solving, calibration, path, sweep, len(sweep) - before, start, cam, stop)
+
+
+def _after_adaptive(args, config, solving, calibration, path, sweep, captured_now, start, cam, stop) -> int:
+    """Print the summary of a finished adaptive sweep, then decompose every frame it captured."""
+    elapsed = time.perf_counter() - start
+    print_summary(path, sweep, captured_now, elapsed, getattr(cam, "stats", None))
+    _print_adaptive(sweep)
+    if stop.is_set():  # the signal came during the last frame: the plan finished
+        state = "complete (every frame kept)"
+        if solving:
+            state += f" but not decomposed; decompose it with: mpitof solve {path}"
+        raise CaptureInterrupted(f"interrupted ({interrupts.signal_name()}) during the last frame: {path} is {state}")
+    if solving:
+        _decompose(path, config, _components(config, args, len(sweep)), calibration)
     return 0
 
 

@@ -58,6 +58,16 @@ def summary(path: str) -> dict:
         else None,
         "saturated_samples": int((sweep.raw == 65535).sum()),
     }
+    adaptive = meta.get("adaptive")
+    if adaptive is not None:
+        out["adaptive"] = {
+            key: adaptive[key]
+            for key in (
+                "settings", "stages", "stage_elapsed_s", "capture_order", "stage_of_frame", "skipped_indices",
+                "pending_indices", "finished", "finished_reason", "budget_exhausted",
+            )
+        }
+        out["adaptive"]["candidates"] = len(adaptive["candidates"])
     if sweep.decomposition is not None:
         dec = sweep.decomposition
         out["decomposition"] = {
@@ -84,6 +94,35 @@ def _fmt_range(indices: list[int]) -> str:
         if n is not None:
             start = prev = n
     return ",".join(runs)
+
+
+def _print_adaptive(info: dict, adaptive: dict) -> None:
+    """The adaptive part of ``mpitof inspect``: settings, each stage and its reason, the end."""
+    settings = adaptive["settings"]
+    skipped = adaptive["skipped_indices"]
+    budgets = []
+    if settings.get("max_frames") is not None:
+        budgets.append(f"{settings['max_frames']} frames")
+    if settings.get("max_time_s") is not None:
+        budgets.append(f"{settings['max_time_s']:g} s")
+    print(
+        f"adaptive:    {info['frames_captured']} of {adaptive['candidates']} candidate frequencies captured"
+        + (f", {len(skipped)} skipped on purpose" if adaptive["finished"] else "")
+        + f"; target depth std {1000 * float(settings.get('target_depth_std_m', 0)):g} mm, K <= "
+        f"{settings.get('max_components')}, budget {', '.join(budgets) or 'none'}"
+    )
+    for row in adaptive["stages"]:
+        freqs = [int(n) for n in row.get("frequencies", [])]
+        if row.get("finished") or not freqs:
+            continue
+        print(f"  stage {row.get('stage')}: n = {','.join(map(str, freqs))} ({len(freqs)}): {row.get('reason')}")
+    if adaptive["finished"]:
+        budget = " (a budget ended it)" if adaptive["budget_exhausted"] else ""
+        print(f"  end: {adaptive['finished_reason']}{budget}")
+    elif adaptive["pending_indices"]:
+        print(f"  unfinished: stage frequencies n = {_fmt_range(adaptive['pending_indices'])} not captured yet")
+    else:
+        print("  unfinished: the plan has not ended (mpitof capture --resume FILE finishes it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,7 +152,9 @@ def run(args: argparse.Namespace) -> int:
         lo, hi = info["phase_shift_rad"]
         steps = ", ".join(str(k) for k in info["phase_shift_steps"])
         print(f"phase shift: {steps} PLL steps ({lo:.4f} .. {hi:.4f} rad)")
-    print(f"frequencies: n = {_fmt_range(info['frequency_index'])}")
+    adaptive = info.get("adaptive")
+    shown = sorted(info["frequency_index"]) if adaptive is not None else info["frequency_index"]
+    print(f"frequencies: n = {_fmt_range(shown)}" + (" (capture order below)" if adaptive is not None else ""))
     if info["frequency_hz_min"] is not None:
         print(f"             {info['frequency_hz_min'] / 1e6:.4f} .. {info['frequency_hz_max'] / 1e6:.4f} MHz (read back)")
     if info["missing_indices"]:
@@ -123,6 +164,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"temperature: {info['temperature_c'][0]:.2f} .. {info['temperature_c'][1]:.2f} C")
     if info["saturated_samples"]:
         print(f"saturated:   {info['saturated_samples']} samples at full scale")
+    if adaptive is not None:
+        _print_adaptive(info, adaptive)
     dec = info.get("decomposition")
     if dec is None:
         print("decomposition: none (run: mpitof solve FILE)")

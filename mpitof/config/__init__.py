@@ -26,6 +26,7 @@ from mpitof.config.loading import ENV_PREFIX, config_search_path, find_config_fi
 from mpitof.config.models import (
     DEFAULT_DEVICE_URL,
     MAX_TEMPLATE_WIDTH,
+    AdaptiveConfig,
     Config,
     DaemonConfig,
     DeviceConfig,
@@ -43,6 +44,8 @@ from mpitof.config.parsing import (
     frequency_spec_text,
     parse_duration_us,
     parse_frequencies,
+    parse_length_m,
+    parse_time_s,
 )
 
 __all__ = [
@@ -52,6 +55,7 @@ __all__ = [
     "MAX_PROTOCOL_INDEX",
     "MAX_SPEC_CHARS",
     "MAX_TEMPLATE_WIDTH",
+    "AdaptiveConfig",
     "Config",
     "DaemonConfig",
     "DeviceConfig",
@@ -67,4 +71,6 @@ __all__ = [
     "load_config",
     "parse_duration_us",
     "parse_frequencies",
+    "parse_length_m",
+    "parse_time_s",
 ]

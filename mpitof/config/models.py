@@ -1,7 +1,7 @@
 """The configuration models: one pydantic model per TOML table, with its limits.
 
 Owns :class:`Config` and its sections (:class:`DeviceConfig`, :class:`SweepConfig`,
-:class:`OutputConfig`, :class:`SolverConfig`, :class:`DaemonConfig`), their
+:class:`OutputConfig`, :class:`SolverConfig`, :class:`AdaptiveConfig`, :class:`DaemonConfig`), their
 defaults (``configs/default.toml`` spells them out) and the check of
 ``[output] filename_template``.  Reading files and the environment is in
 :mod:`mpitof.config.loading`.
@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from mpitof.config.parsing import frequency_spec_text, parse_frequencies
+from mpitof.config.parsing import frequency_spec_text, parse_frequencies, parse_length_m, parse_time_s
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
 from mpitof.errors import ConfigError
 
@@ -155,6 +155,39 @@ class SolverConfig(_Model):
     """Amplitude model: ``auto`` is real and non-negative (``physical``) on calibrated data, ``complex`` otherwise."""
 
 
+class AdaptiveConfig(_Model):
+    """Adaptive sweeps (``mpitof capture --adaptive``): capture only the frequencies the scene needs."""
+
+    enabled: bool = False
+    """Capture adaptively: a first stage spanning ``[sweep] frequencies``, then only what the pixels short of the target need."""
+    target_depth_std: float = Field(0.01, gt=0)
+    """A pixel is done once its path count is settled and every path's depth std is at most this, metres (or text with a unit: "1cm", "10mm")."""
+    max_frames: int | None = Field(None, ge=1)
+    """Most frames the sweep may capture, its first stage included; unset: no limit but the candidates."""
+    max_time: float | None = Field(None, gt=0)
+    """Most capture time, seconds (or text with a unit: "2s", "500ms"): exposure plus the host's time between stages; unset: no limit."""
+
+    @field_validator("target_depth_std", mode="before")
+    @classmethod
+    def _length(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            try:
+                return parse_length_m(value, what="target_depth_std")
+            except ConfigError as exc:
+                raise ValueError(str(exc).removeprefix("target_depth_std: ")) from None
+        return value
+
+    @field_validator("max_time", mode="before")
+    @classmethod
+    def _time(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            try:
+                return parse_time_s(value, what="max_time")
+            except ConfigError as exc:
+                raise ValueError(str(exc).removeprefix("max_time: ")) from None
+        return value
+
+
 class DaemonConfig(_Model):
     """The capture daemon (``mpitof daemon``, ``docs/daemon.md``)."""
 
@@ -217,6 +250,8 @@ class Config(_Model):
     """Sweep files."""
     solver: SolverConfig = Field(default_factory=SolverConfig)
     """Decomposition."""
+    adaptive: AdaptiveConfig = Field(default_factory=AdaptiveConfig)
+    """Adaptive sweeps."""
     daemon: DaemonConfig = Field(default_factory=DaemonConfig)
     """The capture daemon."""
 

@@ -201,6 +201,53 @@ def parse_duration_us(text: str) -> float:
     return value
 
 
+_UNITS_M = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+
+
+def parse_length_m(text: str, *, what: str = "length") -> float:
+    """Parse a length with its unit, such as ``1cm``, ``10mm`` or ``0.01m``, into metres.
+
+    The unit is required (a bare ``1`` could be any of them); digits are ASCII only.
+    The sign is kept, so that the caller can say that a value must be positive.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``what``, for anything else or a value too large to be finite.
+    """
+    m = re.fullmatch(r"\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]{1,4})?)\s*([a-z]*)\s*", str(text), flags=re.ASCII)
+    if not m or m.group(2) not in _UNITS_M:
+        raise ConfigError(
+            f"{what}: cannot read {_short_text(str(text))}; write a length with its unit, e.g. 1cm, 10mm or 0.01m"
+        )
+    value = float(m.group(1)) * _UNITS_M[m.group(2)]
+    if not math.isfinite(value):
+        raise ConfigError(f"{what}: {_short_text(str(text))} is too large; write e.g. 1cm")
+    return value
+
+
+def parse_time_s(text: str, *, what: str = "time") -> float:
+    """Parse a time budget such as ``5s``, ``500ms`` or ``5`` into seconds.
+
+    Units as :func:`parse_duration_us` takes them (``us``, ``ms``, ``s``), but a bare
+    number is seconds here: a budget is never microseconds long.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``what``, for anything else.
+    """
+    body = str(text).strip()
+    if re.fullmatch(r"[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]{1,4})?", body, flags=re.ASCII):
+        body += "s"
+    try:
+        return parse_duration_us(body) * 1e-6
+    except ConfigError:
+        raise ConfigError(
+            f"{what}: cannot read {_short_text(str(text))}; write a time, e.g. 5s, 500ms or 5 (seconds)"
+        ) from None
+
+
 def ascii_int(text: str) -> int:
     """``int(text)`` for ASCII decimal digits only (an optional sign, no ``_``).
 

@@ -363,6 +363,18 @@ class Camera:
 
         return camera_sweep(self, frequencies, integration_time_us, **kwargs)
 
+    def adaptive_sweep(self, settings: Any = None, **kwargs: Any) -> Any:
+        """Capture an adaptive sweep (see :func:`mpitof.capture.adaptive.adaptive_sweep`).
+
+        ``settings`` is an :class:`~mpitof.capture.adaptive.AdaptiveSettings`
+        (default: its defaults, a 1 cm target over every index); the keyword
+        arguments (``path``, ``progress``, ``stop``, ``calibration``...) are
+        passed on.  Returns an :class:`~mpitof.capture.adaptive.AdaptiveResult`.
+        """
+        from mpitof.capture.adaptive import AdaptiveSettings, adaptive_sweep
+
+        return adaptive_sweep(self, settings if settings is not None else AdaptiveSettings(), **kwargs)
+
     # -- low-level access ----------------------------------------------------------------
 
     def status(self) -> BoardStatus:
