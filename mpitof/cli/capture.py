@@ -245,10 +245,10 @@ def _with_adaptive_flags(args: argparse.Namespace, config):
 
     flags = {"--target-depth-std": args.target_depth_std, "--max-frames": args.max_frames, "--max-time": args.max_time}
     given = [flag for flag, value in flags.items() if value is not None]
-    if given and not (args.adaptive or config.adaptive.enabled):
-        raise SettingError(f"{given[0]} goes with --adaptive")
     if given and args.resume:
         raise SettingError(f"{given[0]} cannot change an adaptive sweep being resumed; it keeps its own settings")
+    if given and not (args.adaptive or config.adaptive.enabled):
+        raise SettingError(f"{given[0]} goes with --adaptive")
     changes: dict[str, Any] = {}
     if args.adaptive:
         changes["enabled"] = True
