@@ -31,7 +31,7 @@ from mpitof.capture.reader import load_sweep
 from mpitof.capture.sweep import resume_sweep, run_sweep
 from mpitof.cli.inspect import summary
 from mpitof.cli.main import main
-from mpitof.errors import CaptureInterrupted, SettingError, StorageError
+from mpitof.errors import CaptureInterrupted, DeviceError, SettingError, StorageError
 
 URL = "emulator://paper?width=32&height=24&model=ideal&seed=3"
 T_US = 2000.0
@@ -211,6 +211,18 @@ def test_readers_on_an_adaptive_file(tmp_path, capsys):
     assert "decomposition: method=auto, K<=1" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # matplotlib; the other readers are checked in the fast test above
+def test_plot_of_an_adaptive_file(tmp_path):
+    pytest.importorskip("matplotlib")
+    path = tmp_path / "p.h5"
+    with mpitof.open_camera(URL) as cam:
+        adaptive_sweep(cam, settings(), path=path, planner=FixedPlanner(settings()))
+    assert main(["solve", str(path), "-k", "1"]) == 0
+    assert main(["plot", str(path), "-o", str(tmp_path / "figures")]) == 0
+    figures = list((tmp_path / "figures").glob("*.png"))
+    assert figures and all(p.stat().st_size > 0 for p in figures)
+
+
 def test_plain_and_adaptive_resumes_refuse_each_others_files(tmp_path):
     stop = threading.Event()
     with mpitof.open_camera(URL) as cam:
@@ -234,6 +246,32 @@ def test_a_planner_asking_for_a_captured_frequency_is_refused_and_the_file_kept(
             adaptive_sweep(cam, settings(), path=path, planner=FixedPlanner(settings(), plan=((1, 8), (8, 9))))
     sweep = load_sweep(path)
     assert sweep.status == "aborted" and sweep.frequency_index.tolist() == [1, 8]
+
+
+@pytest.mark.slow  # the driver's reconnect window; the stop test covers the same abort path
+def test_a_device_fault_mid_stage_leaves_the_file_aborted_with_its_frames(tmp_path):
+    path = tmp_path / "g.h5"
+    url = URL + "&faults=disconnect_at:7,disconnect_s:60"  # unplugged for good at the 7th exposure
+    with mpitof.open_camera(url, timeout_s=0.1, retries=1, reconnect_timeout_s=0.2) as cam:
+        with pytest.raises(DeviceError):
+            adaptive_sweep(cam, settings(), path=path, planner=FixedPlanner(settings()))
+    sweep = load_sweep(path)
+    assert sweep.status == "aborted" and 1 <= len(sweep) < len(order_of(PLAN))
+    assert sweep.frequency_index.tolist() == order_of(PLAN)[: len(sweep)]
+    assert sweep.metadata["missing_indices"]  # what the interrupted stage still lacks
+
+
+def test_an_unreachable_target_after_the_first_stage_keeps_the_frames(tmp_path):
+    class Refusing(FixedPlanner):
+        def next_stage(self, sweep, *, stage, elapsed_s):
+            raise SettingError("the target depth std 1 um is below what 77 frequencies reach (2.1 mm)")
+
+    path = tmp_path / "h.h5"
+    with mpitof.open_camera(URL) as cam:
+        with pytest.raises(SettingError, match="below what 77 frequencies reach"):
+            adaptive_sweep(cam, settings(), path=path, planner=Refusing(settings()))
+    sweep = load_sweep(path)
+    assert sweep.status == "aborted" and sweep.frequency_index.tolist() == list(PLAN[0])
 
 
 def test_in_memory_adaptive_sweep(tmp_path):
