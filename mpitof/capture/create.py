@@ -196,9 +196,10 @@ def build_adaptive_layout(entry: h5py.Group, n_slots: int, settings: str) -> Non
         ds = group.create_dataset(name, shape=(n_slots,), dtype=dtype, fillvalue=fill, chunks=(n_slots,))
         ds.attrs["long_name"] = long_names[name]
     rows = stage_log_rows(n_slots)
+    # One uncompressed chunk per row: a decision's write touches only its own row,
+    # and rows not used take no space.
     log = group.create_dataset(
-        "stage_log", shape=(rows,), dtype=f"S{STAGE_LOG_ROW_BYTES}", fillvalue=b"", chunks=(rows,),
-        compression="gzip", compression_opts=4,
+        "stage_log", shape=(rows,), dtype=f"S{STAGE_LOG_ROW_BYTES}", fillvalue=b"", chunks=(1,),
     )
     log.attrs["long_name"] = "each stage's decision as JSON (StageDecision), in order; empty rows unused"
     elapsed = group.create_dataset("stage_elapsed_s", shape=(rows,), dtype="f8", fillvalue=np.nan, chunks=(rows,))
