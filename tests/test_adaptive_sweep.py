@@ -274,6 +274,14 @@ def test_an_unreachable_target_after_the_first_stage_keeps_the_frames(tmp_path):
     assert sweep.status == "aborted" and sweep.frequency_index.tolist() == list(PLAN[0])
 
 
+def test_a_reason_too_long_for_the_log_is_shortened(tmp_path):
+    path = tmp_path / "l.h5"
+    with mpitof.open_camera(URL) as cam:
+        result = adaptive_sweep(cam, settings(), path=path, planner=FixedPlanner(settings(), reason="x" * 10_000))
+    assert result.reason.endswith(" ...") and len(result.stages[-1].to_json()) <= 4096
+    assert load_sweep(path).metadata["adaptive"]["finished_reason"] == result.reason
+
+
 def test_in_memory_adaptive_sweep(tmp_path):
     with mpitof.open_camera(URL) as cam:
         result = cam.adaptive_sweep(settings(), planner=FixedPlanner(settings()))

@@ -24,7 +24,7 @@ import numpy as np
 
 from mpitof.capture.adaptive.loop import exposure_seconds
 from mpitof.capture.adaptive.types import AdaptiveResult, AdaptiveSettings, Planner, StageDecision
-from mpitof.capture.fileformat import STATUS_ABORTED, STATUS_COMPLETE
+from mpitof.capture.fileformat import STAGE_LOG_ROW_BYTES, STATUS_ABORTED, STATUS_COMPLETE
 from mpitof.capture.reader import Sweep, load_sweep
 from mpitof.capture.store import SweepWriter
 from mpitof.capture.sweep import (
@@ -145,10 +145,19 @@ class _Run:
             raise SettingError(f"stage {len(self.stages)} names a frequency twice: {list(decision.frequencies)}")
 
     def log(self, decision: StageDecision) -> None:
-        """Record a decision (in the file's stage log first, then in memory)."""
+        """Record a decision (in the file's stage log first, then in memory).
+
+        A reason too long for a row of the log is shortened, in both.
+        """
         self.check(decision)
+        text = decision.to_json()
+        excess = len(text.encode()) - STAGE_LOG_ROW_BYTES
+        if excess > 0:
+            reason = decision.reason.encode()[: max(len(decision.reason.encode()) - excess - 8, 0)]
+            decision = dataclasses.replace(decision, reason=reason.decode(errors="ignore") + " ...")
+            text = decision.to_json()
         if self.writer is not None:
-            self.writer.log_stage(len(self.stages), decision.to_json(), self.elapsed)
+            self.writer.log_stage(len(self.stages), text, self.elapsed)
         self.stages.append(decision)
 
     def capture(self, frequencies: Sequence[int], stage: int) -> None:
