@@ -167,6 +167,16 @@ class AdaptiveConfig(_Model):
     max_time: float | None = Field(None, gt=0)
     """Most capture time, seconds (or text with a unit: "2s", "500ms"): exposure plus the host's time between stages; unset: no limit."""
 
+    @property
+    def target_depth_std_m(self) -> float:
+        """``target_depth_std``, metres (the name :class:`~mpitof.capture.adaptive.AdaptiveSettings` uses)."""
+        return float(self.target_depth_std)
+
+    @property
+    def max_time_s(self) -> float | None:
+        """``max_time``, seconds (the name :class:`~mpitof.capture.adaptive.AdaptiveSettings` uses)."""
+        return self.max_time
+
     @field_validator("target_depth_std", mode="before")
     @classmethod
     def _length(cls, value: Any) -> Any:
