@@ -52,6 +52,8 @@ def test_adaptive_capture_with_a_frame_budget(capsys, monkeypatch, tmp_path):
         (("--adaptive", "--max-time", "1h"), "--max-time: cannot read '1h'"),
         (("--adaptive", "--max-time", "0s"), "--max-time must be more than 0"),
         (("--max-frames", "5"), "--max-frames goes with --adaptive"),
+        (("--adaptive", "--max-frames", "2"), "a frame budget of 2 is below the 3 frames one path needs"),
+        (("--adaptive", "--max-frames", "4", "--max-components", "2"), "--max-components 2 needs at least 5"),
     ],
 )
 def test_bad_adaptive_flags_are_refused_in_one_line(capsys, monkeypatch, tmp_path, flags, message):

@@ -333,7 +333,13 @@ def _capture_adaptive(args, config, solving: bool, calibration, where: dict[str,
     info = cam.info
     candidates = parse_frequencies(config.sweep.frequencies, max_index=int(info.max_frequency_index))
     most = len(candidates) if config.adaptive.max_frames is None else min(len(candidates), config.adaptive.max_frames)
-    k = _components(config, args, most)
+    # The planner decomposes between stages, --no-solve or not: its K must fit the frames it may take.
+    if config.adaptive.max_frames is not None and config.adaptive.max_frames < 3 <= len(candidates):
+        raise SettingError(
+            f"a frame budget of {config.adaptive.max_frames} is below the 3 frames one path needs (2K+1); "
+            "raise --max-frames ([adaptive] max_frames)"
+        )
+    k = components_for(config, most, explicit=args.max_components is not None, no_solve="capture without --adaptive")
     if calibration is not None:
         from mpitof.calibration import check_plan
 
