@@ -296,3 +296,18 @@ def test_cli_refusals_are_one_line(capsys, monkeypatch, tmp_path):
     assert not (tmp_path / "b.h5").exists()  # refused before the file
     code, _, err = run_cli(capsys, monkeypatch, tmp_path, "calibrate", "--distance", "2", "-t", "auto", "-o", "c.h5")
     assert code == 2 and "not auto; give it with -t" in err.strip().splitlines()[-1]
+
+
+def test_an_adaptive_sweep_with_auto_exposure_spends_no_frame_saturated(tmp_path):
+    from mpitof.capture.adaptive import AdaptiveSettings, adaptive_sweep
+
+    settings = AdaptiveSettings(max_frames=9, max_components=1, auto_exposure=True)
+    path = tmp_path / "adaptive-auto.h5"
+    with mpitof.open_camera(RETRO) as cam:
+        result = adaptive_sweep(cam, settings, path=path)
+    sweep = load_sweep(path)
+    choice = sweep.metadata["auto_exposure"]
+    assert sweep.complete and len(sweep) == len(result.sweep) <= 9
+    assert set(sweep.integration_time_us) == {choice["integration_time_us"]} and choice["integration_time_us"] < 47_000
+    assert sweep.metadata["adaptive"]["settings"]["integration_time_us"] == choice["integration_time_us"]
+    assert not saturated_frames(sweep.raw, full_scale=choice["full_scale_counts"], percentile=99.9).any()

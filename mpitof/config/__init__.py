@@ -26,6 +26,7 @@ from mpitof.config.loading import ENV_PREFIX, config_search_path, find_config_fi
 from mpitof.config.models import (
     DEFAULT_DEVICE_URL,
     MAX_TEMPLATE_WIDTH,
+    AdaptiveConfig,
     Config,
     DaemonConfig,
     DeviceConfig,
@@ -44,6 +45,8 @@ from mpitof.config.parsing import (
     parse_duration_us,
     parse_frequencies,
     parse_integration_time,
+    parse_length_m,
+    parse_time_s,
 )
 
 __all__ = [
@@ -53,6 +56,7 @@ __all__ = [
     "MAX_PROTOCOL_INDEX",
     "MAX_SPEC_CHARS",
     "MAX_TEMPLATE_WIDTH",
+    "AdaptiveConfig",
     "Config",
     "DaemonConfig",
     "DeviceConfig",
@@ -69,4 +73,6 @@ __all__ = [
     "parse_duration_us",
     "parse_integration_time",
     "parse_frequencies",
+    "parse_length_m",
+    "parse_time_s",
 ]
