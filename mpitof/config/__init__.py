@@ -26,6 +26,7 @@ from mpitof.config.loading import ENV_PREFIX, config_search_path, find_config_fi
 from mpitof.config.models import (
     DEFAULT_DEVICE_URL,
     MAX_TEMPLATE_WIDTH,
+    AdaptiveConfig,
     Config,
     DaemonConfig,
     DeviceConfig,
@@ -44,7 +45,9 @@ from mpitof.config.parsing import (
     parse_duration_us,
     parse_frequencies,
     parse_integration_time,
+    parse_length_m,
     parse_roi,
+    parse_time_s,
 )
 
 __all__ = [
@@ -54,6 +57,7 @@ __all__ = [
     "MAX_PROTOCOL_INDEX",
     "MAX_SPEC_CHARS",
     "MAX_TEMPLATE_WIDTH",
+    "AdaptiveConfig",
     "Config",
     "DaemonConfig",
     "DeviceConfig",
@@ -70,5 +74,7 @@ __all__ = [
     "parse_duration_us",
     "parse_integration_time",
     "parse_frequencies",
+    "parse_length_m",
     "parse_roi",
+    "parse_time_s",
 ]

@@ -165,8 +165,8 @@ def resolve_plan(
     hi = float(device.get("max_integration_time_us") or MAX_INTEGRATION_TIME_US)
     if not lo <= t_us <= hi:
         raise refuse(400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us")
-    _check_components(solve, k, len(indices))
     adaptive = _resolve_adaptive(request, config, k, len(indices))
+    _check_components(solve, k, len(indices))
     if solve and calibration is not None and device.get("serial_number"):
         from mpitof.calibration import check_plan
 
@@ -237,7 +237,7 @@ def adaptive_settings(plan: Plan) -> Any:
         max_time_s=plan.adaptive.max_time_s,
         max_components=plan.max_components,
         candidates=tuple(plan.frequency_index),
-        integration_time_us=plan.integration_time_us,
+        integration_time_us=None if plan.auto_exposure else plan.integration_time_us,
         auto_exposure=plan.auto_exposure,
     )
 
