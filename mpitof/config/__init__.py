@@ -46,6 +46,7 @@ from mpitof.config.parsing import (
     parse_frequencies,
     parse_integration_time,
     parse_length_m,
+    parse_roi,
     parse_time_s,
 )
 
@@ -74,5 +75,6 @@ __all__ = [
     "parse_integration_time",
     "parse_frequencies",
     "parse_length_m",
+    "parse_roi",
     "parse_time_s",
 ]
