@@ -25,7 +25,8 @@ FILE_FORMAT_VERSION = 1
 #: Its minor version (``/entry@file_format_minor``; absent means 0).  1.1 added
 #: ``@buckets``, ``@planned_phase_shift_steps`` and the per-slot phase shift; a
 #: file without them is 4 buckets, unshifted.  1.2 added ``@roi``, the readout
-#: window of a sweep captured through one; a file without it is the whole sensor.
+#: window of a sweep captured through one (a file without it is the whole sensor),
+#: the adaptive sweep (``@mode``, ``/entry/adaptive``) and ``@auto_exposure``.
 FILE_FORMAT_MINOR_VERSION = 2
 
 #: Per-frame metadata datasets under ``/entry/sweep``: name -> (dtype, fill value).
