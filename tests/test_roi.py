@@ -394,3 +394,16 @@ def test_contract_a_window_is_read_out_through_every_link(contract_url):
         assert frame.roi == window and frame.buckets.shape == (4, height // 2, width // 2)
         cam.set_roi(None)
         assert cam.capture_frame(3).buckets.shape == (4, height, width)
+
+
+def test_an_adaptive_sweep_through_a_window_decides_for_the_window_only(tmp_path):
+    from mpitof.capture.adaptive import AdaptiveSettings, adaptive_sweep
+
+    path = tmp_path / "adaptive-roi.h5"
+    with mpitof.open_camera("emulator://flat?width=32&height=24&model=ideal&seed=2") as cam:
+        result = adaptive_sweep(cam, AdaptiveSettings(max_frames=9, max_components=1), path=path, roi=(8, 24, 4, 12))
+    sweep = mpitof.load_sweep(path)
+    assert sweep.complete and sweep.raw.shape[2:] == (8, 16) and sweep.roi == (8, 24, 4, 12)
+    assert np.asarray(result.decomposition.count).shape == (8, 16)
+    stages = sweep.metadata["adaptive"]["stages"]
+    assert all(s["pixels_done"] + s["pixels_pending"] == 8 * 16 for s in stages[1:])

@@ -395,6 +395,8 @@ def _capture_adaptive(args, config, solving: bool, calibration, where: dict[str,
     settings = _adaptive_settings(config, candidates, k)
     if config.sweep.buckets != 4 or config.sweep.phase_shift_steps:
         prepare_sampling(cam, candidates, config.sweep.buckets, config.sweep.phase_shift_steps)
+    if config.sweep.roi_window is not None:  # refused in one line before a file is created
+        cam.set_roi(config.sweep.roi_window)
     choice = _auto_exposure(cam, candidates, config) if config.sweep.auto_exposure else None
     path, _ = resolve_output(args.output, config.output.directory, config.output.filename_template)
     start = time.perf_counter()

@@ -263,6 +263,7 @@ def adaptive_sweep(
     stop: threading.Event | None = None,
     planner: Planner | None = None,
     auto_exposure: Any = None,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> AdaptiveResult:
     """Capture an adaptive sweep: a first stage spanning the band, then the stages the
     planner asks for, until it finishes (target met, budget spent, nothing left).
@@ -297,6 +298,11 @@ def adaptive_sweep(
         (recorded as ``/entry@auto_exposure``).  Without it, settings with
         ``auto_exposure`` and no ``integration_time_us`` run that pre-exposure first,
         over the candidates.
+    roi : (int, int, int, int), optional
+        Read out only this window of the sensor, ``(x0, x1, y0, y1)``
+        (:meth:`Camera.set_roi <mpitof.driver.Camera.set_roi>`): the planner then
+        decides for the window's pixels only, and the file records it as
+        ``/entry@roi``.  Default: as the camera is set.
 
     Returns
     -------
@@ -317,6 +323,8 @@ def adaptive_sweep(
         On a device or disk fault; the frames written before stay in the file.
     """
     candidates = _candidates(settings, int(camera.info.max_frequency_index))
+    if roi is not None:
+        camera.set_roi(roi)
     if auto_exposure is None and settings.auto_exposure and settings.integration_time_us is None:
         from mpitof.capture.exposure import auto_exposure as choose
 
