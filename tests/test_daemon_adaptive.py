@@ -95,3 +95,20 @@ def test_auto_exposure_through_the_daemon_records_the_choice(daemon):
     with daemon.http() as http:
         both = http.post("/v1/sweeps", json={"auto_exposure": True, "integration_time_us": 1000.0})
     assert both.status_code == 422 and "not both" in both.text
+
+
+def test_a_window_through_the_daemon_and_back_to_the_whole_sensor(daemon):
+    with daemon.client() as client:
+        windowed = client.submit({"frequencies": "1:4", "roi": "4:12,2:8", "output": "win.h5", "solve": False})
+        assert windowed["plan"]["roi"] == [4, 12, 2, 8]
+        whole = client.submit({"frequencies": "1:4", "output": "whole.h5", "solve": False})
+        assert wait_sweep(client, windowed["id"])["state"] == "done"
+        assert wait_sweep(client, whole["id"])["state"] == "done"
+    win, full = load_sweep(daemon.data / "win.h5"), load_sweep(daemon.data / "whole.h5")
+    assert win.roi == (4, 12, 2, 8) and win.raw.shape[2:] == (6, 8)
+    assert full.roi is None and full.raw.shape[2:] == (12, 16)
+    with daemon.http() as http:
+        outside = http.post("/v1/sweeps", json={"roi": "0:17,0:4"})
+        empty = http.post("/v1/sweeps", json={"roi": "4:4,0:4"})
+    assert outside.status_code == 400 and "outside the 16x12 sensor" in outside.text
+    assert empty.status_code == 400 and "empty along x" in empty.text

@@ -146,10 +146,6 @@ def run(args: argparse.Namespace) -> int:
             "the capture daemon captures 4 buckets, unshifted; pass --no-daemon to capture "
             "with --buckets or --phase-shift directly"
         )
-    if daemon is not None and config.sweep.roi is not None:
-        raise SettingError(  # never a silent fall-back to the whole sensor
-            "the capture daemon reads out the whole sensor; pass --no-daemon to capture with --roi directly"
-        )
     if args.resume and args.roi is not None:
         raise SettingError("--roi does not go with --resume: a resumed sweep keeps the window its file records")
     if daemon is not None:

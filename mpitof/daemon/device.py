@@ -110,6 +110,8 @@ class DeviceOwner:
                 "max_integration_time_us": float(info.max_integration_time_us),
                 "serial_number": info.serial_number,
                 "firmware_version": info.firmware_version,
+                "width": int(info.width),
+                "height": int(info.height),
             }
             self._driver_live = {}
             if self._opened_once:

@@ -85,6 +85,8 @@ def _plan(args: argparse.Namespace, config: Config, data_root: Path) -> dict[str
         output = _relative_output(args.output, config, data_root)
         if output is not None:
             plan["output"] = output
+        if config.sweep.roi is not None:
+            plan["roi"] = config.sweep.roi
         adaptive = _adaptive_plan(args, config)
         if adaptive is not None:
             plan["adaptive"] = adaptive

@@ -59,6 +59,9 @@ class SweepRequest(_Model):
     auto_exposure: bool | None = None
     """Choose the integration time from a short pre-exposure before each sweep (default:
     ``[sweep] integration_time_us = "auto"``, unless ``integration_time_us`` is given)."""
+    roi: str | None = Field(None, max_length=100, examples=["40:120,30:90"])
+    """Read out only this window of the sensor, ``x0:x1,y0:y1`` in sensor pixels,
+    half-open (protocol 1.2 boards; default: ``[sweep] roi``, else the whole sensor)."""
     output: str | None = Field(None, max_length=1_024, examples=["run1.h5", "night/"])
     """Sweep file relative to the data root, or a directory ending in ``/`` for
     auto-numbered files; unset: auto-numbered in the data root."""
@@ -95,7 +98,7 @@ class SweepRequest(_Model):
         if self.resume is not None:
             clash = [
                 name
-                for name in ("frequencies", "integration_time_us", "auto_exposure", "output", "adaptive")
+                for name in ("frequencies", "integration_time_us", "auto_exposure", "roi", "output", "adaptive")
                 if getattr(self, name) is not None
             ]
             if clash or self.repeat != 1 or self.continuous:
@@ -160,6 +163,8 @@ class ResolvedPlan(_Model):
     pre-exposure chooses its own; its file records it)."""
     auto_exposure: bool = False
     """The integration time is chosen by a short pre-exposure before each sweep."""
+    roi: list[int] | None = None
+    """The readout window ``[x0, x1, y0, y1]``; null: the whole sensor."""
     repeat: int | None
     """Number of sweeps; null when continuous."""
     interval_s: float

@@ -166,6 +166,7 @@ def resolve_plan(
     if not lo <= t_us <= hi:
         raise refuse(400, "invalid_plan", f"integration time {t_us:g} us is outside the board's range {lo:g}..{hi:g} us")
     adaptive = _resolve_adaptive(request, config, k, len(indices))
+    roi = _resolve_roi(request.roi if request.roi is not None else config.sweep.roi, device)
     _check_components(solve, k, len(indices))
     if solve and calibration is not None and device.get("serial_number"):
         from mpitof.calibration import check_plan
@@ -186,6 +187,7 @@ def resolve_plan(
         output=request.output,
         adaptive=adaptive,
         auto_exposure=bool(auto),
+        roi=roi,
     )
     if request.output is not None:
         directory = request.output.endswith("/")
@@ -224,6 +226,25 @@ def _resolve_adaptive(request: SweepRequest, config: Config, k: int, n_candidate
             "raise max_frames or lower max_components",
         )
     return plan
+
+
+def _resolve_roi(text: str | None, device: dict[str, Any]) -> list[int] | None:
+    """A request's window as ``[x0, x1, y0, y1]``, checked against the sensor when its size is known."""
+    if text is None:
+        return None
+    from mpitof.config.parsing import parse_roi
+
+    try:
+        x0, x1, y0, y1 = parse_roi(text)
+    except ConfigError as exc:
+        raise refuse(400, "invalid_plan", str(exc)) from None
+    width, height = device.get("width"), device.get("height")
+    if width and height and not (x1 <= int(width) and y1 <= int(height)):
+        raise refuse(
+            400, "invalid_plan",
+            f"roi {text} is outside the {int(width)}x{int(height)} sensor; x1 <= {int(width)}, y1 <= {int(height)}",
+        )
+    return [x0, x1, y0, y1]
 
 
 def adaptive_settings(plan: Plan) -> Any:

@@ -161,6 +161,10 @@ class CaptureRunner:
         outcome: str = "complete"
         error: Exception | None = None
         try:
+            if not run.needs_resume:  # a resume takes the window its file records
+                window = None if job.plan.roi is None else tuple(job.plan.roi)
+                if window is not None or getattr(camera, "roi", None) is not None:
+                    camera.set_roi(window)
             if job.plan.adaptive is not None or (run.needs_resume and file_is_adaptive(run.path)):
                 self._adaptive(job, run, camera, progress, stop)
             else:
