@@ -43,6 +43,7 @@ def fisher_information(
     *,
     harmonics: Harmonics | None = None,
     amplitudes: str = "complex",
+    weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Fisher information of depths and amplitudes, per pixel.
 
@@ -61,6 +62,9 @@ def fisher_information(
         The atoms' harmonic orders (F rows), as for :func:`decompose`.
     amplitudes : {"complex", "physical"}, optional
         Complex amplitudes (default) or real ones (phase known).
+    weights : (F,) array_like of float, optional
+        A factor on each frequency's term (``|h(f)|^2`` for a response ``h``
+        that scales the signal but not the noise); default 1.
 
     Returns
     -------
@@ -72,7 +76,8 @@ def fisher_information(
     ------
     SolverError
         If shapes disagree, ``noise_sigma`` is not > 0, ``harmonics`` does not
-        have F rows or ``amplitudes`` is not one of the two models.
+        have F rows, ``amplitudes`` is not one of the two models or ``weights``
+        is not F finite values >= 0.
     """
     f = np.asarray(frequency_hz, dtype=np.float64)
     d = np.asarray(depth_m, dtype=np.float64)
@@ -103,7 +108,15 @@ def fisher_information(
         jac = np.concatenate([de * a.real[..., None, :], e], axis=-1)
     else:
         jac = np.concatenate([de * a[..., None, :], e, 1j * e], axis=-1)
-    fim: NDArray[np.float64] = np.einsum("...fi,...fj->...ij", np.conj(jac), jac).real
+    if weights is not None:
+        wt = np.asarray(weights, dtype=np.float64)
+        if wt.shape != f.shape or not np.all(np.isfinite(wt)) or np.any(wt < 0.0):
+            raise SolverError(f"weights must be ({f.size},) finite and >= 0, got shape {wt.shape}")
+        jac = jac * np.sqrt(wt)[:, None]
+    # Re(J^H J) = Jr^T Jr + Ji^T Ji, as one real product (a matmul, several times
+    # faster than the einsum over a frame of pixels).
+    jr = np.concatenate([jac.real, jac.imag], axis=-2)
+    fim: NDArray[np.float64] = np.swapaxes(jr, -1, -2) @ jr
     return fim * (2.0 / s**2)[..., None, None]
 
 
