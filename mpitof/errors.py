@@ -120,6 +120,11 @@ class SettingError(MpitofError, ValueError):
     """
 
 
+class TargetUnreachable(SettingError):
+    """Raised when an adaptive sweep's depth target is below what every candidate
+    frequency together can reach in the scene; names the best reachable."""
+
+
 class ConfigError(MpitofError):
     """Raised for a bad configuration file, environment variable or flag.
 
