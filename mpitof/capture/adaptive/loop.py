@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mpitof.capture.adaptive.types import AdaptiveResult, Planner, StageDecision
-from mpitof.capture.sweep import _frames_to_sweep, check_plan
+from mpitof.capture.sweep import _device_metadata, _frames_to_sweep, _source, check_plan
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
 from mpitof.errors import CaptureInterrupted
 
@@ -50,6 +50,9 @@ def capture_stages(
     )
     frames: list[Any] = []
     stages: list[StageDecision] = []
+    # The device record lets the planner match a calibration to the frames.
+    device = _device_metadata(camera)
+    meta = {"source": _source(device), "device": device}
     elapsed = 0.0
     decision = planner.first_stage()
     while True:
@@ -67,8 +70,8 @@ def capture_stages(
         finally:
             stream.close()
         start = time.perf_counter()
-        sweep = _frames_to_sweep(frames, {"status": "in_progress"}, None)
+        sweep = _frames_to_sweep(frames, {"status": "in_progress", **meta}, None)
         decision = planner.next_stage(sweep, stage=len(stages), elapsed_s=elapsed)
         elapsed += time.perf_counter() - start
-    sweep = _frames_to_sweep(frames, {"status": "complete"}, None)
+    sweep = _frames_to_sweep(frames, {"status": "complete", **meta}, None)
     return AdaptiveResult(sweep=sweep, stages=tuple(stages), decomposition=planner.decomposition, elapsed_s=elapsed)
