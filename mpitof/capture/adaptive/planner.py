@@ -58,7 +58,8 @@ def first_stage_indices(candidates: tuple[int, ...] | list[int], size: int) -> t
 
     From the lowest candidate, the gaps (in candidate positions) are 2, 4, 8, ...,
     capped at the smallest cap that reaches the highest candidate in ``size``
-    picks; the highest is always included.  For 1..77 and 7 picks:
+    picks (geometric steps when even uncapped doubling needs more picks); the
+    highest is always included.  For 1..77 and 7 picks:
     1, 3, 7, 15, 31, 54, 77.  The small gaps at the bottom make the longest
     unambiguous range, the span resolves paths a Rayleigh length apart, and the
     unequal gaps leave no alias as strong as the path (a uniform subset of the
@@ -92,6 +93,8 @@ def first_stage_indices(candidates: tuple[int, ...] | list[int], size: int) -> t
         if len(picks) <= size:
             best = picks
             break
+    if not best:  # fewer picks than pure doubling needs: geometric steps instead
+        best = sorted(set(int(round((top + 1) ** (i / (size - 1)))) - 1 for i in range(size)))
     if len(best) < size:  # fill the widest gaps
         while len(best) < size:
             gaps = np.diff(best)
@@ -327,7 +330,7 @@ class AdaptivePlanner:
             "misfit": int((given_up & ~unreachable).sum()), "pending": n_pending,
         }
         frames = len(sweep)
-        common = {"pixels_done": n_done, "pixels_pending": n_pending, "frames_so_far": frames}
+        common: dict[str, Any] = {"pixels_done": n_done, "pixels_pending": n_pending, "frames_so_far": frames}
         note = ""
         if given_up.any():
             note = (f"; {int(given_up.sum())} given up ({self.last_states['unreachable']} cannot reach it with "
