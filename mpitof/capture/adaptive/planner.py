@@ -132,7 +132,8 @@ class _CandidateModel:
                 wanted = signed_orders(max(top, 1), sweep.buckets)
                 position = {int(s): i for i, s in enumerate(measured.orders)}
                 if all(int(s) in position for s in wanted) and wanted.size:
-                    coef = np.asarray(measured.coefficients)[np.ix_(r, [position[int(s)] for s in wanted])]
+                    cols = np.array([position[int(s)] for s in wanted], dtype=np.int64)
+                    coef = np.asarray(measured.coefficients)[np.ix_(r, cols)]
                     # Orders too weak to move the information are left out of the design.
                     keep = np.max(np.abs(coef), axis=0) >= DESIGN_HARMONIC_FLOOR
                     if keep.any():
