@@ -60,8 +60,10 @@ def test_the_first_stage_spans_the_band_in_doubling_steps():
     assert len(picks) == 5 and picks[0] == 10 and picks[-1] == 40
     assert first_stage_indices((2, 4, 6), 7) == (2, 4, 6)
     assert first_stage_indices(tuple(ALL), 3) == (1, 9, 77)
-    first = AdaptivePlanner(AdaptiveSettings(max_components=2)).first_stage()
-    assert len(first.frequencies) == 5 and min(first.frequencies) == 1 and max(first.frequencies) == 77
+    first = AdaptivePlanner(AdaptiveSettings(max_components=3)).first_stage()
+    assert first.frequencies == (1, 3, 7, 15, 31, 47, 63, 77)  # 8: what the noise estimate needs
+    first = AdaptivePlanner(AdaptiveSettings(max_components=5)).first_stage()
+    assert len(first.frequencies) == 11 and min(first.frequencies) == 1 and max(first.frequencies) == 77
     assert not first.finished and "spanning the band" in first.reason
 
 

@@ -37,12 +37,18 @@ from mpitof.capture.adaptive.types import AdaptiveSettings, StageDecision
 from mpitof.capture.reader import Sweep
 from mpitof.constants import BASE_FREQUENCY_HZ, DEFAULT_INTEGRATION_TIME_US
 from mpitof.errors import SettingError, TargetUnreachable
+from mpitof.solver.phasors import _DETREND_SAMPLES
 
 __all__ = ["AdaptivePlanner", "first_stage_indices"]
 
 #: The sweep ends once no more than this fraction of the lit pixels is pending:
 #: a last few pixels whose count flickers between stages are not worth a stage each.
 DEFAULT_TOLERANCE = 0.002
+#: The first stage's default size at least: from this many frames on, the noise
+#: estimate takes each pixel's tap-mismatch leak out (``mpitof.solver.phasors``);
+#: with fewer it reads the leak as noise, about 30 % high on the real board, and
+#: every bound the design predicts from it is as far off.
+FIRST_STAGE_NOISE_FRAMES = _DETREND_SAMPLES
 #: A harmonic order whose coefficient stays below this at every candidate is
 #: left out of the design's model (it changes the information by under 2 %).
 DESIGN_HARMONIC_FLOOR = 0.01
@@ -50,7 +56,7 @@ DESIGN_HARMONIC_FLOOR = 0.01
 DEFAULT_SAMPLE_PIXELS = 600
 #: A stage aims its predicted bound at this fraction of the target: the
 #: estimates it predicts from are themselves uncertain.
-DEFAULT_MARGIN = 0.95
+DEFAULT_MARGIN = 0.97
 
 
 def first_stage_indices(candidates: tuple[int, ...] | list[int], size: int) -> tuple[int, ...]:
@@ -167,7 +173,8 @@ class AdaptivePlanner:
     integration_time_us : float, optional
         The frames' integration time, for the time budget (default 47 ms).
     first_stage_size : int, optional
-        Frequencies of the first stage (default 2K + 1, at least 3).
+        Frequencies of the first stage, at least 2K + 1 (default: 2K + 1, and
+        at least 8, the frames the noise estimate needs to be right).
     max_stage_size : int, optional
         Most frequencies one later stage adds (default 4K + 4; a stage stops
         earlier once its design predicts the target met).
@@ -224,7 +231,7 @@ class AdaptivePlanner:
         self.harmonics = harmonics
         self.amplitudes = amplitudes
         self.frame_s = float(integration_time_us or settings.integration_time_us or DEFAULT_INTEGRATION_TIME_US) * 1e-6
-        self.first_stage_size = int(first_stage_size) if first_stage_size else max(2 * k + 1, 3)
+        self.first_stage_size = int(first_stage_size) if first_stage_size else max(2 * k + 1, FIRST_STAGE_NOISE_FRAMES)
         if self.first_stage_size < 2 * k + 1:
             raise SettingError(
                 f"the first stage needs at least 2K+1 = {2 * k + 1} frequencies for {k} paths, "
@@ -309,11 +316,15 @@ class AdaptivePlanner:
             idx = np.flatnonzero((lit if stage == 1 else lit & ~done).ravel())
             flat_best = best.reshape(-1)
             d2, a2, s2 = depth.reshape(-1, k_of(depth)), amp.reshape(-1, k_of(depth)), sigma.reshape(-1)
-            for start in range(0, idx.size, 4096):
-                chunk = idx[start : start + 4096]
-                b = design_depth_std(hz, d2[chunk], a2[chunk], s2[chunk], harmonics=harm,
-                                     amplitudes=model.amplitudes, response=resp)
-                flat_best[chunk] = np.max(np.where(np.isfinite(d2[chunk]), b, 0.0), axis=-1)
+            c2 = count.reshape(-1)
+            # By path count, each pixel with its own paths only (the absent ones come last).
+            for c in range(1, k_of(depth) + 1):
+                group = idx[c2[idx] == c]
+                for start in range(0, group.size, 4096):
+                    chunk = group[start : start + 4096]
+                    b = design_depth_std(hz, d2[chunk, :c], a2[chunk, :c], s2[chunk], harmonics=harm,
+                                         amplitudes=model.amplitudes, response=resp)
+                    flat_best[chunk] = np.max(b, axis=-1)
         if stage == 1 and lit.any():
             median_best = float(np.median(best[lit]))
             if not median_best <= target:
