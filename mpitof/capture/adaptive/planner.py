@@ -176,8 +176,10 @@ class AdaptivePlanner:
         Frequencies of the first stage, at least 2K + 1 (default: 2K + 1, and
         at least 8, the frames the noise estimate needs to be right).
     max_stage_size : int, optional
-        Most frequencies one later stage adds (default 4K + 4; a stage stops
-        earlier once its design predicts the target met).
+        Most frequencies one later stage adds (default 8K; a stage stops
+        earlier once its design predicts the target met, so the cap only
+        matters far from the target, where one big stage costs one
+        decomposition instead of several).
     sample_pixels : int, optional
         Pending pixels whose information the design models (a fixed-seed random
         sample when more are pending).
@@ -237,7 +239,7 @@ class AdaptivePlanner:
                 f"the first stage needs at least 2K+1 = {2 * k + 1} frequencies for {k} paths, "
                 f"got {self.first_stage_size}"
             )
-        self.max_stage_size = int(max_stage_size) if max_stage_size else 4 * k + 4
+        self.max_stage_size = int(max_stage_size) if max_stage_size else 8 * k
         self.sample_pixels = int(sample_pixels)
         self.margin = float(margin)
         self.tolerance = float(tolerance)
