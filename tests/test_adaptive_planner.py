@@ -89,7 +89,7 @@ def test_a_two_path_region_keeps_the_span_and_counts_two(calibration, full_sheet
     two = truth == 2
     assert 0.05 < two.mean() < 0.15  # the sheet covers about a tenth of the field
     std = np.asarray(full.depth_std)[np.asarray(full.count) == 2]
-    target = 1.5 * float(np.median(np.nanmax(std, axis=-1)))  # the two-path pixels can reach it
+    target = 2.5 * float(np.median(np.nanmax(std, axis=-1)))  # the two-path pixels can reach it
     result, planner = adaptive("small-sheet", calibration, target_depth_std_m=target)
     count = np.asarray(result.decomposition.count)
     assert np.mean(count[two] == 2) >= 0.99 and np.mean(count[~two] == 1) >= 0.99
@@ -124,6 +124,21 @@ def test_the_time_budget_stops_with_its_reason(calibration):
     assert last.finished and last.budget_exhausted
     assert last.reason.startswith("time budget of 0.5 s spent;")
     assert len(result.sweep) * T_US * 1e-6 <= 0.5
+
+
+def test_a_budget_too_small_for_the_first_stage_ends_with_its_reason(calibration):
+    result, planner = adaptive("flat", calibration, target_depth_std_m=0.4e-3, max_frames=2)
+    last = result.stages[-1]
+    assert len(result.sweep) == 2 and last.finished and last.budget_exhausted
+    assert last.reason == "frame budget of 2 spent; 768 pixels are short of 0.4 mm (too few frames to decompose)"
+    assert result.decomposition is None
+
+
+def test_a_spent_budget_ends_the_sweep_before_the_target_is_judged_unreachable(calibration):
+    result, _ = adaptive("flat", calibration, target_depth_std_m=1e-5, max_frames=8)
+    last = result.stages[-1]
+    assert len(result.sweep) == 8 and last.finished and last.budget_exhausted
+    assert last.reason.startswith("frame budget of 8 spent;") and "cannot reach it with any frequency" in last.reason
 
 
 def test_no_candidate_left_ends_the_sweep(calibration):

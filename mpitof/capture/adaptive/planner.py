@@ -281,6 +281,20 @@ class AdaptivePlanner:
 
         k = int(self.settings.max_components)
         target = float(self.settings.target_depth_std_m)
+        frames = len(sweep)
+        room = self._room(frames, elapsed_s)
+        if frames < 3:  # too few frames to fit even one path (a budget cut the first stage short)
+            pixels = int(np.prod(sweep.raw.shape[2:])) if sweep.raw.ndim == 4 else 0
+            common0: dict[str, Any] = {"pixels_pending": pixels, "frames_so_far": frames}
+            if room[1] <= 0:
+                return StageDecision(stage, (), True, f"{room[0]} spent; {pixels} pixels are short of "
+                                     f"{_mm(target)} (too few frames to decompose)", **common0,
+                                     budget_exhausted=True)
+            captured0 = set(int(n) for n in sweep.frequency_index)
+            rest = [n for n in first_stage_indices(self.candidates, self.first_stage_size) if n not in captured0]
+            picks0 = tuple(rest[: min(room[1], self.max_stage_size)])
+            return StageDecision(stage, picks0, not picks0, f"{len(picks0)} more of the first stage: "
+                                 f"{frames} frames are too few to decompose", **common0)
         result, _ = decompose_sweep(
             sweep,
             max_components=max(1, min(k, (len(sweep) - 1) // 2)),
@@ -327,7 +341,7 @@ class AdaptivePlanner:
                     b = design_depth_std(hz, d2[chunk, :c], a2[chunk, :c], s2[chunk], harmonics=harm,
                                          amplitudes=model.amplitudes, response=resp)
                     flat_best[chunk] = np.max(b, axis=-1)
-        if stage == 1 and lit.any():
+        if stage == 1 and lit.any() and room[1] > 0:  # (a spent budget ends the sweep anyway)
             median_best = float(np.median(best[lit]))
             if not median_best <= target:
                 raise TargetUnreachable(
@@ -343,20 +357,26 @@ class AdaptivePlanner:
             "unreachable": int((given_up & unreachable).sum()),
             "misfit": int((given_up & ~unreachable).sum()), "pending": n_pending,
         }
-        frames = len(sweep)
         common: dict[str, Any] = {"pixels_done": n_done, "pixels_pending": n_pending, "frames_so_far": frames}
         note = ""
         if given_up.any():
             note = (f"; {int(given_up.sum())} given up ({self.last_states['unreachable']} cannot reach it with "
                     f"any frequency, {self.last_states['misfit']} misfit twice)")
+        if n_pending == 0 and not given_up.any():
+            return StageDecision(stage, (), True, f"every pixel meets the target of {_mm(target)}", **common)
+        if room[1] <= 0:
+            return StageDecision(stage, (), True, f"{room[0]} spent; {n_pending} pixels are short of "
+                                 f"{_mm(target)}{note}", **common, budget_exhausted=True)
         if n_pending == 0:
-            return StageDecision(stage, (), True, f"every pixel meets the target of {_mm(target)}{note}", **common)
+            return StageDecision(stage, (), True, f"every pixel that can meets the target of {_mm(target)}{note}",
+                                 **common)
         n_lit = int(lit.sum())
         if n_pending <= self.tolerance * n_lit:
             return StageDecision(
                 stage, (), True,
-                f"every pixel but {n_pending} ({100 * n_pending / n_lit:.2f} % of the lit ones, within the "
-                f"tolerance of {100 * self.tolerance:g} %) meets the target of {_mm(target)}{note}",
+                f"every pixel {'that can ' if given_up.any() else ''}but {n_pending} ({100 * n_pending / n_lit:.2f} % "
+                f"of the lit ones, within the tolerance of {100 * self.tolerance:g} %) meets the target of "
+                f"{_mm(target)}{note}",
                 **common,
             )
         captured = set(int(n) for n in sweep.frequency_index)
@@ -364,21 +384,7 @@ class AdaptivePlanner:
         if not left:
             return StageDecision(stage, (), True, f"every candidate frequency is captured; {n_pending} pixels "
                                  f"are short of {_mm(target)}{note}", **common)
-        size = self.max_stage_size
-        if self.settings.max_frames is not None:
-            room = int(self.settings.max_frames) - frames
-            if room <= 0:
-                return StageDecision(stage, (), True, f"frame budget of {self.settings.max_frames} spent; "
-                                     f"{n_pending} pixels are short of {_mm(target)}{note}", **common,
-                                     budget_exhausted=True)
-            size = min(size, room)
-        if self.settings.max_time_s is not None:
-            room = int(math.floor((float(self.settings.max_time_s) - elapsed_s) / self.frame_s + 1e-9))
-            if room <= 0:
-                return StageDecision(stage, (), True, f"time budget of {self.settings.max_time_s:g} s spent; "
-                                     f"{n_pending} pixels are short of {_mm(target)}{note}", **common,
-                                     budget_exhausted=True)
-            size = min(size, room)
+        size = min(self.max_stage_size, room[1])
         picks = self._design(pending, depth, amp, sigma, captured, left, size)
         return StageDecision(
             stage, picks, False,
@@ -386,6 +392,17 @@ class AdaptivePlanner:
             f"(n={','.join(map(str, picks))}){note}",
             **common,
         )
+
+    def _room(self, frames: int, elapsed_s: float) -> tuple[str, int]:
+        """The budget that leaves the fewest frames, and how many: ("frame budget of 40", 12)."""
+        room: tuple[str, int] = ("", 1 << 30)
+        if self.settings.max_frames is not None:
+            room = (f"frame budget of {self.settings.max_frames}", int(self.settings.max_frames) - frames)
+        if self.settings.max_time_s is not None:
+            left = int(math.floor((float(self.settings.max_time_s) - elapsed_s) / self.frame_s + 1e-9))
+            if left < room[1]:
+                room = (f"time budget of {self.settings.max_time_s:g} s", left)
+        return room
 
     def _design(self, pending: np.ndarray, depth: np.ndarray, amp: np.ndarray, sigma: np.ndarray,
                 captured: set[int], left: list[int], size: int) -> tuple[int, ...]:
