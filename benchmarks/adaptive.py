@@ -181,7 +181,7 @@ def print_scene(r: dict[str, Any]) -> None:
         print(f"  stage: {line}")
     print(f"  adaptive order: {r['adaptive_order']}")
     step = r["uniform_step"]
-    print(f"  uniform: every {step}th index down from 77" if step > 1 else
+    print(f"  uniform: every {step}-th index down from 77" if step > 1 else
           "  uniform: no subset sparser than the full sweep meets the target")
     print("  sweep     frames  time [s] (host)  target met  count=truth  multi=truth  count=full  1-where-full>=2  RMSE per region/layer [mm]")
     for name, s in r["sweeps"].items():
