@@ -79,7 +79,8 @@ def test_the_config_file_asks_for_an_adaptive_capture(capsys, monkeypatch, tmp_p
 def test_resume_finishes_an_interrupted_adaptive_file(capsys, monkeypatch, tmp_path):
     path = tmp_path / "r.h5"
     stop = threading.Event()
-    chosen = AdaptiveSettings(target_depth_std_m=1e-6, max_frames=9, max_components=1,
+    # A target the candidates reach (best 12 mm here) but the first stage does not.
+    chosen = AdaptiveSettings(target_depth_std_m=0.016, max_frames=9, max_components=1,
                               candidates=tuple(range(1, 31)), integration_time_us=2000.0)
     with api.open_camera(URL) as cam, pytest.raises(CaptureInterrupted):
         adaptive_sweep(cam, chosen, path=path, stop=stop, progress=lambda e: e.done == 3 and stop.set())
@@ -99,7 +100,7 @@ def test_resume_finishes_an_interrupted_adaptive_file(capsys, monkeypatch, tmp_p
 def test_sigint_leaves_an_aborted_file_that_resumes(tmp_path):
     url = "emulator://flat?width=32&height=24&model=ideal&seed=8&realtime=1"
     args = ("--no-daemon", "--device", url, "-f", "1:30", "-t", "50ms", "--max-components", "1",
-            "--target-depth-std", "0.001mm", "--max-frames", "15", "--no-solve", "-q")
+            "--target-depth-std", "3mm", "--max-frames", "15", "--no-solve", "-q")  # best 2.3 mm
     proc = popen("capture", "--adaptive", *args, "-o", "s.h5", cwd=tmp_path)
     path = tmp_path / "s.h5"
     deadline = time.monotonic() + 60

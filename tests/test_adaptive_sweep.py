@@ -174,7 +174,7 @@ def test_resume_rebuilds_the_planner_from_the_file(tmp_path):
     path = tmp_path / "d.h5"
     stop = threading.Event()
     url = "emulator://flat?width=32&height=24&model=ideal&seed=5"
-    chosen = settings(target_depth_std_m=1e-6, max_frames=9)
+    chosen = settings(target_depth_std_m=0.016, max_frames=9)  # reachable (best 12 mm), not by 9 frames
     with mpitof.open_camera(url) as cam:
         with pytest.raises(CaptureInterrupted):
             adaptive_sweep(cam, chosen, path=path, progress=lambda e: e.done == 2 and stop.set(), stop=stop)
@@ -295,7 +295,7 @@ def test_in_memory_adaptive_sweep(tmp_path):
 def test_kill9_mid_sweep_leaves_a_readable_file_that_resumes(tmp_path):
     url = "emulator://flat?width=32&height=24&model=ideal&seed=6&realtime=1"
     args = ("--no-daemon", "--device", url, "-f", "1:40", "-t", "50ms", "--max-components", "1",
-            "--target-depth-std", "0.001mm", "--max-frames", "20", "--no-solve", "-q")
+            "--target-depth-std", "2mm", "--max-frames", "20", "--no-solve", "-q")  # best 1.5 mm
     proc = popen("capture", "--adaptive", *args, "-o", "k.h5", cwd=tmp_path)
     path = tmp_path / "k.h5"
     try:

@@ -33,8 +33,9 @@ def daemon() -> Iterator[Daemon]:
 
 def test_a_spent_budget_ends_the_run_complete_with_its_reason(daemon):
     with daemon.client() as client:
-        job = client.submit({"output": "budget.h5", "adaptive": {"target_depth_std_m": 1e-4, "max_frames": 9}})
-        assert job["plan"]["adaptive"] == {"target_depth_std_m": 1e-4, "max_frames": 9, "max_time_s": None}
+        # Reachable (best 4.5 mm with every frequency), not in 9 frames.
+        job = client.submit({"output": "budget.h5", "adaptive": {"target_depth_std_m": 0.006, "max_frames": 9}})
+        assert job["plan"]["adaptive"] == {"target_depth_std_m": 0.006, "max_frames": 9, "max_time_s": None}
         job = wait_sweep(client, job["id"])
     assert job["state"] == "done", job
     run = job["runs"][0]
