@@ -40,6 +40,19 @@ def test_adaptive_capture_with_a_frame_budget(capsys, monkeypatch, tmp_path):
     assert "decomposition: method=auto, K<=1" in out
 
 
+def test_a_target_no_frequency_reaches_is_one_line_naming_the_best(capsys, monkeypatch, tmp_path):
+    code, _, err = run_main(
+        capsys, monkeypatch, tmp_path, *BASE, "--adaptive", "-f", "1:30", "--max-components", "1",
+        "--target-depth-std", "0.001mm", "-o", "u.h5",
+    )
+    lines = [line for line in err.splitlines() if line.strip() and not line.startswith("mpitof: no device")]
+    assert code == 2 and len(lines) == 1, err
+    assert "below what 30 frequencies can reach" in lines[0] and "best " in lines[0] and "mm" in lines[0]
+    assert "kept in" in lines[0] and "Traceback" not in err
+    kept = load_sweep(tmp_path / "u.h5")
+    assert kept.status == "aborted" and len(kept) >= 3  # the first stage's frames
+
+
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
