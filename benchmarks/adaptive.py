@@ -20,12 +20,21 @@ target at 2 m as ``benchmarks/realism.py`` does (once per run), 160 x 120 frames
 
 Figures per sweep: frames; capture time at 47 ms (frames x integration time,
 plus for the adaptive sweep the host's measured time between stages, its
-``elapsed_s``); the share of the full sweep's target-meeting pixels that meet
+``elapsed_s``); the time to a decomposed result (that capture time plus the
+solve, for the full and uniform sweeps; the adaptive sweep's last decision is
+its decomposition of every frame, already in its capture time); the share of the full sweep's target-meeting pixels that meet
 the target; depth RMSE against the emulator's truth per region (pixels grouped
 by the layers that cover them; each layer's RMSE over the pixels with a path
 within 0.5 m of it); path counts against the truth and against the full sweep;
 and the share of pixels where a sweep reports one path and the full sweep two
-or more.  Only this script reads the truth.  The goals are checked at the end.
+or more.  Only this script reads the truth.
+
+Then (unless ``--scenes-only``) the other two parts of scene-adaptive acquisition,
+in the same run: the readout window (``benchmarks/roi.py``: a quarter-area window
+against the whole sensor, bytes over the link, on disk, and solve time) and
+auto-exposure (``benchmarks/exposure.py``: the ``retro`` scene at a fixed 47 ms
+and auto-exposed), plus an adaptive sweep of ``retro`` with auto-exposure, whose
+frames are counted for saturation.  The goals are checked at the end.
 """
 
 from __future__ import annotations
@@ -40,7 +49,7 @@ import numpy as np
 import mpitof
 from mpitof.calibration import calibrate_phase_steps
 from mpitof.calibration.capture import capture_calibration
-from mpitof.capture.adaptive import AdaptiveSettings, capture_stages
+from mpitof.capture.adaptive import AdaptiveSettings, adaptive_sweep, capture_stages
 from mpitof.capture.adaptive.planner import AdaptivePlanner
 from mpitof.capture.decompose import decompose_sweep
 from mpitof.capture.reader import Sweep
@@ -126,24 +135,26 @@ def score(result: Any, full: Any, truth: tuple[np.ndarray, np.ndarray], target: 
     return out
 
 
-def uniform_subset(full_sweep: Sweep, full: Any, cal: Any, target: float) -> tuple[int, list[int], Any]:
+def uniform_subset(
+    full_sweep: Sweep, full: Any, cal: Any, target: float, full_solve_s: float
+) -> tuple[int, list[int], Any, float]:
     """The smallest every-k-th subset (down from n = 77) that meets the target (module docstring):
-    ``(k, indices, decomposition)``; k = 1, the full sweep, when no sparser one does.  Steps
-    above 11 leave fewer than 2K + 1 = 7 frequencies."""
+    ``(k, indices, decomposition, solve seconds)``; k = 1, the full sweep, when no sparser one
+    does.  Steps above 11 leave fewer than 2K + 1 = 7 frequencies."""
     full_meets = meets(full, target)
     for step in range(11, 1, -1):
         indices = sorted(range(77, 0, -step))
-        result, _ = decompose_sweep(subset(full_sweep, indices), max_components=K, calibration=cal)
+        result, seconds = decompose_sweep(subset(full_sweep, indices), max_components=K, calibration=cal)
         if not full_meets.any() or np.mean(meets(result, target)[full_meets]) >= 0.99:
-            return step, indices, result
-    return 1, ALL, full
+            return step, indices, result, seconds
+    return 1, ALL, full, full_solve_s
 
 
 def run_scene(scene: str, cal: Any, size: str, seed: int) -> dict[str, Any]:
     url = f"emulator://{scene}?seed={seed}{size}"
     with mpitof.open_camera(url) as camera:
         full_sweep = run_sweep(camera, ALL, T_US)
-    full, _ = decompose_sweep(full_sweep, max_components=K, calibration=cal)
+    full, full_solve_s = decompose_sweep(full_sweep, max_components=K, calibration=cal)
     target = target_of(full)
     with mpitof.open_camera(url) as camera:
         planner = AdaptivePlanner(AdaptiveSettings(target_depth_std_m=target, max_components=K), calibration=cal)
@@ -152,12 +163,14 @@ def run_scene(scene: str, cal: Any, size: str, seed: int) -> dict[str, Any]:
     if size:
         params.update(dict(kv.split("=") for kv in size.strip("&").split("&")))
     truth = make_board(scene, params).sensor.true_components()
-    u_step, u_indices, u_result = uniform_subset(full_sweep, full, cal, target)
+    u_step, u_indices, u_result, u_solve_s = uniform_subset(full_sweep, full, cal, target, full_solve_s)
     frame_s = T_US * 1e-6
+    # Time to a decomposed result: the adaptive sweep's last decision is its decomposition
+    # (of every frame), so its capture time is already that; the others add their solve.
     rows = {
-        "adaptive": (len(adaptive.sweep), adaptive.elapsed_s, adaptive.decomposition),
-        "full": (77, 77 * frame_s, full),
-        "uniform": (len(u_indices), len(u_indices) * frame_s, u_result),
+        "adaptive": (len(adaptive.sweep), adaptive.elapsed_s, adaptive.decomposition, adaptive.elapsed_s),
+        "full": (77, 77 * frame_s, full, 77 * frame_s + full_solve_s),
+        "uniform": (len(u_indices), len(u_indices) * frame_s, u_result, len(u_indices) * frame_s + u_solve_s),
     }
     out: dict[str, Any] = {
         "scene": scene, "target_mm": 1e3 * target,
@@ -167,9 +180,9 @@ def run_scene(scene: str, cal: Any, size: str, seed: int) -> dict[str, Any]:
         "uniform_indices": u_indices,
         "sweeps": {},
     }
-    for name, (frames, seconds, result) in rows.items():
+    for name, (frames, seconds, result, to_result) in rows.items():
         out["sweeps"][name] = {
-            "frames": frames, "capture_s": seconds, "host_s": seconds - frames * frame_s,
+            "frames": frames, "capture_s": seconds, "host_s": seconds - frames * frame_s, "result_s": to_result,
             **score(result, full, truth, target),
         }
     return out
@@ -183,7 +196,7 @@ def print_scene(r: dict[str, Any]) -> None:
     step = r["uniform_step"]
     print(f"  uniform: every {step}-th index down from 77" if step > 1 else
           "  uniform: no subset sparser than the full sweep meets the target")
-    print("  sweep     frames  time [s] (host)  target met  count=truth  multi=truth  count=full  1-where-full>=2  RMSE per region/layer [mm]")
+    print("  sweep     frames  time [s] (host)  to result [s]  target met  count=truth  multi=truth  count=full  1-where-full>=2  RMSE per region/layer [mm]")
     for name, s in r["sweeps"].items():
         multi = "-" if s["multi_count_right"] is None else f"{100 * s['multi_count_right']:.2f} %"
         rmse = "; ".join(
@@ -195,7 +208,8 @@ def print_scene(r: dict[str, Any]) -> None:
             for region, v in s["regions"].items()
         )
         print(
-            f"  {name:<9s} {s['frames']:6d}  {s['capture_s']:8.3f} ({s['host_s']:5.2f})  {100 * s['target_met']:8.2f} %  "
+            f"  {name:<9s} {s['frames']:6d}  {s['capture_s']:8.3f} ({s['host_s']:5.2f})  {s['result_s']:13.3f}  "
+            f"{100 * s['target_met']:8.2f} %  "
             f"{100 * s['count_right']:9.2f} %  {multi:>10s}  {100 * s['agree_full']:8.2f} %  "
             f"{100 * s['one_where_full_two']:12.3f} %    {rmse}"
         )
@@ -222,6 +236,22 @@ def goals(results: dict[str, dict[str, Any]]) -> list[tuple[str, bool, str]]:
     return out
 
 
+def adaptive_auto_exposed(cal: Any, size: str, seed: int) -> dict[str, Any]:
+    """An adaptive sweep of ``retro`` with auto-exposure: its frames, time and saturated frames."""
+    from mpitof.capture.exposure import saturated_frames
+
+    settings = AdaptiveSettings(max_components=K, auto_exposure=True, target_depth_std_m=0.002)
+    with mpitof.open_camera(f"emulator://retro?seed={seed}{size}") as cam:
+        result = adaptive_sweep(cam, settings, calibration=cal)
+    sweep = result.sweep
+    choice = sweep.metadata["auto_exposure"]
+    hit = saturated_frames(sweep.raw, full_scale=choice["full_scale_counts"], percentile=99.9)
+    return {
+        "frames": len(sweep), "integration_time_us": choice["integration_time_us"],
+        "saturated_frames": int(hit.sum()), "elapsed_s": result.elapsed_s, "reason": result.reason,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="80 x 60 frames instead of 160 x 120")
@@ -229,6 +259,7 @@ def main() -> None:
     parser.add_argument("--phase-steps", type=int, default=32)
     parser.add_argument("--scenes", default=",".join(SCENES))
     parser.add_argument("--json", metavar="FILE", help="also write every figure as JSON")
+    parser.add_argument("--scenes-only", action="store_true", help="leave out the window and auto-exposure parts")
     args = parser.parse_args()
     size = "&width=80&height=60" if args.quick else ""
     start = time.perf_counter()
@@ -240,15 +271,42 @@ def main() -> None:
     for scene in args.scenes.split(","):
         results[scene] = run_scene(scene, cal, size, args.seed + 1)
         print_scene(results[scene])
-    print("\ngoals:")
     checked = goals(results)
+    extra: dict[str, Any] = {}
+    if not args.scenes_only:
+        import exposure
+        import roi
+
+        print()
+        extra["roi"] = roi.measure()
+        for line in roi.table(extra["roi"]):
+            print(line)
+        ratio = extra["roi"]["ratio"]
+        checked.append(("quarter-area window: at most 0.3x the bytes over the link", ratio["transport_bytes"] <= 0.3,
+                        f"{ratio['transport_bytes']:.3f}x"))
+        checked.append(("quarter-area window: at most 0.3x the solve time", ratio["solve_s"] <= 0.3,
+                        f"{ratio['solve_s']:.3f}x"))
+        print()
+        extra["exposure"] = exposure.measure(phase_steps=16 if args.quick else args.phase_steps, seed=args.seed)
+        exposure.print_figures(extra["exposure"])
+        extra["adaptive_auto"] = adaptive_auto_exposed(cal, size, args.seed + 1)
+        a = extra["adaptive_auto"]
+        print(f"adaptive sweep of retro with auto-exposure: {a['frames']} frames at "
+              f"{a['integration_time_us'] / 1000:.2f} ms, {a['saturated_frames']} saturated; {a['reason']}")
+        fixed, auto = extra["exposure"]["fixed"], extra["exposure"]["auto"]
+        checked.append(("auto-exposure: no saturated frame on retro, where a fixed 47 ms saturates",
+                        fixed["saturated_frames"] > 0 and auto["saturated_frames"] == 0 and a["saturated_frames"] == 0,
+                        f"fixed {fixed['saturated_frames']} of {fixed['frames']}, auto {auto['saturated_frames']}, "
+                        f"adaptive+auto {a['saturated_frames']} of {a['frames']}"))
+    print("\ngoals:")
     for what, ok, figure in checked:
         print(f"  {'met ' if ok else 'MISSED'}  {what}: {figure}")
     print(f"\n{time.perf_counter() - start:.0f} s in all")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"results": results, "goals": [{"goal": g, "met": m, "figure": f} for g, m, f in checked]},
-                      fh, indent=1)
+            json.dump({"results": results, **extra,
+                       "goals": [{"goal": g, "met": m, "figure": f} for g, m, f in checked]},
+                      fh, indent=1, default=str)
 
 
 if __name__ == "__main__":

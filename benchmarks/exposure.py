@@ -140,7 +140,7 @@ def measure(frequencies: int = 77, seed: int = 1, phase_steps: int = 32) -> dict
     }
 
 
-def _print(figures: dict[str, Any]) -> None:
+def print_figures(figures: dict[str, Any]) -> None:
     print(f"calibration (phase steps, flat target at 2 m): {figures['calibration_s']:.1f} s")
     pre = figures["pre_exposure"]
     print(
@@ -177,7 +177,7 @@ def main() -> None:
     if args.json:
         print(json.dumps(figures, indent=2))
     else:
-        _print(figures)
+        print_figures(figures)
 
 
 if __name__ == "__main__":

@@ -189,3 +189,32 @@ def test_the_realistic_board_calibrated_counts_the_paper_scene():
     assert np.mean(count[:, :16] == 3) >= 0.98 and np.mean(count[:, 16:] == 2) >= 0.98
     assert result.stages[-1].finished and not result.stages[-1].budget_exhausted
     assert len(result.sweep) < 77
+
+
+def test_a_calibrated_adaptive_sweep_to_a_file_and_its_resume(calibration, tmp_path):
+    """The file-backed sweep hands the planner frames that a calibration matches (the
+    board's serial number), in the capture and after a resume; the CLI likewise."""
+    import threading
+
+    from mpitof.calibration import save_calibration
+    from mpitof.capture.adaptive import adaptive_sweep, resume_adaptive_sweep
+    from mpitof.capture.reader import load_sweep
+    from mpitof.cli.main import main
+    from mpitof.errors import CaptureInterrupted
+
+    chosen = AdaptiveSettings(target_depth_std_m=0.004, max_components=1)
+    stop = threading.Event()
+    path = tmp_path / "cal.h5"
+    with open_camera(url("flat")) as camera:
+        with pytest.raises(CaptureInterrupted):
+            adaptive_sweep(camera, chosen, path=path, calibration=calibration, stop=stop,
+                           progress=lambda e: e.done == 9 and stop.set())
+        result = resume_adaptive_sweep(camera, path, calibration=calibration)
+    sweep = load_sweep(path)
+    assert sweep.complete and len(sweep) < 77 and "meets the target" in result.reason
+    assert result.decomposition is not None and np.all(np.asarray(result.decomposition.count) == 1)
+    cal_file = tmp_path / "c.h5"
+    save_calibration(calibration, cal_file)
+    code = main(["capture", "--no-daemon", "--device", url("flat"), "--adaptive", "--calibration", str(cal_file),
+                 "--target-depth-std", "4mm", "--max-components", "1", "-q", "-o", str(tmp_path / "cli.h5")])
+    assert code == 0 and load_sweep(tmp_path / "cli.h5").complete

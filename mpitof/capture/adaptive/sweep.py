@@ -124,6 +124,9 @@ class _Run:
         self.frames: list[Any] = []
         self.stages: list[StageDecision] = []
         self.elapsed = 0.0
+        # The device record lets the planner match a calibration to the frames.
+        device = _device_metadata(camera)
+        self.meta: dict[str, Any] = {"source": _source(device), "device": device}
         self.done_now = 0  # frames captured by this run
         self.total_now = 0  # frames this run has planned so far
 
@@ -197,7 +200,7 @@ class _Run:
     def decide(self) -> StageDecision:
         """Ask the planner for the next stage, counting its time as capture time."""
         start = time.perf_counter()
-        sweep = _frames_to_sweep(self.frames, {"status": "in_progress"}, None)
+        sweep = _frames_to_sweep(self.frames, {"status": "in_progress", **self.meta}, None)
         decision = self.planner.next_stage(sweep, stage=len(self.stages), elapsed_s=self.elapsed)
         self.elapsed += time.perf_counter() - start
         return decision
@@ -445,7 +448,7 @@ def _catch_up(
     last = len(stages) - 1
     for s in range(1, last + 1):  # the planner sees each finished stage's frames, as it did
         before = [f for f, k in zip(frames, stage_of_frame, strict=True) if 0 <= k < s]
-        sweep = _frames_to_sweep(before, {"status": "in_progress"}, None)
+        sweep = _frames_to_sweep(before, {"status": "in_progress", **run.meta}, None)
         planner.next_stage(sweep, stage=s, elapsed_s=float(stage_elapsed[s]))
     run.frames = list(frames)
     run.stages = list(stages)
