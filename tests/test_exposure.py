@@ -311,3 +311,5 @@ def test_an_adaptive_sweep_with_auto_exposure_spends_no_frame_saturated(tmp_path
     assert set(sweep.integration_time_us) == {choice["integration_time_us"]} and choice["integration_time_us"] < 47_000
     assert sweep.metadata["adaptive"]["settings"]["integration_time_us"] == choice["integration_time_us"]
     assert not saturated_frames(sweep.raw, full_scale=choice["full_scale_counts"], percentile=99.9).any()
+    with mpitof.open_camera(RETRO) as cam:  # in memory: the same record
+        assert adaptive_sweep(cam, settings).sweep.metadata["auto_exposure"]["integration_time_us"] > 0

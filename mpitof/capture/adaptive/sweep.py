@@ -127,6 +127,8 @@ class _Run:
         # The device record lets the planner match a calibration to the frames.
         device = _device_metadata(camera)
         self.meta: dict[str, Any] = {"source": _source(device), "device": device}
+        #: How auto-exposure chose the integration time (an ExposureChoice), if it did.
+        self.auto_exposure: Any = None
         self.done_now = 0  # frames captured by this run
         self.total_now = 0  # frames this run has planned so far
 
@@ -247,6 +249,8 @@ class _Run:
                     "budget_exhausted": bool(self.stages[-1].budget_exhausted) if self.stages else False,
                 },
             }
+            if self.auto_exposure is not None:
+                metadata["auto_exposure"] = self.auto_exposure.to_dict()
             sweep = _frames_to_sweep(self.frames, metadata, None)
         return AdaptiveResult(
             sweep=sweep, stages=tuple(self.stages), decomposition=self.planner.decomposition, elapsed_s=self.elapsed
@@ -348,6 +352,7 @@ def adaptive_sweep(
             camera, candidates, t_us, path, config, adaptive_settings=stored.to_json(), auto_exposure=auto_exposure
         )
     run = _Run(camera, planner, writer, candidates, t_us, progress, stop)
+    run.auto_exposure = auto_exposure
     completed = False
     try:
         run.loop(planner.first_stage())
