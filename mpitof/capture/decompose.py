@@ -282,6 +282,7 @@ def decompose_file(
     calibration: Any = None,
     harmonics: str = "auto",
     amplitudes: str = "auto",
+    attributes: dict[str, Any] | None = None,
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
 
@@ -296,6 +297,8 @@ def decompose_file(
     harmonics, amplitudes : str, optional
         The solver's model, as for :func:`solver_inputs` (default ``auto``: harmonic
         atoms and real non-negative amplitudes when the calibration supports them).
+    attributes : dict, optional
+        More attributes of ``/entry/decomposition`` (e.g. a batch's ``fingerprint``).
 
     Returns
     -------
@@ -350,6 +353,7 @@ def decompose_file(
         "noise_sigma": float(np.median(sigma)),
         "solve_time_s": float(seconds),
         **calibration_attrs,
+        **(attributes or {}),
     }
     with critical_section():  # a Ctrl-C waits until the file is whole again
         write_decomposition(path, arrays, attrs)

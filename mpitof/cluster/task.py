@@ -1,0 +1,131 @@
+"""One file's decomposition as a batch task: skipped when already done alike.
+
+:func:`solve_one` is what a batch runs for each file, in a worker process or in
+this one.  It decomposes the file (:func:`mpitof.capture.decompose.decompose_file`,
+written atomically: a file is either untouched or fully decomposed) unless the
+file already holds a decomposition with the same :func:`fingerprint`, and it
+never raises for a file that cannot be decomposed: the reason is in its result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["FileResult", "SolveParams", "fingerprint", "solve_one", "stored_fingerprint"]
+
+#: ``/entry/decomposition`` attribute holding the fingerprint of what made it.
+FINGERPRINT_ATTR = "fingerprint"
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveParams:
+    """What a batch decomposes every file with (``mpitof solve``'s flags)."""
+
+    max_components: int = 3
+    method: str = "auto"
+    noise_sigma: float | None = None
+    calibration: str | None = None
+    """A calibration file, or None."""
+    harmonics: str = "auto"
+    amplitudes: str = "auto"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class FileResult:
+    """How one file of a batch ended.
+
+    Attributes
+    ----------
+    path : str
+    status : {"done", "skipped", "failed"}
+        ``skipped``: it already held a decomposition with the same fingerprint.
+    reason : str
+        One line: why it failed or was skipped ("" when done).
+    seconds : float
+        Wall time of the task.
+    pixels : int
+        Pixels decomposed (0 unless done).
+    """
+
+    path: str
+    status: str
+    reason: str = ""
+    seconds: float = 0.0
+    pixels: int = 0
+
+
+def fingerprint(params: SolveParams, calibration_id: str | None = None) -> str:
+    """A 16-hex-digit digest of the parameters and the calibration (by its id, not its path)."""
+    data = params.to_dict()
+    data["calibration"] = calibration_id or ""
+    text = json.dumps(data, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def stored_fingerprint(path: str | Path) -> str | None:
+    """The fingerprint of the decomposition ``path`` holds, or None (none, or unreadable)."""
+    from mpitof.capture.layout import open_sweep_file
+    from mpitof.errors import MpitofError
+
+    try:
+        with open_sweep_file(path) as h5:
+            if "decomposition" not in h5["entry"]:
+                return None
+            value = h5["entry/decomposition"].attrs.get(FINGERPRINT_ATTR)
+    except (MpitofError, OSError, KeyError):
+        return None
+    if value is None:
+        return None
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def solve_one(path: str | Path, params: SolveParams, *, force: bool = False, calibration: Any = None) -> FileResult:
+    """Decompose one sweep file unless it already is, alike; never raises for a bad file.
+
+    Parameters
+    ----------
+    path : path-like
+    params : SolveParams
+    force : bool
+        Decompose even a file whose decomposition has the same fingerprint.
+    calibration : Calibration, optional
+        ``params.calibration`` already loaded (a batch loads it once per process).
+    """
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.errors import MpitofError
+
+    start = time.perf_counter()
+    path = Path(path)
+    try:
+        cal = calibration
+        if cal is None and params.calibration is not None:
+            from mpitof.calibration import load_calibration
+
+            cal = load_calibration(params.calibration)
+        digest = fingerprint(params, None if cal is None else cal.calibration_id)
+        if not force and stored_fingerprint(path) == digest:
+            return FileResult(str(path), "skipped", "already decomposed with the same parameters and calibration",
+                              time.perf_counter() - start)
+        summary = decompose_file(
+            path,
+            max_components=params.max_components,
+            method=params.method,
+            noise_sigma=params.noise_sigma,
+            calibration=cal,
+            harmonics=params.harmonics,
+            amplitudes=params.amplitudes,
+            attributes={FINGERPRINT_ATTR: digest},
+        )
+    except MpitofError as exc:
+        return FileResult(str(path), "failed", str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+                          time.perf_counter() - start)
+    pixels = int(sum(summary.count_histogram.values()))
+    return FileResult(str(path), "done", "", time.perf_counter() - start, pixels)
