@@ -234,7 +234,14 @@ def _solve(
     calibration: Any,
     harmonics: str,
     amplitudes: str,
+    noise_fit: Any = None,
 ) -> tuple[Any, float, SolverInputs]:
+    """:func:`decompose_sweep`, also returning the solver's inputs.
+
+    ``noise_fit`` (a :class:`mpitof.solver.phasors.NoiseFit`) is the noise fit of the
+    whole sweep when ``sweep`` is a band of its rows: without ``noise_sigma`` each
+    pixel's noise is then the whole sweep's estimate, not the band's.
+    """
     from mpitof import solver
 
     if sweep.metadata.get("missing_indices"):
@@ -247,7 +254,11 @@ def _solve(
     mask = solver.saturation_mask(sweep.raw)
     start = time.perf_counter()
     sigma: Any = noise_sigma
-    if sigma is None:
+    if sigma is None and noise_fit is not None:
+        from mpitof.solver.phasors import noise_samples
+
+        sigma = noise_fit.sigma(noise_samples(sweep.raw, mask=mask)) * inputs.noise_scale
+    elif sigma is None:
         sigma = solver.estimate_noise_sigma(sweep.raw, mask=mask) * inputs.noise_scale
     result = solver.decompose(
         inputs.z,
@@ -266,10 +277,14 @@ def _solve(
     return result, time.perf_counter() - start, inputs
 
 
-def _rewrite_bytes(path: Path, sweep: Sweep, max_components: int) -> int:
+def _rewrite_bytes(path: Path, sweep: Sweep | tuple[int, int], max_components: int) -> int:
     """Room a solved copy of ``path`` needs beside it: the file, plus the
-    decomposition uncompressed (three (K, H, W) float32 maps, two (H, W) ones)."""
-    height, width = sweep.raw.shape[2:] if sweep.raw.ndim == 4 else (0, 0)
+    decomposition uncompressed (three (K, H, W) float32 maps, two (H, W) ones).
+    ``sweep`` may be the frames' (H, W) instead."""
+    if isinstance(sweep, tuple):
+        height, width = sweep
+    else:
+        height, width = sweep.raw.shape[2:] if sweep.raw.ndim == 4 else (0, 0)
     return int(path.stat().st_size + (3 * max(int(max_components), 1) + 2) * 4 * height * width)
 
 
@@ -332,16 +347,51 @@ def decompose_file(
         harmonics=harmonics,
         amplitudes=amplitudes,
     )
+    arrays, attrs = decomposition_record(
+        result, inputs, method=method, max_components=max_components, seconds=seconds, attributes=attributes
+    )
+    with critical_section():  # a Ctrl-C waits until the file is whole again
+        write_decomposition(path, arrays, attrs)
+    return solve_summary(path, arrays, attrs)
+
+
+def decomposition_record(
+    result: Any,
+    inputs: SolverInputs,
+    *,
+    method: str,
+    max_components: int,
+    seconds: float,
+    attributes: dict[str, Any] | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and attributes that :func:`decompose_file` writes to ``/entry/decomposition``.
+
+    Parameters
+    ----------
+    result : Decomposition
+        Of the whole sweep, depths already less each pixel's offset.
+    inputs : SolverInputs
+        What the solver was given (its calibration attributes and model).
+    method, max_components : as given to the solver
+    seconds : float
+        The solve's time.
+    attributes : dict, optional
+        More attributes (e.g. a batch's ``fingerprint``).
+
+    Returns
+    -------
+    arrays : dict of ndarray
+        ``depth``, ``amplitude``, ``depth_std`` (K, H, W); ``count``, ``residual``,
+        ``misfit`` (H, W), as the file stores them.
+    attrs : dict
+    """
     calibration_attrs = dict(inputs.attributes)
     calibration_attrs["harmonics"] = inputs.harmonics is not None
     calibration_attrs["amplitude_model"] = inputs.amplitudes
-    depth = np.asarray(result.depth)
-    amplitude = np.asarray(result.amplitude)
-    count = np.asarray(result.count)
     arrays = {
-        "depth": np.moveaxis(depth, -1, 0),
-        "amplitude": np.moveaxis(amplitude, -1, 0),
-        "count": count,
+        "depth": np.moveaxis(np.asarray(result.depth), -1, 0),
+        "amplitude": np.moveaxis(np.asarray(result.amplitude), -1, 0),
+        "count": np.asarray(result.count),
         "depth_std": np.moveaxis(np.asarray(result.depth_std), -1, 0),
         "residual": np.asarray(result.residual),
         "misfit": np.asarray(result.misfit),
@@ -355,15 +405,21 @@ def decompose_file(
         **calibration_attrs,
         **(attributes or {}),
     }
-    with critical_section():  # a Ctrl-C waits until the file is whole again
-        write_decomposition(path, arrays, attrs)
+    return arrays, attrs
+
+
+def solve_summary(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> SolveSummary:
+    """The :class:`SolveSummary` of a :func:`decomposition_record` written to ``path``."""
+    depth = np.moveaxis(arrays["depth"], 0, -1)
+    amplitude = np.moveaxis(arrays["amplitude"], 0, -1)
+    count = arrays["count"]
     values, counts = np.unique(count, return_counts=True)
     return SolveSummary(
         path=Path(path),
-        method=method,
-        max_components=int(max_components),
-        solve_time_s=float(seconds),
+        method=str(attrs["method"]),
+        max_components=int(attrs["max_components"]),
+        solve_time_s=float(attrs["solve_time_s"]),
         components=summarise(depth, amplitude, count),
         count_histogram={int(v): int(c) for v, c in zip(values, counts, strict=False)},
-        calibration=str(calibration_attrs.get("calibration", "")),
+        calibration=str(attrs.get("calibration", "")),
     )

@@ -112,11 +112,19 @@ class Sweep:
         return int(self.raw.shape[0])
 
 
-def load_sweep(path: str | Path) -> Sweep:
+def load_sweep(path: str | Path, *, rows: tuple[int, int] | None = None) -> Sweep:
     """Load a sweep file: its captured frames, headers, metadata and decomposition.
 
     Works on complete files, files being written and files left by a killed writer.
     The file's layout is checked first (:func:`mpitof.capture.validate.check_layout`).
+
+    Parameters
+    ----------
+    path : path-like
+    rows : (int, int), optional
+        Read only the frames' rows ``r0:r1`` (a band of pixels; the rest of the
+        file as usual): ``raw`` is (F, N, r1 - r0, W), the decomposition is
+        cropped alike, and ``roi`` is the band's window on the sensor.
 
     Returns
     -------
@@ -138,14 +146,15 @@ def load_sweep(path: str | Path) -> Sweep:
     path = Path(path)
     with open_sweep_file(path) as h5:
         try:
-            return _read_sweep(h5, path)
+            return _read_sweep(h5, path, rows)
         except (OSError, RuntimeError) as exc:  # a chunk or heap past a cut, a bad checksum
             raise DamagedSweepFile(f"truncated or damaged file: {path}: {hdf5_reason(exc)}") from None
 
 
-def _read_sweep(h5: Any, path: Path) -> Sweep:
+def _read_sweep(h5: Any, path: Path, rows: tuple[int, int] | None = None) -> Sweep:
     entry = h5["entry"]
     sweep = entry["sweep"]
+    band = slice(None) if rows is None else slice(int(rows[0]), int(rows[1]))
     captured = np.asarray(sweep["captured"][...], dtype=bool)
     positions = np.flatnonzero(captured)
     adaptive = entry.get("adaptive") if entry.attrs.get("mode") in (MODE_ADAPTIVE, MODE_ADAPTIVE.encode()) else None
@@ -153,7 +162,12 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         order = np.asarray(adaptive["capture_order"][...], dtype=np.int64)[positions]
         positions = positions[np.argsort(np.where(order >= 0, order, np.iinfo(np.int64).max), kind="stable")]
     slots = np.sort(positions)  # h5py reads ascending slots; reordered after
-    raw = sweep["raw"][slots] if slots.size else np.zeros((0, *sweep["raw"].shape[1:]), "u2")
+    shape = sweep["raw"].shape
+    if rows is None:
+        raw = sweep["raw"][slots] if slots.size else np.zeros((0, *shape[1:]), "u2")
+    else:
+        height = len(range(*band.indices(shape[2])))
+        raw = sweep["raw"][slots, :, band] if slots.size else np.zeros((0, shape[1], height, shape[3]), "u2")
     if adaptive is not None and slots.size:
         raw = np.asarray(raw)[np.searchsorted(slots, positions)]
     indices = np.asarray(sweep["frequency_index"][...])
@@ -193,6 +207,7 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         for name in DECOMPOSITION_ARRAYS:
             if name in group:
                 value = group[name][...]
+                value = value[:, band] if value.ndim == 3 else value[band]
                 decomposition[name] = np.moveaxis(value, 0, -1) if value.ndim == 3 else value
         decomposition["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in group.attrs.items()}
     return Sweep(
@@ -208,8 +223,19 @@ def _read_sweep(h5: Any, path: Path) -> Sweep:
         decomposition=decomposition,
         phase_shift_steps=col("phase_shift_steps", "i4"),
         phase_shift_rad=col("phase_shift_rad", "f8"),
-        roi=file_roi_of(entry.attrs),
+        roi=_band_roi(file_roi_of(entry.attrs), shape, rows),
     )
+
+
+def _band_roi(
+    roi: tuple[int, int, int, int] | None, shape: tuple[int, ...], rows: tuple[int, int] | None
+) -> tuple[int, int, int, int] | None:
+    """The sensor window of rows ``r0:r1`` of frames that cover ``roi`` (None: the whole sensor)."""
+    if rows is None:
+        return roi
+    x0, x1, y0, _ = roi if roi is not None else (0, int(shape[3]), 0, int(shape[2]))
+    r0, r1, _ = slice(int(rows[0]), int(rows[1])).indices(int(shape[2]))
+    return (x0, x1, y0 + r0, y0 + max(r0, r1))
 
 
 def _adaptive_metadata(group: Any, indices: np.ndarray, captured: np.ndarray, positions: np.ndarray) -> dict[str, Any]:

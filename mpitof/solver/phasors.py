@@ -21,6 +21,9 @@ bucket noise ``sigma_b^2`` they give ``E|n_z|^2 = 16 sigma_b^2 / N``, half of
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -196,6 +199,64 @@ def estimate_noise_sigma(
     freedom: 3 at N = 8) before the same fit in ``S = sum_q m_q``.  For N = 4 this
     is ``w`` itself.
     """
+    samples = noise_samples(raw, mask=mask, full_scale=full_scale)
+    return fit_noise([samples]).sigma(samples)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NoiseSamples:
+    """The per-pixel part of :func:`estimate_noise_sigma` for some pixels of a sweep.
+
+    Attributes
+    ----------
+    level : (F, P) float64 ndarray
+        DC level ``S`` of each sample.
+    dev2 : (F, P) float64 ndarray
+        Squared residual of each sample's null combination(s).
+    use : (F, P) bool ndarray
+        Samples the pooled fit uses.
+    mean_level : (P,) float64 ndarray
+        Each pixel's mean ``S`` over its usable samples.
+    pix_shape : tuple of int
+        The pixel shape of the raw counts (P pixels).
+    """
+
+    level: np.ndarray
+    dev2: np.ndarray
+    use: np.ndarray
+    mean_level: np.ndarray
+    pix_shape: tuple[int, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseFit:
+    """The pooled fit ``var = alpha S + beta`` of :func:`estimate_noise_sigma`, floored."""
+
+    alpha: float
+    beta: float
+    floor: float
+
+    def sigma(self, samples: NoiseSamples) -> np.ndarray:
+        """``sqrt(E|n|^2)`` per pixel of ``samples``, shaped as its raw counts' pixels."""
+        var = np.maximum(self.alpha * samples.mean_level + self.beta, self.floor)
+        sigma: np.ndarray = np.sqrt(var).reshape(samples.pix_shape)
+        return sigma
+
+
+def noise_samples(
+    raw: np.ndarray, *, mask: np.ndarray | None = None, full_scale: float | None = None
+) -> NoiseSamples:
+    """What each pixel contributes to :func:`estimate_noise_sigma` (arguments as there).
+
+    Every value is computed from the pixel's own samples, so the samples of blocks
+    of pixels, pooled by :func:`fit_noise` in the pixels' order, give the noise of
+    the whole sweep bit for bit.
+
+    Raises
+    ------
+    SolverError
+        If ``raw`` has the wrong shape, N is odd or F < 2.
+    """
     raw = _check_raw(raw)
     n_freq = raw.shape[0]
     if n_freq < 2:
@@ -223,8 +284,6 @@ def estimate_noise_sigma(
             ) from None
         usable &= ~np.moveaxis(mk.reshape(-1, n_freq), -1, 0)
     n_use = usable.sum(axis=0)  # (P,)
-    if not np.any(n_use >= 2):
-        raise SolverError("no pixel has two usable samples to estimate the noise from")
     # A pixel's null parts lose a mean, or a mean and the two signal leaks.
     detrend = n_use >= _DETREND_SAMPLES
     removed = np.where(detrend, 3, 1)
@@ -242,18 +301,40 @@ def estimate_noise_sigma(
         dev2 *= 16.0 / (n_buckets * len(parts))
     dev2 *= dof_fix
     use = usable & (n_use >= 2)[None, :]
+    mean_level = np.where(n_use > 0, np.where(usable, level, 0.0).sum(axis=0) / np.maximum(n_use, 1), 0.0)
+    return NoiseSamples(level, dev2, use, mean_level, tuple(pix_shape))
+
+
+def fit_noise(blocks: Sequence[NoiseSamples]) -> NoiseFit:
+    """The pooled fit of :func:`estimate_noise_sigma` over the samples of blocks of pixels.
+
+    Parameters
+    ----------
+    blocks : sequence of NoiseSamples
+        From :func:`noise_samples` of consecutive blocks of the sweep's pixels
+        (e.g. bands of rows), in order: the result is then that of the whole sweep.
+
+    Raises
+    ------
+    SolverError
+        If no pixel has two usable samples.
+    """
+    if len(blocks) == 1:
+        level, dev2, use = blocks[0].level, blocks[0].dev2, blocks[0].use
+    else:
+        level, dev2, use = (np.concatenate([getattr(b, name) for b in blocks], axis=1)
+                            for name in ("level", "dev2", "use"))
+    if not use.any():
+        raise SolverError("no pixel has two usable samples to estimate the noise from")
     s_use = level[use]
     d_use = dev2[use]
-    mean_level = np.where(n_use > 0, np.where(usable, level, 0.0).sum(axis=0) / np.maximum(n_use, 1), 0.0)
     pooled = float(d_use.mean())
     alpha, beta = _affine_fit(s_use, d_use)
     if alpha < 0.0:
         alpha, beta = 0.0, pooled
-    var = alpha * mean_level + beta
     # Pixels below the smallest level seen by the fit keep the fit's lowest value.
     floor = max(alpha * float(s_use.min()) + beta, 1e-12 * max(pooled, 1e-300))
-    var = np.maximum(var, floor)
-    return np.sqrt(var).reshape(pix_shape)
+    return NoiseFit(float(alpha), float(beta), float(floor))
 
 
 def _centred_square(
