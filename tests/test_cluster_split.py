@@ -11,7 +11,7 @@ import pytest
 from mpitof.calibration import calibrate_phase_steps
 from mpitof.calibration.capture import capture_calibration, capture_target
 from mpitof.capture.reader import load_sweep
-from mpitof.cluster.split import blocks_for, bytes_per_pixel, solve_split
+from mpitof.cluster.split import WORKER_CONFIG, blocks_for, bytes_per_pixel, solve_split
 from mpitof.cluster.task import SolveParams, solve_one, stored_fingerprint
 from mpitof.errors import SettingError
 from mpitof.solver import estimate_noise_sigma, saturation_mask
@@ -27,7 +27,9 @@ T_US = 47_000.0
 
 @pytest.fixture(scope="module")
 def client():
-    with distributed.LocalCluster(
+    import dask
+
+    with dask.config.set(WORKER_CONFIG), distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
     ) as cluster, distributed.Client(cluster) as c:
         yield c

@@ -30,13 +30,23 @@ import numpy as np
 
 from mpitof.cluster.task import FINGERPRINT_ATTR, FileResult, SolveParams, fingerprint, stored_fingerprint
 
-__all__ = ["SHARE_FRACTION", "blocks_for", "bytes_per_pixel", "solve_split"]
+__all__ = ["SHARE_FRACTION", "WORKER_CONFIG", "blocks_for", "bytes_per_pixel", "solve_split"]
+
+#: Dask configuration for the clusters that decompose (``dask.config.set(WORKER_CONFIG)``
+#: before a ``LocalCluster`` starts; ``null`` in a remote worker's dask configuration).
+#: Dask's nannies start workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which also
+#: turns off glibc's adaptive mmap threshold: every large temporary array of the
+#: solver is then mapped and unmapped afresh, and a calibrated 160 x 120 frame took
+#: 31 s on a worker against 8 s in one process (6 s with this setting).
+WORKER_CONFIG: dict[str, Any] = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 #: Fraction of a worker's memory limit one band may use (Dask starts spilling at 60 %).
 SHARE_FRACTION = 0.5
 #: The solver's working set per pixel beyond the sweep's own arrays (the default
 #: method; the OMP baseline works in blocks of 256 pixels whatever the frame).
-SOLVER_BYTES_PER_PIXEL = 4096
+#: With it, 13.2 kB per pixel at 77 frequencies; tracemalloc measured 10.7 kB per
+#: pixel for a whole 160 x 120 frame and 13.0 kB for a band of 30 rows, uncalibrated.
+SOLVER_BYTES_PER_PIXEL = 5120
 
 #: Decomposition fields a band sends back, pixel axes first.
 _FIELDS = ("depth", "amplitude", "count", "depth_std", "residual", "misfit", "noise_sigma")
