@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -53,6 +55,14 @@ class FileResult:
         Wall time of the task.
     pixels : int
         Pixels decomposed (0 unless done).
+    summary : tuple of str
+        The summary lines ``mpitof capture`` prints (:meth:`SolveSummary.lines`; empty unless done).
+    solve_time_s : float or None
+        Time of the decomposition itself, without reading and writing the file (None unless done).
+    host : str
+        Host name of the process that ran the task.
+    pid : int
+        Pid of the process that ran the task (a cluster worker's, when it ran on one).
     """
 
     path: str
@@ -60,6 +70,10 @@ class FileResult:
     reason: str = ""
     seconds: float = 0.0
     pixels: int = 0
+    summary: tuple[str, ...] = ()
+    solve_time_s: float | None = None
+    host: str = dataclasses.field(default_factory=socket.gethostname)
+    pid: int = dataclasses.field(default_factory=os.getpid)
 
 
 def fingerprint(params: SolveParams, calibration_id: str | None = None) -> str:
@@ -128,4 +142,5 @@ def solve_one(path: str | Path, params: SolveParams, *, force: bool = False, cal
         return FileResult(str(path), "failed", str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
                           time.perf_counter() - start)
     pixels = int(sum(summary.count_histogram.values()))
-    return FileResult(str(path), "done", "", time.perf_counter() - start, pixels)
+    return FileResult(str(path), "done", "", time.perf_counter() - start, pixels,
+                      summary=tuple(summary.lines()), solve_time_s=summary.solve_time_s)

@@ -190,6 +190,28 @@ class SolverConfig(_Model):
     """Harmonic atoms: ``auto`` when the calibration measured the harmonics, ``on`` requires them, ``off`` never."""
     amplitudes: Literal["auto", "complex", "physical"] = "auto"
     """Amplitude model: ``auto`` is real and non-negative (``physical``) on calibrated data, ``complex`` otherwise."""
+    scheduler: str | None = None
+    """A Dask scheduler (``tcp://HOST:8786`` or ``tls://HOST:8786``) that decomposes the daemon's
+    completed sweeps instead of its local worker process; unset: the local worker."""
+    scheduler_timeout_s: float = Field(10.0, gt=0, le=600)
+    """Seconds the daemon waits for the scheduler to answer before a decomposition fails."""
+
+    @field_validator("scheduler")
+    @classmethod
+    def _scheduler(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        text = value.strip()
+        scheme, sep, rest = text.partition("://")
+        host, colon, port = rest.rpartition(":")
+        if (
+            not sep or scheme not in ("tcp", "tls") or not colon or not host or "/" in rest
+            or not port.isascii() or not port.isdigit() or not 0 < int(port) < 65536
+        ):
+            raise ValueError(
+                f"{value!r} is not a scheduler address: give tcp://HOST:PORT or tls://HOST:PORT (e.g. tcp://10.0.0.5:8786)"
+            )
+        return text
 
 
 class AdaptiveConfig(_Model):

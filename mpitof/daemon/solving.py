@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from mpitof.config import SolverConfig
-from mpitof.daemon import metrics
+from mpitof.daemon import cluster_worker, metrics
+from mpitof.daemon.cluster_worker import ClusterWorker
 from mpitof.daemon.jobs import Job, Run
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.models import SolverStatus
@@ -38,7 +39,8 @@ class SolveHandoff:
     lock : threading.RLock
         The service's lock; :attr:`wake` is a condition on it.
     solver : SolverConfig
-        ``noise_sigma`` and ``calibration`` for every decomposition.
+        ``noise_sigma`` and ``calibration`` for every decomposition; with ``scheduler``,
+        the Dask cluster that decomposes instead of the local worker process.
     journal_job : callable
         Queues a job's record for the journal (``JobQueue.journal_job``).
     counters : metrics.Counters
@@ -65,7 +67,12 @@ class SolveHandoff:
         self._stopping = stopping
         self._backlog: collections.deque[tuple[Job, Run]] = collections.deque()
         self._solving: Run | None = None
-        self.worker = SolverWorker()
+        self.worker: SolverWorker | ClusterWorker
+        if solver.scheduler is not None and solver.enabled:
+            cluster_worker.prepare()
+            self.worker = ClusterWorker(solver.scheduler, timeout_s=solver.scheduler_timeout_s)
+        else:
+            self.worker = SolverWorker()
 
     # ------------------------------------------------------------------ handing over
 
@@ -117,11 +124,12 @@ class SolveHandoff:
                     "max_components": job.plan.max_components,
                     "method": job.plan.method,
                     "noise_sigma": self._solver.noise_sigma,
-                    "calibration": str(self._solver.calibration) if self._solver.calibration else None,
+                    "calibration": str(Path(self._solver.calibration).expanduser().resolve()) if self._solver.calibration else None,
                     "harmonics": self._solver.harmonics,
                     "amplitudes": self._solver.amplitudes,
                 }
-                log_event("solve_started", job=job.id, run=run.number, path=str(run.path))
+                where = {"scheduler": self._solver.scheduler} if isinstance(self.worker, ClusterWorker) else {}
+                log_event("solve_started", job=job.id, run=run.number, path=str(run.path), **where)
                 try:
                     reply = self.worker.solve(request, self._stopping, on_sent=partial(self._now_solving, run))
                 except WorkerInterrupted:
@@ -164,6 +172,9 @@ class SolveHandoff:
             self.counters.observe_solve(wall)
             self._journal_job(job)
         fields: dict[str, Any] = {"job": job.id, "run": run.number, "path": str(run.path), "wall_time_s": round(wall, 3)}
+        for key in ("scheduler", "worker"):  # where a cluster decomposed it
+            if reply.get(key):
+                fields[key] = reply[key]
         if reply.get("warnings"):
             fields["warnings"] = reply["warnings"]
         if reply.get("ok"):
