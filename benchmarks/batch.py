@@ -225,6 +225,7 @@ def measure(directory: Path, *, quick: bool, sweeps: int | None, distinct: int, 
     two_s, results = timed(runner, paths, params, 2)
     print(f"  2 workers: {two_s:.1f} s", flush=True)
     pids = {r.pid for r in results}
+    busy = sum(r.seconds for r in results) / two_s  # tasks running at once, on average
 
     n_omp = omp_files or (2 if quick else 4)
     ow, oh = (20, 15) if quick else (40, 30)
@@ -236,7 +237,7 @@ def measure(directory: Path, *, quick: bool, sweeps: int | None, distinct: int, 
     print(f"  OMP 2 workers: {omp_two:.1f} s", flush=True)
     return {
         "sweeps": count, "frame": f"{width}x{height}x77", "loop_s": loop_s, "one_s": one_s, "two_s": two_s,
-        "speedup": one_s / two_s, "overhead": one_s / loop_s - 1.0, "workers_seen": len(pids),
+        "speedup": one_s / two_s, "overhead": one_s / loop_s - 1.0, "workers_seen": len(pids), "busy": busy,
         "omp_sweeps": n_omp, "omp_frame": f"{ow}x{oh}x77", "omp_one_s": omp_one, "omp_two_s": omp_two,
         "omp_speedup": omp_one / omp_two,
     }
@@ -276,7 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     speed_ok = f["speedup"] >= GOAL_SPEEDUP
     over_ok = f["overhead"] <= GOAL_OVERHEAD
     print(f"throughput, 2 workers / 1 worker: {f['speedup']:.2f}x (goal >= {GOAL_SPEEDUP}x: "
-          f"{'met' if speed_ok else 'NOT met'}; {f['workers_seen']} worker processes did the 2-worker run)")
+          f"{'met' if speed_ok else 'NOT met'}; {f['workers_seen']} worker processes did the 2-worker run, "
+          f"{f['busy']:.2f} tasks at once on average: a ratio below that is the machine's other load)")
     print(f"overhead at 1 worker over the loop: {100 * f['overhead']:+.1f} % (goal <= {100 * GOAL_OVERHEAD:.0f} %: "
           f"{'met' if over_ok else 'NOT met'})")
     print(f"OMP, time per sweep: {f['omp_one_s'] / f['omp_sweeps']:.2f} s on 1 worker, "
