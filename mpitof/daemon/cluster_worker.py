@@ -172,12 +172,13 @@ class ClusterWorker:
         try:
             import distributed
         except ImportError:
-            return "decomposing on a cluster needs Dask distributed, which is not installed: pip install 'mpitof[cluster]'"
+            return ("decomposing on a cluster needs Dask distributed, which is not installed: "
+                    "pip install 'mpitof[cluster]'")
         box: dict[str, Any] = {}
 
         def connect() -> None:
             try:
-                box["client"] = distributed.Client(
+                box["client"] = distributed.Client(  # type: ignore[no-untyped-call, unused-ignore]
                     self.address, timeout=self.timeout_s, set_as_default=False, name="mpitof-daemon"
                 )
             except BaseException as exc:  # noqa: BLE001 - reported as the sweep's reason

@@ -124,11 +124,15 @@ class SolveHandoff:
                     "max_components": job.plan.max_components,
                     "method": job.plan.method,
                     "noise_sigma": self._solver.noise_sigma,
-                    "calibration": str(Path(self._solver.calibration).expanduser().resolve()) if self._solver.calibration else None,
+                    "calibration": (
+                        str(Path(self._solver.calibration).expanduser().resolve()) if self._solver.calibration else None
+                    ),
                     "harmonics": self._solver.harmonics,
                     "amplitudes": self._solver.amplitudes,
                 }
-                where = {"scheduler": self._solver.scheduler} if isinstance(self.worker, ClusterWorker) else {}
+                where: dict[str, Any] = {}
+                if isinstance(self.worker, ClusterWorker):
+                    where["scheduler"] = self._solver.scheduler
                 log_event("solve_started", job=job.id, run=run.number, path=str(run.path), **where)
                 try:
                     reply = self.worker.solve(request, self._stopping, on_sent=partial(self._now_solving, run))
