@@ -31,6 +31,7 @@ from mpitof.errors import MpitofError
 EXTRAS: dict[str, tuple[str, ...]] = {
     "plot": ("matplotlib",),
     "daemon": ("fastapi", "starlette", "uvicorn", "httpx", "prometheus_client"),
+    "cluster": ("dask", "distributed"),
 }
 
 
