@@ -234,6 +234,7 @@ def _solve(
     calibration: Any,
     harmonics: str,
     amplitudes: str,
+    workers: int | None = None,
 ) -> tuple[Any, float, SolverInputs]:
     from mpitof import solver
 
@@ -259,6 +260,7 @@ def _solve(
         mask=mask if mask.any() else None,
         harmonics=inputs.harmonics,
         amplitudes=inputs.amplitudes,
+        workers=workers,
     )
     if inputs.depth_offset_m is not None:
         depth = np.asarray(result.depth, dtype=np.float64) - inputs.depth_offset_m[..., None]
@@ -283,6 +285,7 @@ def decompose_file(
     harmonics: str = "auto",
     amplitudes: str = "auto",
     attributes: dict[str, Any] | None = None,
+    workers: int | None = None,
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
 
@@ -299,6 +302,9 @@ def decompose_file(
         atoms and real non-negative amplitudes when the calibration supports them).
     attributes : dict, optional
         More attributes of ``/entry/decomposition`` (e.g. a batch's ``fingerprint``).
+    workers : int, optional
+        The solver's worker threads (:func:`mpitof.solver.decompose`; default: the
+        CPU count, at most 2).  A batch runs one per worker process.
 
     Returns
     -------
@@ -331,6 +337,7 @@ def decompose_file(
         calibration=cal,
         harmonics=harmonics,
         amplitudes=amplitudes,
+        workers=workers,
     )
     calibration_attrs = dict(inputs.attributes)
     calibration_attrs["harmonics"] = inputs.harmonics is not None

@@ -87,7 +87,14 @@ def stored_fingerprint(path: str | Path) -> str | None:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def solve_one(path: str | Path, params: SolveParams, *, force: bool = False, calibration: Any = None) -> FileResult:
+def solve_one(
+    path: str | Path,
+    params: SolveParams,
+    *,
+    force: bool = False,
+    calibration: Any = None,
+    solver_workers: int | None = None,
+) -> FileResult:
     """Decompose one sweep file unless it already is, alike; never raises for a bad file.
 
     Parameters
@@ -98,6 +105,10 @@ def solve_one(path: str | Path, params: SolveParams, *, force: bool = False, cal
         Decompose even a file whose decomposition has the same fingerprint.
     calibration : Calibration, optional
         ``params.calibration`` already loaded (a batch loads it once per process).
+    solver_workers : int, optional
+        The solver's threads (default: the CPU count, at most 2); a batch gives 1,
+        one solve per worker process.  Not part of the fingerprint: the counts and
+        flags do not depend on it.
     """
     from mpitof.capture.decompose import decompose_file
     from mpitof.errors import MpitofError
@@ -123,6 +134,7 @@ def solve_one(path: str | Path, params: SolveParams, *, force: bool = False, cal
             harmonics=params.harmonics,
             amplitudes=params.amplitudes,
             attributes={FINGERPRINT_ATTR: digest},
+            workers=solver_workers,
         )
     except MpitofError as exc:
         return FileResult(str(path), "failed", str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
