@@ -16,5 +16,8 @@ DAEMON_REFUSED = 6
 #: The command needs an optional dependency that is not installed; the line names the
 #: extra that brings it (``pip install 'mpitof[plot]'``), see :mod:`mpitof.extras`.
 MISSING_EXTRA = 7
+#: Some files of a batch (``mpitof solve`` of several files) could not be decomposed;
+#: the summary names each with its reason, and the others are done.
+BATCH_INCOMPLETE = 8
 #: The capture was interrupted by SIGINT/SIGTERM; the file is marked ``aborted``.
 INTERRUPTED = 130
