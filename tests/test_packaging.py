@@ -265,10 +265,11 @@ def test_the_extras_of_pyproject_are_those_mpitof_extras_knows():
     optional = PYPROJECT["project"]["optional-dependencies"]
     for extra, modules in extras.EXTRAS.items():
         names = {canonicalize_name(r.name) for r in requirements(extra)}
-        # starlette comes with fastapi; every other module is its own distribution.
-        assert names == {canonicalize_name(m) for m in modules if m != "starlette"}, extra
+        # starlette comes with fastapi, distributed with dask[distributed]; every other
+        # module is its own distribution.
+        assert names == {canonicalize_name(m) for m in modules if m not in ("starlette", "distributed")}, extra
     assert {r.name for r in requirements("test") if r.name == "mpitof"} == {"mpitof"}
-    assert Requirement(optional["test"][0]).extras == {"plot", "daemon"}
+    assert Requirement(optional["test"][0]).extras == {"plot", "daemon", "cluster"}
     base = {canonicalize_name(r.name) for r in requirements("base")}
     assert not base & {canonicalize_name(m) for m in OPTIONAL}
 

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     single = (
         len(args.files) == 1
-        and Path(args.files[0]).is_file()
+        and not any(ch in args.files[0] for ch in "*?[")
+        and not Path(args.files[0]).is_dir()
         and args.scheduler is None
         and args.workers is None
         and args.summary is None
