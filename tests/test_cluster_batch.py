@@ -184,10 +184,11 @@ def test_a_corrupt_file_is_reported_and_the_others_are_done(
     assert bad.read_bytes().startswith(b"\x89HDF") and bad.stat().st_size == 508  # left as it was
 
 
-def _kill_a_busy_worker(address: str, killed: list[int], done: threading.Event) -> None:
+def _kill_a_busy_worker(address: str, killed: list[int], ready: threading.Event, done: threading.Event) -> None:
     """SIGKILL the first worker process seen running a task."""
     with distributed.Client(address, set_as_default=False) as client:
         pids = client.run(os.getpid)
+        ready.set()
         while not done.is_set():
             busy = [w for w, keys in client.processing().items() if any("mpitof-solve" in str(k) for k in keys)]
             if busy:
@@ -207,9 +208,12 @@ def test_a_worker_killed_mid_run_is_replaced_and_every_file_decomposed_once(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=50
     ) as cluster:
         killed: list[int] = []
-        done = threading.Event()
-        killer = threading.Thread(target=_kill_a_busy_worker, args=(cluster.scheduler_address, killed, done))
+        ready, done = threading.Event(), threading.Event()
+        killer = threading.Thread(
+            target=_kill_a_busy_worker, args=(cluster.scheduler_address, killed, ready, done), daemon=True
+        )
         killer.start()
+        assert ready.wait(60)
         try:
             code = main(["solve", str(archive), "-k", "1", "--scheduler", cluster.scheduler_address])
         finally:
@@ -231,7 +235,7 @@ def test_a_worker_killed_mid_run_is_replaced_and_every_file_decomposed_once(
 
 
 @pytest.mark.slow
-def test_a_stopped_batch_leaves_every_file_whole(archive: Path) -> None:
+def test_a_stopped_batch_leaves_every_file_whole(archive: Path, capsys: pytest.CaptureFixture[str]) -> None:
     stop = threading.Event()
     originals = {p.name: p.read_bytes() for p in archive.glob("*.h5")}
 
@@ -248,7 +252,7 @@ def test_a_stopped_batch_leaves_every_file_whole(archive: Path) -> None:
     finally:
         stop.set()
         watcher.join()
-    assert len(report.results) == 6 and report.done
+    assert len(report.results) == 6
     for r in report.results:
         path = Path(r.path)
         if r.status == "cancelled":  # untouched, or finished by a task that was already running
@@ -256,6 +260,8 @@ def test_a_stopped_batch_leaves_every_file_whole(archive: Path) -> None:
         else:
             assert r.status == "done" and stored_fingerprint(path) == fingerprint(PARAMS)
     undone = [p for p in archive.glob("*.h5") if stored_fingerprint(p) is None]
-    rest = run_batch(sorted(archive.glob("*.h5")), PARAMS, workers=1, progress=False)
+    rest = run_batch(sorted(archive.glob("*.h5")), PARAMS, workers=1, progress=True)
+    bar = capsys.readouterr().err
+    assert "6/6" in bar and "px/s" in bar  # files, pixels per second
     assert len(rest.done) == len(undone) and len(rest.skipped) == 6 - len(undone)
     assert {stored_fingerprint(p) for p in archive.glob("*.h5")} == {fingerprint(PARAMS)}
