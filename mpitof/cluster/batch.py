@@ -187,7 +187,8 @@ def run_batch(
         Show a progress bar (files, pixels per second, ETA) on stderr.
     summary : path-like, optional
         Where to write the CSV summary: a file, or a directory for
-        ``solve-summary-YYYYMMDD-HHMMSS.csv``.  None writes nothing.
+        ``solve-summary-YYYYMMDD-HHMMSS.csv``.  None writes nothing; one that
+        cannot be written is said in one line on stderr (``summary_path`` None).
     connect_timeout_s : float
         How long ``scheduler`` has to answer.
     stop : threading.Event, optional
@@ -272,7 +273,10 @@ def run_batch(
     ordered = tuple(results.get(f) or FileResult(f, "cancelled", "the batch was stopped first") for f in files)
     report = BatchReport(ordered, elapsed, n_workers)
     if summary is not None:
-        report = dataclasses.replace(report, summary_path=write_summary(report, summary))
+        try:
+            report = dataclasses.replace(report, summary_path=write_summary(report, summary))
+        except StorageError as exc:  # the files are decomposed: say so, and go on to the table
+            print(f"mpitof: {exc}", file=sys.stderr)
     return report
 
 
