@@ -116,6 +116,17 @@ def test_a_scheduler_that_does_not_answer_is_one_line(archive: Path, capsys: pyt
     assert not any(_has_decomposition(p) for p in archive.glob("*.h5"))
 
 
+@pytest.mark.slow
+def test_a_scheduler_without_workers_is_one_line(archive: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=None, silence_logs=50) as cluster:
+        address = cluster.scheduler_address
+        code = main(["solve", str(archive), "--scheduler", address, "--connect-timeout", "0.5"])
+    err = capsys.readouterr().err.strip()
+    assert code == 3 and len(err.splitlines()) == 1
+    assert err.endswith(f"the Dask scheduler at {address} has no workers after 0.5 s: start some "
+                        f"(dask worker {address}) or wait longer (--connect-timeout)")
+
+
 def test_a_bad_scheduler_address_is_refused(archive: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["solve", str(archive), "--scheduler", "http://host:8786"]) == 2
     assert "is not a Dask scheduler address" in capsys.readouterr().err

@@ -91,7 +91,8 @@ def connect(
     SettingError
         If ``workers`` is below 1 or ``scheduler`` is not an address.
     SchedulerUnreachable
-        If the scheduler did not answer within ``timeout_s``.
+        If the scheduler did not answer within ``timeout_s``, or had no worker
+        within it.
     """
     from mpitof.cluster import require_distributed
 
@@ -106,6 +107,13 @@ def connect(
                 "or check the address and port (--connect-timeout to wait longer)"
             ) from exc
         try:
+            try:
+                client.wait_for_workers(1, timeout=float(timeout_s))
+            except (OSError, TimeoutError):
+                raise SchedulerUnreachable(
+                    f"the Dask scheduler at {address} has no workers after {timeout_s:g} s: start some "
+                    f"(dask worker {address}) or wait longer (--connect-timeout)"
+                ) from None
             info = client.scheduler_info()
             yield client, len(info.get("workers", {}))
         finally:
