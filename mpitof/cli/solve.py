@@ -25,11 +25,12 @@ the same command again after a Ctrl-C or a crash finishes the rest.  The summary
 table is printed and written as CSV into the inputs' common directory (or --summary).
 See docs/cluster.md.
 
-exit codes: 0 every file done or skipped, 2 bad flags/config/calibration, 3 no
-scheduler (or no worker) answers within --connect-timeout, 4 file error (one file), 5 solver error
-(one file), 7 Dask not installed, 8 some files of a batch could not be decomposed
-(the summary names each with its reason; the others are done), 130 interrupted
-(every file untouched or fully decomposed).
+exit codes: 0 every file done or skipped, 2 bad flags/config/calibration or a
+spec that matches nothing, 3 no scheduler (or no worker) answers within
+--connect-timeout, 4 file error (one file), 5 solver error (one file), 7 Dask not
+installed, 8 some files of a batch could not be decomposed (the summary names each
+with its reason; the others are done), 130 interrupted (every file untouched or
+fully decomposed).
 """
 
 
