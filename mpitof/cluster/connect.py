@@ -77,7 +77,9 @@ def connect(
     scheduler : str, optional
         A running scheduler's address (``tcp://HOST:8786``).  None starts a
         ``LocalCluster`` of ``workers`` worker processes on this machine, each with
-        one thread, watched by a nanny, without a dashboard.
+        one thread, watched by a nanny, without a dashboard, and without the
+        ``MALLOC_TRIM_THRESHOLD_`` Dask sets by default
+        (:data:`mpitof.cluster.split.WORKER_CONFIG`).
     workers : int, optional
         Worker processes of the embedded cluster (default: :func:`default_workers`).
         Ignored with ``scheduler``.
@@ -122,14 +124,19 @@ def connect(
     n = default_workers() if workers is None else int(workers)
     if n < 1:
         raise SettingError(f"--workers must be at least 1, got {n}")
-    cluster = distributed.LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-        env=dict(WORKER_ENV),
-    )
+    import dask
+
+    from mpitof.cluster.split import WORKER_CONFIG
+
+    with dask.config.set(WORKER_CONFIG):  # no MALLOC_TRIM_THRESHOLD_: it made the solver 4x slower
+        cluster = distributed.LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+            env=dict(WORKER_ENV),
+        )
     try:
         client = distributed.Client(cluster, set_as_default=False)
         try:
