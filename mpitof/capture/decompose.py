@@ -235,6 +235,7 @@ def _solve(
     harmonics: str,
     amplitudes: str,
     noise_fit: Any = None,
+    workers: int | None = None,
 ) -> tuple[Any, float, SolverInputs]:
     """:func:`decompose_sweep`, also returning the solver's inputs.
 
@@ -270,6 +271,7 @@ def _solve(
         mask=mask if mask.any() else None,
         harmonics=inputs.harmonics,
         amplitudes=inputs.amplitudes,
+        workers=workers,
     )
     if inputs.depth_offset_m is not None:
         depth = np.asarray(result.depth, dtype=np.float64) - inputs.depth_offset_m[..., None]
@@ -298,6 +300,7 @@ def decompose_file(
     harmonics: str = "auto",
     amplitudes: str = "auto",
     attributes: dict[str, Any] | None = None,
+    workers: int | None = None,
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
 
@@ -314,6 +317,9 @@ def decompose_file(
         atoms and real non-negative amplitudes when the calibration supports them).
     attributes : dict, optional
         More attributes of ``/entry/decomposition`` (e.g. a batch's ``fingerprint``).
+    workers : int, optional
+        The solver's worker threads (:func:`mpitof.solver.decompose`; default: the
+        CPU count, at most 2).  A batch runs one per worker process.
 
     Returns
     -------
@@ -346,6 +352,7 @@ def decompose_file(
         calibration=cal,
         harmonics=harmonics,
         amplitudes=amplitudes,
+        workers=workers,
     )
     arrays, attrs = decomposition_record(
         result, inputs, method=method, max_components=max_components, seconds=seconds, attributes=attributes
