@@ -276,3 +276,26 @@ def test_a_stopped_batch_leaves_every_file_whole(archive: Path, capsys: pytest.C
     assert "6/6" in bar and "px/s" in bar  # files, pixels per second
     assert len(rest.done) == len(undone) and len(rest.skipped) == 6 - len(undone)
     assert {stored_fingerprint(p) for p in archive.glob("*.h5")} == {fingerprint(PARAMS)}
+
+
+@pytest.mark.slow
+def test_split_files_in_a_batch_equal_the_single_process_result(tmp_path):
+    """``--split 3``: each file in bands of rows across the workers, written as one process writes it."""
+    import numpy as np
+
+    paths = []
+    for i in range(2):
+        path = tmp_path / f"s{i}.h5"
+        with mpitof.open_camera(f"emulator://paper?width=16&height=12&model=ideal&seed={i + 1}") as cam:
+            cam.sweep(frequencies=9, integration_time_us=1000, path=path)
+        paths.append(path)
+    reference = tmp_path / "ref.h5"
+    reference.write_bytes(paths[0].read_bytes())
+    assert main(["solve", str(reference), "-k", "2"]) == 0
+    code = main(["solve", *map(str, paths), "-k", "2", "--workers", "2", "--split", "3", "--no-progress",
+                 "--summary", str(tmp_path / "s.csv")])
+    assert code == 0
+    with h5py.File(reference, "r") as a, h5py.File(paths[0], "r") as b:
+        for name in ("depth", "amplitude", "count", "depth_std"):
+            np.testing.assert_array_equal(a[f"entry/decomposition/{name}"][...], b[f"entry/decomposition/{name}"][...])
+    assert main(["solve", "--split", "0", *map(str, paths)]) == 2

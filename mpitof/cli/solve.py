@@ -76,6 +76,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="SECONDS",
         help="how long --scheduler has to answer (default 10)",
     )
+    batch.add_argument(
+        "--split",
+        metavar="N",
+        help="split every file into N bands of rows across the workers (default auto: only files larger "
+        "than a worker's share of memory; 1: never)",
+    )
     batch.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -91,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         and args.scheduler is None
         and args.workers is None
         and args.summary is None
+        and args.split is None
     )
     if single:
         return _run_one(args, config)
@@ -139,6 +146,14 @@ def _run_batch(args: argparse.Namespace, config: object) -> int:
 
     if args.connect_timeout <= 0:
         raise SettingError(f"--connect-timeout must be above 0 s, got {args.connect_timeout:g}")
+    split = None
+    if args.split is not None and args.split != "auto":
+        try:
+            split = int(args.split)
+        except ValueError:
+            split = 0
+        if split < 1:
+            raise SettingError(f"--split must be a whole number of bands >= 1, or auto; got {args.split!r}")
     files = collect_files(args.files)
     solver = config.solver  # type: ignore[attr-defined]
     params = SolveParams(
@@ -158,6 +173,7 @@ def _run_batch(args: argparse.Namespace, config: object) -> int:
         progress=not args.no_progress and sys.stderr.isatty(),
         summary=args.summary if args.summary is not None else common_directory(files),
         connect_timeout_s=args.connect_timeout,
+        split=split,
     )
     for line in summary_lines(report):
         print(line)

@@ -140,6 +140,25 @@ def solve_task(path: str, params: SolveParams, force: bool = False) -> FileResul
     return solve_one(path, params, force=force, calibration=cal, solver_workers=1)
 
 
+def _bands(client: Any, files: list[str], workers: int, split: int | None) -> dict[str, int]:
+    """How many bands of rows each file is split into (1: decomposed whole by one worker)."""
+    if split is not None:
+        return {f: max(1, int(split)) for f in files}
+    from mpitof.cluster.split import blocks_for
+
+    limits = [int(w.get("memory_limit") or 0) for w in client.scheduler_info().get("workers", {}).values()]
+    limit = min((m for m in limits if m > 0), default=0)
+    if limit <= 0:  # workers without a memory limit: every file fits
+        return {}
+    out = {}
+    for f in files:
+        try:
+            out[f] = blocks_for(f, workers, limit)
+        except (MpitofError, OSError):
+            out[f] = 1  # a file that cannot be read is reported by its own task
+    return out
+
+
 def _preload() -> None:
     """Import what a task needs, once per worker process, before the first file."""
     import mpitof.capture.decompose  # noqa: F401
@@ -166,6 +185,7 @@ def run_batch(
     summary: str | os.PathLike[str] | None = None,
     connect_timeout_s: float = 10.0,
     stop: threading.Event | None = None,
+    split: int | None = None,
 ) -> BatchReport:
     """Decompose every file on a Dask cluster; return how each ended.
 
@@ -195,6 +215,12 @@ def run_batch(
         Set from another thread to stop: the tasks not finished are cancelled
         (their files are left untouched or fully decomposed) and reported as
         ``cancelled``.
+    split : int, optional
+        Bands of rows to split every file into across the workers
+        (:func:`mpitof.cluster.split.solve_split`; 1: never split).  Default: a file
+        is split only when it is larger than a worker's share of memory
+        (:func:`mpitof.cluster.split.blocks_for`).  Split files are decomposed one
+        at a time, beside the whole-file tasks.
 
     Returns
     -------
@@ -225,10 +251,22 @@ def run_batch(
     start = time.perf_counter()
     with connect(scheduler, workers=workers, timeout_s=connect_timeout_s) as (client, n_workers):
         client.run(_preload)  # the solver's imports, so that a file's time is its solve
-        futures = {
+        bands = _bands(client, files, n_workers, split)
+        futures: dict[Any, str] = {
             client.submit(solve_task, f, params, force, key=f"mpitof-solve-{i}-{f}", pure=False, retries=0): f
             for i, f in enumerate(files)
+            if bands.get(f, 1) <= 1
         }
+        splitter = None
+        if any(b > 1 for b in bands.values()):
+            from concurrent.futures import ThreadPoolExecutor
+
+            from mpitof.cluster.split import solve_split
+
+            splitter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpitof-split")
+            for f in files:
+                if bands.get(f, 1) > 1:
+                    futures[splitter.submit(solve_split, client, f, params, blocks=bands[f], force=force)] = f
         bar = _progress_bar(len(files), progress)
         pixels = 0
         pending = set(futures)
@@ -243,7 +281,10 @@ def run_batch(
                 pending -= finished
                 for fut in finished:
                     path = futures[fut]
-                    if fut.status == "finished":
+                    if not hasattr(fut, "status"):  # a split file, decomposed by solve_split here
+                        exc = fut.exception()
+                        res = fut.result() if exc is None else FileResult(path, "failed", _failure_reason(exc))
+                    elif fut.status == "finished":
                         res = fut.result()
                     else:
                         exc = fut.exception()
@@ -255,7 +296,9 @@ def run_batch(
                         bar.set_postfix_str(f"{pixels / seconds:,.0f} px/s", refresh=False)
                         bar.update(1)
         except KeyboardInterrupt:
-            client.cancel(list(pending))
+            client.cancel([f for f in pending if hasattr(f, "status")])
+            if splitter is not None:
+                splitter.shutdown(wait=False, cancel_futures=True)
             if bar is not None:
                 bar.close()
             done = sum(r.status in ("done", "skipped") for r in results.values())
@@ -266,7 +309,9 @@ def run_batch(
             )
             raise
         if pending:
-            client.cancel(list(pending))
+            client.cancel([f for f in pending if hasattr(f, "status")])
+        if splitter is not None:
+            splitter.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - start
