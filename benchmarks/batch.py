@@ -168,13 +168,14 @@ def _worker_environ() -> dict[str, Any]:
 
 def batch_runner(paths: Sequence[Path], params: SolveParams, workers: int) -> list[FileResult]:
     """:func:`mpitof.cluster.batch.run_batch` with an embedded cluster of ``workers`` processes."""
-    import dask
 
     from mpitof.cluster.batch import run_batch  # type: ignore[import-not-found, unused-ignore]
 
     start = time.perf_counter()
-    with dask.config.set(_worker_environ()):
-        report = run_batch([str(p) for p in paths], params, workers=workers, force=True, progress=False)
+    # run_batch's embedded cluster already starts its workers without Dask's
+    # MALLOC_TRIM_THRESHOLD_; a second dask.config.set of the same key around it
+    # would leave Dask's configuration broken when both are undone.
+    report = run_batch([str(p) for p in paths], params, workers=workers, force=True, progress=False)
     results = list(report.results)
     _ELAPSED["last"] = float(getattr(report, "elapsed_s", time.perf_counter() - start))
     return results
