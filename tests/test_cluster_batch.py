@@ -299,3 +299,11 @@ def test_split_files_in_a_batch_equal_the_single_process_result(tmp_path):
         for name in ("depth", "amplitude", "count", "depth_std"):
             np.testing.assert_array_equal(a[f"entry/decomposition/{name}"][...], b[f"entry/decomposition/{name}"][...])
     assert main(["solve", "--split", "0", *map(str, paths)]) == 2
+
+
+def test_a_file_whose_name_looks_like_a_glob_is_that_file(template, tmp_path):
+    odd = tmp_path / "run[1]*.h5"
+    shutil.copy(template / "s00.h5", odd)
+    assert collect_files([str(odd)]) == [odd.resolve()]
+    assert main(["solve", "-k", "1", str(odd)]) == 0  # one file: solved in process, as before
+    assert _has_decomposition(odd)

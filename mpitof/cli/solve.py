@@ -88,11 +88,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mpitof.cli.common import config_from_args
+    from mpitof.cluster.batch import is_glob
 
     config = config_from_args(args)
     single = (
         len(args.files) == 1
-        and not any(ch in args.files[0] for ch in "*?[")
+        and not is_glob(args.files[0])
         and not Path(args.files[0]).is_dir()
         and args.scheduler is None
         and args.workers is None

@@ -79,11 +79,18 @@ class BatchReport:
         return [r for r in self.results if r.status == "cancelled"]
 
 
+def is_glob(spec: str) -> bool:
+    """Whether ``spec`` is a glob: it has ``*``, ``?`` or ``[`` and names no existing path
+    (a file may have such characters in its name)."""
+    return any(ch in spec for ch in "*?[") and not os.path.lexists(os.path.expanduser(spec))
+
+
 def collect_files(specs: Sequence[str]) -> list[Path]:
     """The sweep files that files, directories and globs name, each once, in order.
 
     A directory stands for the ``*.h5`` files under it, recursively (sorted); a
-    spec with ``*``, ``?`` or ``[`` is a glob (``**`` recursive), also sorted.  A
+    spec with ``*``, ``?`` or ``[`` that is not itself an existing path is a glob
+    (``**`` recursive), also sorted.  A
     file is kept whatever its suffix.  Paths are made absolute, since the workers
     of a cluster open them by name (they must see the same file system).
 
@@ -98,7 +105,7 @@ def collect_files(specs: Sequence[str]) -> list[Path]:
     seen: set[Path] = set()
     for spec in specs:
         path = Path(spec).expanduser()
-        if any(ch in spec for ch in "*?["):
+        if is_glob(spec):
             found = [Path(p) for p in sorted(glob.glob(os.path.expanduser(spec), recursive=True))]
             found = [p for p in found if p.is_file()]
             what = "the glob"
