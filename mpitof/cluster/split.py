@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from mpitof.cluster.task import FINGERPRINT_ATTR, FileResult, SolveParams, fingerprint, stored_fingerprint
+from mpitof.cluster.task import FINGERPRINT_ATTR, FileResult, SolveParams, prepare_file
 
 __all__ = ["SHARE_FRACTION", "WORKER_CONFIG", "blocks_for", "bytes_per_pixel", "solve_split"]
 
@@ -153,15 +153,9 @@ def solve_split(
     try:
         if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1:
             raise SettingError(f"blocks must be an integer >= 1, got {blocks!r}")
-        cal = calibration
-        if cal is None and params.calibration is not None:
-            from mpitof.calibration import load_calibration
-
-            cal = load_calibration(params.calibration)
-        digest = fingerprint(params, None if cal is None else cal.calibration_id)
-        if not force and stored_fingerprint(path) == digest:
-            return FileResult(str(path), "skipped", "already decomposed with the same parameters and calibration",
-                              time.perf_counter() - start)
+        cal, digest, skipped = prepare_file(path, params, calibration, force, start)
+        if skipped is not None:
+            return skipped
         _, _, height, width, roi = _frame_shape(path)
         if blocks > height:
             raise SettingError(f"{path} has {height} rows of pixels and cannot be split into {blocks} blocks; "

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["FileResult", "SolveParams", "fingerprint", "solve_one", "stored_fingerprint"]
+__all__ = ["FileResult", "SolveParams", "fingerprint", "prepare_file", "solve_one", "stored_fingerprint"]
 
 #: ``/entry/decomposition`` attribute holding the fingerprint of what made it.
 FINGERPRINT_ATTR = "fingerprint"
@@ -101,6 +101,28 @@ def stored_fingerprint(path: str | Path) -> str | None:
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
+def prepare_file(
+    path: Path, params: SolveParams, calibration: Any, force: bool, start: float
+) -> tuple[Any, str, FileResult | None]:
+    """What every task does first: load the calibration (unless given), take the
+    fingerprint, and the skipped result when the file already holds it (and not ``force``).
+
+    Returns ``(calibration, fingerprint, skipped result or None)``; raises what
+    loading the calibration raises.
+    """
+    cal = calibration
+    if cal is None and params.calibration is not None:
+        from mpitof.calibration import load_calibration
+
+        cal = load_calibration(params.calibration)
+    digest = fingerprint(params, None if cal is None else cal.calibration_id)
+    if not force and stored_fingerprint(path) == digest:
+        skipped = FileResult(str(path), "skipped", "already decomposed with the same parameters and calibration",
+                             time.perf_counter() - start)
+        return cal, digest, skipped
+    return cal, digest, None
+
+
 def solve_one(
     path: str | Path,
     params: SolveParams,
@@ -130,15 +152,9 @@ def solve_one(
     start = time.perf_counter()
     path = Path(path)
     try:
-        cal = calibration
-        if cal is None and params.calibration is not None:
-            from mpitof.calibration import load_calibration
-
-            cal = load_calibration(params.calibration)
-        digest = fingerprint(params, None if cal is None else cal.calibration_id)
-        if not force and stored_fingerprint(path) == digest:
-            return FileResult(str(path), "skipped", "already decomposed with the same parameters and calibration",
-                              time.perf_counter() - start)
+        cal, digest, skipped = prepare_file(path, params, calibration, force, start)
+        if skipped is not None:
+            return skipped
         summary = decompose_file(
             path,
             max_components=params.max_components,
