@@ -13,7 +13,7 @@ import re
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from mpitof.config.parsing import frequency_spec_text, parse_frequencies, parse_length_m, parse_roi, parse_time_s
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
@@ -236,24 +236,17 @@ class AdaptiveConfig(_Model):
         """``max_time``, seconds (the name :class:`~mpitof.capture.adaptive.AdaptiveSettings` uses)."""
         return self.max_time
 
-    @field_validator("target_depth_std", mode="before")
+    @field_validator("target_depth_std", "max_time", mode="before")
     @classmethod
-    def _length(cls, value: Any) -> Any:
+    def _with_unit(cls, value: Any, info: ValidationInfo) -> Any:
+        """A length (``1cm``) or a time (``2s``) written with its unit, as the flags take them."""
         if isinstance(value, str):
+            name = str(info.field_name)
+            parse = parse_length_m if name == "target_depth_std" else parse_time_s
             try:
-                return parse_length_m(value, what="target_depth_std")
+                return parse(value, what=name)
             except ConfigError as exc:
-                raise ValueError(str(exc).removeprefix("target_depth_std: ")) from None
-        return value
-
-    @field_validator("max_time", mode="before")
-    @classmethod
-    def _time(cls, value: Any) -> Any:
-        if isinstance(value, str):
-            try:
-                return parse_time_s(value, what="max_time")
-            except ConfigError as exc:
-                raise ValueError(str(exc).removeprefix("max_time: ")) from None
+                raise ValueError(str(exc).removeprefix(f"{name}: ")) from None
         return value
 
 
