@@ -65,10 +65,10 @@ def test_info_and_metadata(rig):
     assert (info.width, info.height, info.buckets, info.adc_bits) == (160, 120, 4, 16)
     assert (info.min_frequency_index, info.max_frequency_index) == (1, 77)
     assert info.base_frequency_hz == 793_700.0 and info.is_emulator
-    assert info.protocol_version == "1.2" and info.firmware_version == "1.2.0"
+    assert info.protocol_version == "1.3" and info.firmware_version == "1.3.0"
     meta = camera.device_metadata()
     assert meta["source"] == "emulator" and meta["serial_number"] == "EMU-00000001"
-    assert meta["url"] == "emulator://paper?seed=1" and meta["protocol_version"] == "1.2"
+    assert meta["url"] == "emulator://paper?seed=1" and meta["protocol_version"] == "1.3"
     assert link.types() == ["IDENTIFY"]  # opening sends nothing else
 
 

@@ -75,7 +75,7 @@ def test_a_windowed_header_carries_the_window_after_the_1_1_layout():
 
 
 def test_a_1_2_board_declares_the_window_and_starts_with_the_whole_sensor():
-    board = make_board("flat", {"seed": "1", "width": "32", "height": "24"})
+    board = make_board("flat", {"seed": "1", "width": "32", "height": "24", "firmware": "1.2.0"})
     info = IdentifyReply.unpack(ask(board, PacketType.IDENTIFY).payload)
     assert (info.protocol_minor, info.flags & BoardFlag.WINDOW) == (2, BoardFlag.WINDOW)
     assert board._core.register(Register.WINDOW_X) == pack_span(0, 32)

@@ -248,7 +248,7 @@ def test_out_of_range_settings_send_nothing():
 
 @pytest.mark.parametrize("name", list(TRANSCRIPT))
 def test_board_answers_with_exactly_the_documented_bytes(name):
-    board = Board(TinySensor())
+    board = Board(TinySensor(), firmware_version=(1, 2, 0))  # the documented session is a 1.2 board's
     # Replay the session up to this request, then compare this reply alone.
     for earlier in list(TRANSCRIPT)[: list(TRANSCRIPT).index(name)]:
         board.write(h(TRANSCRIPT[earlier][0]))

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from mpitof.driver.lens import Lens
+
 
 class CameraInfo(BaseModel):
     """The board's identity and limits, as IDENTIFY reports them."""
@@ -55,6 +57,9 @@ class CameraInfo(BaseModel):
     """Bucket counts N the board samples (IDENTIFY's ``bucket_counts``; 4 only on a 1.0 board)."""
     window: bool = False
     """The board reads out a window of the sensor (protocol 1.2's WINDOW flag)."""
+    lens: Lens | None = None
+    """The board's lens intrinsics, in sensor pixels (protocol 1.3's LENS registers); None
+    from a board that reports none (firmware before 1.3)."""
 
 
 class BoardStatus(BaseModel):

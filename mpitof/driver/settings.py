@@ -20,10 +20,12 @@ from typing import Any, TypeVar
 from pydantic import ValidationError
 
 from mpitof import errors
+from mpitof.driver.lens import Lens
 from mpitof.driver.models import BoardStatus, CameraInfo
 from mpitof.driver.session import Reply, Session
 from mpitof.printable import printable
 from mpitof.protocol import (
+    LENS_REGISTERS,
     MAX_STATUS_WAIT_US,
     PROTOCOL_VERSION,
     BoardFlag,
@@ -31,6 +33,8 @@ from mpitof.protocol import (
     ErrorCode,
     IdentifyReply,
     PacketType,
+    RegisterAddress,
+    RegisterValue,
     SetFrequencyReply,
     SetFrequencyRequest,
     SetIntegrationReply,
@@ -40,6 +44,7 @@ from mpitof.protocol import (
     StatusRequest,
     bucket_counts,
     steps_per_period,
+    unpack_float,
 )
 
 #: A read-back modulation frequency further than this from n * f0 is refused,
@@ -122,9 +127,11 @@ class Settings:
         dict
             ``url``, ``serial_number``, ``firmware_version``, ``protocol_version``,
             ``source`` (``"emulator"`` or ``"hardware"``, from IDENTIFY's EMULATOR
-            flag), ``base_frequency_hz``, ``reference_clock_hz``, ``boot_id``.
+            flag), ``base_frequency_hz``, ``reference_clock_hz``, ``boot_id``, and
+            ``lens`` (fx, fy, cx, cy, k1, k2, k3) when the board reports one.
         """
         info = self.info
+        lens = {} if info.lens is None else {"lens": info.lens.to_json()}
         return {
             "url": self.url,
             "serial_number": info.serial_number,
@@ -134,6 +141,7 @@ class Settings:
             "base_frequency_hz": info.base_frequency_hz,
             "reference_clock_hz": info.reference_clock_hz,
             "boot_id": self.boot_id,
+            **lens,
         }
 
     # -- protocol steps --------------------------------------------------------------
@@ -197,7 +205,30 @@ class Settings:
             raise errors.ImplausibleReply(
                 f"{self.url}: IDENTIFY reply makes no sense: min_frequency_index is 0 (indices start at 1)"
             )
+        if reply.flags & BoardFlag.LENS:
+            info = info.model_copy(update={"lens": self.read_lens()})
         return info
+
+    def read_lens(self) -> Lens:
+        """Read the lens registers of a protocol 1.3 board (its LENS flag set).
+
+        Raises
+        ------
+        ImplausibleReply
+            If a value is not finite or out of a lens's range.
+        """
+        values = []
+        for address in LENS_REGISTERS:
+            reply = self._session.transact(PacketType.READ_REG, RegisterAddress(address).pack(), RegisterValue)
+            values.append(unpack_float(reply.value))
+        fields = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "k3"), values, strict=True))
+        try:
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError("a value is not finite")
+            return Lens(**fields)
+        except (ValidationError, ValueError) as exc:
+            problem = _first_problem(exc) if isinstance(exc, ValidationError) else str(exc)
+            raise errors.ImplausibleReply(f"{self.url}: the board's lens {fields} makes no sense: {problem}") from None
 
     def apply_frequency(self, index: int) -> float:
         """Program frequency index ``index`` (already checked); return the synthesized Hz."""

@@ -61,7 +61,7 @@ Options (all given as text, as in a URL query):
 ``chunk_bytes``
     frame bytes per READ_CHUNK reply, even, 1024..61428 (default 19200).
 ``firmware``
-    the firmware version IDENTIFY reports, ``MAJOR.MINOR.PATCH`` (default 1.2.0);
+    the firmware version IDENTIFY reports, ``MAJOR.MINOR.PATCH`` (default 1.3.0);
     ``1.1.x`` is a protocol 1.1 board (no readout window), ``1.0.x`` a protocol
     1.0 board (no phase shift, 4 buckets only, no readout window).
 
@@ -181,7 +181,7 @@ def make_board(
         adc=_choice(ours, "adc", ADC_MODELS, model.adc),  # type: ignore[arg-type]
     )
     warmup_s = _positive(ours, "warmup_s", WARMUP_TIME_CONSTANT_S)
-    firmware = _firmware(ours.get("firmware", "1.2.0"))
+    firmware = _firmware(ours.get("firmware", "1.3.0"))
     serial = ours.get("serial", "EMU-00000001")
     # The hidden response is the board's (its serial number seeds the PLL errors),
     # never the scene's: one calibration serves every scene on the same board.

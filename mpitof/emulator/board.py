@@ -54,8 +54,8 @@ from mpitof.protocol import (
 from mpitof.protocol.messages import SERIAL_NUMBER_BYTES
 
 #: Default firmware version of the emulated board, (major, minor, patch): it speaks
-#: protocol 1.2 (firmware 1.1.x speaks 1.1, 1.0.x speaks 1.0, :mod:`mpitof.emulator.core`).
-FIRMWARE_VERSION = (1, 2, 0)
+#: protocol 1.3 (firmware 1.2.x speaks 1.2, 1.1.x speaks 1.1, 1.0.x speaks 1.0, :mod:`mpitof.emulator.core`).
+FIRMWARE_VERSION = (1, 3, 0)
 #: Default PLL and integration-timer reference clock, Hz.
 REFERENCE_CLOCK_HZ = 50_000_000
 #: Default frame bytes per READ_CHUNK reply: 60 rows of one bucket, 8 chunks a frame.

@@ -10,7 +10,7 @@ board turns into an ERROR reply.
 The firmware version decides the protocol minor version the board speaks: 1.0.x
 is a protocol 1.0 board (no phase shift, 4 buckets: the 1.1 registers answer
 BAD_ADDRESS), 1.1.x speaks 1.1 (no readout window: the 1.2 registers answer
-BAD_ADDRESS), 1.2.0 and later speak 1.2.
+BAD_ADDRESS), 1.2.x speaks 1.2 (no lens registers), 1.3.0 and later speak 1.3.
 """
 
 from __future__ import annotations
@@ -19,14 +19,17 @@ import math
 from collections import Counter
 
 from mpitof import constants
+from mpitof.driver.lens import Lens, default_lens
 from mpitof.emulator.clock import Clock
 from mpitof.emulator.frames import Exposure, FrameBuffer, Sensor, StoredFrame
 from mpitof.emulator.pll import PllSetting, best_setting
 from mpitof.errors import SettingError
 from mpitof.protocol import (
     DEFAULT_BUCKETS,
+    LENS_REGISTERS,
     MINOR_1_REGISTERS,
     MINOR_2_REGISTERS,
+    MINOR_3_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     WRITABLE_REGISTERS,
@@ -40,6 +43,7 @@ from mpitof.protocol import (
     StatusFlag,
     StatusReply,
     bucket_mask,
+    pack_float,
     pack_span,
     steps_per_period,
     unpack_span,
@@ -51,6 +55,8 @@ OVER_TEMPERATURE_MC = 70_000
 WARMUP_TIME_CONSTANT_S = 900.0
 #: Bucket counts a protocol 1.1 board samples (8 rejects the 3rd and 5th harmonics).
 BUCKET_CHOICES = (4, 8)
+#: The :class:`~mpitof.driver.lens.Lens` field each of the LENS_REGISTERS holds.
+LENS_FIELDS = ("fx", "fy", "cx", "cy", "k1", "k2", "k3")
 
 
 class Refusal(Exception):
@@ -147,7 +153,9 @@ class BoardCore:
         self.exposures_started = 0
         #: Protocol minor version: 0 for firmware 1.0.x, 1 for 1.1.x, else 2.
         release = self.firmware_version[:2]
-        self.protocol_minor = PROTOCOL_MINOR_VERSION if release >= (1, 2) else 1 if release >= (1, 1) else 0
+        self.protocol_minor = (
+            PROTOCOL_MINOR_VERSION if release >= (1, 3) else 2 if release >= (1, 2) else 1 if release >= (1, 1) else 0
+        )
         self.bucket_choices = BUCKET_CHOICES if self.protocol_minor >= 1 else (DEFAULT_BUCKETS,)
 
     def power_on(self, boot_id: int) -> None:
@@ -204,7 +212,7 @@ class BoardCore:
         pll = self.pll
         if (address in MINOR_1_REGISTERS and self.protocol_minor < 1) or (
             address in MINOR_2_REGISTERS and self.protocol_minor < 2
-        ):
+        ) or (address in MINOR_3_REGISTERS and self.protocol_minor < 3):
             raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
         if address == Register.FIRMWARE_VERSION:
             major, minor, patch = self.firmware_version
@@ -248,6 +256,8 @@ class BoardCore:
             return pack_span(*self.window_y)
         if address == Register.SCRATCH:
             return self.scratch
+        if address in MINOR_3_REGISTERS:
+            return pack_float(getattr(self.lens(), LENS_FIELDS[LENS_REGISTERS.index(Register(address))]))
         raise Refusal(ErrorCode.BAD_ADDRESS, f"no register at address 0x{address:04X}")
 
     def write_register(self, address: int, value: int) -> None:
@@ -396,13 +406,20 @@ class BoardCore:
     # -- replies that report the state -------------------------------------------------
 
     def board_flags(self) -> int:
-        """IDENTIFY's flags: EMULATOR, and the 1.1 and 1.2 features of a board that speaks them."""
+        """IDENTIFY's flags: EMULATOR, and the 1.1, 1.2 and 1.3 features of a board that speaks them."""
         flags = BoardFlag.EMULATOR if self.emulator else BoardFlag(0)
         if self.protocol_minor >= 1:
             flags |= BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS
         if self.protocol_minor >= 2:
             flags |= BoardFlag.WINDOW
+        if self.protocol_minor >= 3:
+            flags |= BoardFlag.LENS
         return int(flags)
+
+    def lens(self) -> Lens:
+        """The lens the board reports (protocol 1.3): the sensor's, else the default for its size."""
+        lens = getattr(self.sensor, "lens", None)
+        return lens if isinstance(lens, Lens) else default_lens(self.sensor.width, self.sensor.height)
 
     def identify(self, serial_number: str) -> IdentifyReply:
         """The IDENTIFY reply of a board with this serial number."""

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpitof.constants import SPEED_OF_LIGHT_M_S
+from mpitof.driver.lens import Lens, default_lens
 from mpitof.emulator.adc import ADC_MAX_COUNTS, AdcCurve
 from mpitof.emulator.fixed_pattern import FixedPattern
 from mpitof.emulator.response import SystemResponse
@@ -79,6 +80,11 @@ class SceneReturns:
     dc_relative : (P,) float64 ndarray
         DC level of each pixel per unit signal rate: the returns (with their
         interreflected light) plus the ambient level.
+    ray_scale : (P,) float64 ndarray or None
+        For a scene rendered in perspective (``geometry = "perspective"``): the range
+        along each pixel's ray to a plane at unit distance, so that layer ``k`` is
+        at range ``depth_m[k] * ray_scale[p]`` in pixel ``p``.  None: every pixel
+        sees each layer at its ``depth_m`` (the layered scenes of the paper).
     """
 
     scene: Scene
@@ -88,10 +94,12 @@ class SceneReturns:
     covered: np.ndarray
     gamma_flat: np.ndarray
     dc_relative: np.ndarray
+    ray_scale: np.ndarray | None = None
 
     @classmethod
-    def of(cls, scene: Scene) -> SceneReturns:
-        """The returns of ``scene``."""
+    def of(cls, scene: Scene, lens: Lens | None = None) -> SceneReturns:
+        """The returns of ``scene``; a perspective scene's rays are those of ``lens``
+        (default: :func:`~mpitof.driver.lens.default_lens` of the scene's size)."""
         depth, gamma, covered = scene.layer_returns()
         gamma_flat = np.ascontiguousarray(gamma.reshape(depth.size, -1))
         spread = scene.layer_spread(np.zeros(1))
@@ -99,7 +107,11 @@ class SceneReturns:
             dc_relative = gamma.sum(axis=0).reshape(-1) + scene.ambient
         else:  # interreflected light adds to the level: 1 + beta of each return
             dc_relative = np.tensordot(spread[:, 0].real, gamma, axes=1).reshape(-1) + scene.ambient
-        return cls(scene, depth, scene.layer_velocities(), gamma, covered, gamma_flat, dc_relative)
+        ray_scale = None
+        if scene.geometry == "perspective":
+            lens = lens or default_lens(scene.width, scene.height)
+            ray_scale = lens.range_per_depth(scene.width, scene.height).reshape(-1)
+        return cls(scene, depth, scene.layer_velocities(), gamma, covered, gamma_flat, dc_relative, ray_scale)
 
     def crop(self, window: tuple[int, int, int, int]) -> SceneReturns:
         """The returns of the pixels of ``window`` (x0, x1, y0, y1, half-open) only.
@@ -113,9 +125,10 @@ class SceneReturns:
         height = self.gamma.shape[1]
         width = self.gamma.shape[2]
         dc = self.dc_relative.reshape(height, width)[y0:y1, x0:x1].reshape(-1).copy()
+        scale = None if self.ray_scale is None else self.ray_scale.reshape(height, width)[y0:y1, x0:x1].reshape(-1)
         return SceneReturns(
             self.scene, self.depth_m, self.velocity_m_s, gamma, covered,
-            np.ascontiguousarray(gamma.reshape(gamma.shape[0], -1)), dc,
+            np.ascontiguousarray(gamma.reshape(gamma.shape[0], -1)), dc, scale,
         )
 
     def depth_at(self, time_s: float) -> np.ndarray:
@@ -125,10 +138,32 @@ class SceneReturns:
         return self.depth_m + self.velocity_m_s * time_s
 
     def returns(self, phase: np.ndarray, frequency_hz: float) -> np.ndarray:
-        """(K,) complex phasor of each layer's unit return at ``frequency_hz``."""
+        """(K,) complex phasor of each layer's unit return at ``frequency_hz``
+        ((K, P) for the per-pixel phases of a perspective scene)."""
         steering = np.exp(1j * phase)
         spread = self.scene.layer_spread(np.array([frequency_hz]))
-        return steering if spread is None else steering * spread[:, 0]
+        if spread is None:
+            return steering
+        return steering * (spread[:, 0] if steering.ndim == 1 else spread[:, 0, None])
+
+    def phase(self, frequency_hz: float, time_s: float) -> np.ndarray:
+        """Round-trip phase of each layer at ``frequency_hz``: (K,), or (K, P) in perspective."""
+        phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * self.depth_at(time_s)
+        return phase if self.ray_scale is None else np.outer(phase, self.ray_scale)
+
+    def mix(self, phase: np.ndarray, frequency_hz: float) -> np.ndarray:
+        """(P,) complex ``sum_k Gamma_k exp(j phase_k)`` (with the spread) of each pixel."""
+        steering = self.returns(phase, frequency_hz)
+        if steering.ndim == 1:
+            return steering @ self.gamma_flat
+        return np.einsum("kp,kp->p", steering, self.gamma_flat)
+
+    def range_m(self) -> np.ndarray:
+        """(K, height, width) range of each layer along each pixel's ray, metres (at power-on)."""
+        k, height, width = self.gamma.shape
+        if self.ray_scale is None:
+            return np.broadcast_to(self.depth_m[:, None, None], (k, height, width)).copy()
+        return self.depth_m[:, None, None] * self.ray_scale.reshape(height, width)[None]
 
 
 def mean_electrons(
@@ -153,7 +188,7 @@ def mean_electrons(
     """
     s = settings
     scale = s.signal_rate_e_per_s * integration_time_us * 1e-6
-    phase = (4.0 * math.pi * frequency_hz / SPEED_OF_LIGHT_M_S) * returns.depth_at(time_s)
+    phase = returns.phase(frequency_hz, time_s)
     if phase_shift_rad != 0.0:
         phase = phase + phase_shift_rad
     h = complex(response.h(frequency_hz))
@@ -162,7 +197,7 @@ def mean_electrons(
     pixel_phase = pattern.pixel_phase(frequency_hz, temperature_c)
     # Harmonic m shifts by m times the fundamental's phase (waveform Notes); for
     # the sinusoid only m = 1, h * sum_k Gamma_k exp(j phase_k), is rendered.
-    first = (base * h) * (returns.returns(phase, frequency_hz) @ returns.gamma_flat)
+    first = (base * h) * returns.mix(phase, frequency_hz)
     turn = None if pixel_phase is None else np.exp(1j * pixel_phase)  # exp(j m psi_p), m = 1
     if turn is not None:
         first *= turn
@@ -175,7 +210,7 @@ def mean_electrons(
         previous = 1
         for m, c in zip(orders[1:], coefficients[1:], strict=True):
             gain = base * abs(h) * rotation ** int(m) * c
-            term = gain * (returns.returns(m * phase, m * frequency_hz) @ returns.gamma_flat)
+            term = gain * returns.mix(m * phase, m * frequency_hz)
             if turn is not None and pixel_phase is not None:
                 # The next odd order's turn is one product away from the last one's.
                 turn = turn * step if m == previous + 2 else np.exp(1j * (m * pixel_phase))
@@ -219,8 +254,18 @@ def digitize(
 def scene_phasors(returns: SceneReturns, frequency_hz: np.ndarray, kappa: float) -> np.ndarray:
     """(P, F) complex ``kappa sum_k Gamma_k exp(+j 4 pi f d_k / c)`` (with the spread)."""
     f = frequency_hz
-    steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(returns.depth_m, f))
     spread = returns.scene.layer_spread(f)
+    if returns.ray_scale is not None:  # per-pixel ranges: one (P, F) term per layer
+        w = (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.asarray(f, dtype=np.float64)
+        z = np.zeros((returns.gamma_flat.shape[1], w.size), dtype=np.complex128)
+        for k, depth in enumerate(returns.depth_m):
+            term = np.exp(1j * np.outer(depth * returns.ray_scale, w))
+            if spread is not None:
+                term *= spread[k]
+            z += returns.gamma_flat[k][:, None] * term
+        z *= kappa
+        return z
+    steering = np.exp(1j * (4.0 * math.pi / SPEED_OF_LIGHT_M_S) * np.outer(returns.depth_m, f))
     if spread is not None:
         steering *= spread
     z = returns.gamma_flat.T @ steering

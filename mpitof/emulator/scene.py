@@ -253,6 +253,12 @@ class Scene(BaseModel):
     """Sensor height, pixels (at most the PMD19k-2's)."""
     ambient: float = Field(default=0.05, ge=0.0, le=100.0)
     """Ambient (unmodulated) light, in units of the DC level a return of Gamma = 1 gives."""
+    geometry: Literal["layered", "perspective"] = "layered"
+    """How a layer's distance reaches the pixels.  ``"layered"`` (default): every pixel
+    sees a layer at its ``depth_m``, one range per layer, as the paper's figures show
+    it.  ``"perspective"``: a layer is a plane at distance ``depth_m`` along the
+    optical axis, and each pixel sees it at the range along its own ray, through the
+    board's lens (:class:`~mpitof.driver.lens.Lens`), growing towards the corners."""
     falloff: Literal["none", "inverse_square"] = "none"
     """Whether returns fall off with the square of the distance."""
     reference_distance_m: float = Field(default=1.0, gt=0.0, le=1000.0)

@@ -57,6 +57,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpitof.constants import BUCKETS
+from mpitof.driver.lens import Lens, default_lens
 from mpitof.emulator.adc import ADC_LINEAR_LIMIT_COUNTS, ADC_MAX_COUNTS, AdcCurve
 from mpitof.emulator.fixed_pattern import FixedPattern
 from mpitof.emulator.render import SceneReturns, digitize, mean_electrons, phasor_noise_variance, scene_phasors
@@ -108,6 +109,9 @@ class SensorModel:
     adc : AdcCurve, optional
         Non-linearity of the ADC near full scale; None (default): linear.  The real
         board passes ``AdcCurve.for_board(serial)``.
+    lens : Lens, optional
+        The board's lens: the rays of a perspective scene, and what a 1.3 board
+        reports; default :func:`~mpitof.driver.lens.default_lens` of the frame size.
 
     Attributes
     ----------
@@ -141,6 +145,7 @@ class SensorModel:
         waveform: CorrelationWaveform | None = None,
         fixed_pattern: FixedPattern | None = None,
         adc: AdcCurve | None = None,
+        lens: Lens | None = None,
     ) -> None:
         if isinstance(scene, str):
             scene = Scene.load(scene)
@@ -155,7 +160,8 @@ class SensorModel:
         self.adc: AdcCurve | None = None if adc is None or adc.linear else adc
         self.width = scene.width
         self.height = scene.height
-        self._returns = SceneReturns.of(scene)
+        self.lens: Lens = lens or default_lens(scene.width, scene.height)
+        self._returns = SceneReturns.of(scene, self.lens)
         self._windows: dict[tuple[int, int, int, int], tuple[SceneReturns, FixedPattern]] = {}
         self.depth_m = self._returns.depth_m
         self.velocity_m_s = self._returns.velocity_m_s
@@ -303,13 +309,14 @@ class SensorModel:
         Returns
         -------
         depth_m : (height, width, K) float64 ndarray
-            Depth of layer ``k`` (sorted by depth), NaN where it does not cover.
+            Depth of layer ``k`` (sorted by depth), NaN where it does not cover;
+            in a perspective scene, the range along the pixel's ray.
         amplitude : (height, width, K) float64 ndarray
             Return amplitude ``Gamma_k`` (dimensionless), 0 where it does not cover.
             In counts the phasor of component k is ``phasor_scale(t) * Gamma_k`` times
             ``h(f)``.  The fixed pattern's truth is :attr:`fixed_pattern`.
         """
-        depth = np.where(self._returns.covered, self.depth_m[:, None, None], np.nan)
+        depth = np.where(self._returns.covered, self._returns.range_m(), np.nan)
         return np.moveaxis(depth, 0, -1).copy(), np.moveaxis(self._returns.gamma, 0, -1).copy()
 
     def phasor_scale(self, integration_time_us: float) -> float:

@@ -13,13 +13,16 @@ the bytes on the wire, documented in ``docs/protocol.md``.
 - :mod:`.sampling`: the phase-step and bucket-count arithmetic of protocol 1.1.
 
 Protocol 1.2's readout window is two registers (:func:`pack_span`) and the
-frame header's window (:attr:`FrameHeader.window`).
+frame header's window (:attr:`FrameHeader.window`).  Protocol 1.3's lens
+intrinsics are read-only registers holding float32 bits (:func:`unpack_float`).
 """
 
 from mpitof.protocol.chunks import FrameAssembler, chunk_bounds, chunk_count, split_frame
 from mpitof.protocol.codes import (
     MINOR_1_REGISTERS,
+    LENS_REGISTERS,
     MINOR_2_REGISTERS,
+    MINOR_3_REGISTERS,
     PROTOCOL_MINOR_VERSION,
     PROTOCOL_VERSION,
     REPLY_BIT,
@@ -33,8 +36,10 @@ from mpitof.protocol.codes import (
     PacketType,
     Register,
     StatusFlag,
+    pack_float,
     pack_span,
     reply_type,
+    unpack_float,
     unpack_span,
 )
 from mpitof.protocol.framing import (
@@ -104,7 +109,9 @@ __all__ = [
     "MAX_SEQ",
     "MAX_STATUS_WAIT_US",
     "MINOR_1_REGISTERS",
+    "LENS_REGISTERS",
     "MINOR_2_REGISTERS",
+    "MINOR_3_REGISTERS",
     "PHASE_STEPS_PER_VCO_PERIOD",
     "PROTOCOL_MINOR_VERSION",
     "PROTOCOL_VERSION",
@@ -138,11 +145,13 @@ __all__ = [
     "crc16_ccitt",
     "crc32",
     "encode_packet",
+    "pack_float",
     "pack_span",
     "parse_header",
     "phase_shift_rad",
     "reply_type",
     "split_frame",
     "steps_per_period",
+    "unpack_float",
     "unpack_span",
 ]

@@ -7,6 +7,7 @@ firmware compatibility and needs a new protocol version.
 from __future__ import annotations
 
 import enum
+import struct
 
 #: Major protocol version, sent in every packet header.  A host refuses a board
 #: whose major version differs from its own.
@@ -14,8 +15,8 @@ PROTOCOL_VERSION = 1
 #: Minor protocol version, reported by IDENTIFY.  Minor versions only add things a
 #: host of the same major version may ignore.  1.1 added the phase shift
 #: (PHASE_SHIFT_STEPS, PHASE_STEPS_PER_PERIOD) and N-bucket sampling (BUCKETS);
-#: 1.2 the readout window (WINDOW_X, WINDOW_Y).
-PROTOCOL_MINOR_VERSION = 2
+#: 1.2 the readout window (WINDOW_X, WINDOW_Y); 1.3 the lens intrinsics (LENS_FX..LENS_K3).
+PROTOCOL_MINOR_VERSION = 3
 
 #: Bit set in a packet type to mark the reply to the request of the same low bits.
 REPLY_BIT = 0x80
@@ -142,6 +143,8 @@ class BoardFlag(enum.IntFlag):
     """The board has the BUCKETS register; IDENTIFY's ``bucket_counts`` lists what it takes (1.1)."""
     WINDOW = 0x0008
     """The board reads out a window of the sensor (WINDOW_X, WINDOW_Y; protocol 1.2)."""
+    LENS = 0x0010
+    """The board reports its lens intrinsics (LENS_FX..LENS_K3; protocol 1.3)."""
 
 
 class Register(enum.IntEnum):
@@ -167,6 +170,13 @@ class Register(enum.IntEnum):
     WINDOW_X = 0x0032
     WINDOW_Y = 0x0033
     SCRATCH = 0x0040
+    LENS_FX = 0x0050
+    LENS_FY = 0x0051
+    LENS_CX = 0x0052
+    LENS_CY = 0x0053
+    LENS_K1 = 0x0054
+    LENS_K2 = 0x0055
+    LENS_K3 = 0x0056
 
 
 #: Registers a host may write; all others are read-only.
@@ -187,6 +197,29 @@ WRITABLE_REGISTERS = frozenset(
 MINOR_1_REGISTERS = frozenset({Register.PHASE_SHIFT_STEPS, Register.PHASE_STEPS_PER_PERIOD, Register.BUCKETS})
 #: Registers that protocol 1.2 added (a 1.0 or 1.1 board answers BAD_ADDRESS to them).
 MINOR_2_REGISTERS = frozenset({Register.WINDOW_X, Register.WINDOW_Y})
+#: The lens registers of protocol 1.3, in the order fx, fy, cx, cy, k1, k2, k3: each
+#: holds an IEEE 754 single (float32) as its 32 bits (:func:`pack_float`).
+LENS_REGISTERS = (
+    Register.LENS_FX,
+    Register.LENS_FY,
+    Register.LENS_CX,
+    Register.LENS_CY,
+    Register.LENS_K1,
+    Register.LENS_K2,
+    Register.LENS_K3,
+)
+#: Registers that protocol 1.3 added (an older board answers BAD_ADDRESS to them).
+MINOR_3_REGISTERS = frozenset(LENS_REGISTERS)
+
+
+def pack_float(value: float) -> int:
+    """A register value holding ``value`` as an IEEE 754 single (little-endian bits)."""
+    return int(struct.unpack("<I", struct.pack("<f", float(value)))[0])
+
+
+def unpack_float(value: int) -> float:
+    """The float32 a register value holds (:func:`pack_float`)."""
+    return float(struct.unpack("<f", struct.pack("<I", int(value) & 0xFFFFFFFF))[0])
 
 
 def pack_span(start: int, stop: int) -> int:
