@@ -269,7 +269,7 @@ def test_the_extras_of_pyproject_are_those_mpitof_extras_knows():
         # module is its own distribution.
         assert names == {canonicalize_name(m) for m in modules if m not in ("starlette", "distributed")}, extra
     assert {r.name for r in requirements("test") if r.name == "mpitof"} == {"mpitof"}
-    assert Requirement(optional["test"][0]).extras == {"plot", "daemon", "cluster"}
+    assert Requirement(optional["test"][0]).extras == {"plot", "daemon", "cluster", "export"}
     base = {canonicalize_name(r.name) for r in requirements("base")}
     assert not base & {canonicalize_name(m) for m in OPTIONAL}
 

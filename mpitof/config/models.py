@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 from mpitof.config.parsing import frequency_spec_text, parse_frequencies, parse_length_m, parse_roi, parse_time_s
 from mpitof.constants import DEFAULT_INTEGRATION_TIME_US
+from mpitof.driver.lens import Lens
 from mpitof.errors import ConfigError
 
 #: Device used when none is configured anywhere: the embedded emulator.
@@ -43,6 +44,9 @@ class DeviceConfig(_Model):
     """Seconds to wait for one reply before retrying."""
     retries: int = Field(5, ge=0, le=100)
     """Retries per command or chunk before the device is declared lost."""
+    lens: Lens | None = None
+    """Lens intrinsics that override the board's (``{fx, fy, cx, cy, k1, k2, k3}``,
+    sensor pixels): recorded in a sweep's ``@config`` and used by ``mpitof export``."""
 
 
 class SweepConfig(_Model):
