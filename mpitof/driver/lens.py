@@ -115,13 +115,15 @@ class Lens(BaseModel):
     def range_per_depth(self, width: int, height: int, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
         """(height, width) range along each pixel's ray to a plane at unit distance (>= 1)."""
         x, y = self.normalised(width, height, origin)
-        return np.sqrt(1.0 + x * x + y * y)
+        scale: np.ndarray = np.sqrt(1.0 + x * x + y * y)
+        return scale
 
     def points(self, range_m: np.ndarray, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
         """(..., H, W, 3) camera-frame XYZ, metres, of ranges ``(..., H, W)`` along the rays."""
         range_m = np.asarray(range_m, dtype=np.float64)
         height, width = range_m.shape[-2:]
-        return range_m[..., None] * self.rays(width, height, origin)
+        xyz: np.ndarray = range_m[..., None] * self.rays(width, height, origin)
+        return xyz
 
     def to_json(self) -> dict[str, float]:
         """The intrinsics as a JSON object (the form files and configs record)."""

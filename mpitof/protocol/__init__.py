@@ -19,8 +19,8 @@ intrinsics are read-only registers holding float32 bits (:func:`unpack_float`).
 
 from mpitof.protocol.chunks import FrameAssembler, chunk_bounds, chunk_count, split_frame
 from mpitof.protocol.codes import (
-    MINOR_1_REGISTERS,
     LENS_REGISTERS,
+    MINOR_1_REGISTERS,
     MINOR_2_REGISTERS,
     MINOR_3_REGISTERS,
     PROTOCOL_MINOR_VERSION,
