@@ -141,10 +141,10 @@ def test_identify_reports_an_emulator_and_its_limits(host):
 
 
 def test_register_map_reads(host):
-    assert host.read_reg(Register.FIRMWARE_VERSION).value == 0x010200
-    assert host.read_reg(Register.PROTOCOL_VERSION).value == 0x0102
+    assert host.read_reg(Register.FIRMWARE_VERSION).value == 0x010300
+    assert host.read_reg(Register.PROTOCOL_VERSION).value == 0x0103
     assert host.read_reg(Register.BOARD_FLAGS).value == (
-        BoardFlag.EMULATOR | BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS | BoardFlag.WINDOW
+        BoardFlag.EMULATOR | BoardFlag.PHASE_SHIFT | BoardFlag.BUCKETS | BoardFlag.WINDOW | BoardFlag.LENS
     )
     assert host.read_reg(Register.BOOT_ID).value == host.board.boot_id
     assert host.read_reg(Register.FREQUENCY_INDEX).value == 0

@@ -69,7 +69,8 @@ def test_info_and_metadata(rig):
     meta = camera.device_metadata()
     assert meta["source"] == "emulator" and meta["serial_number"] == "EMU-00000001"
     assert meta["url"] == "emulator://paper?seed=1" and meta["protocol_version"] == "1.3"
-    assert link.types() == ["IDENTIFY"]  # opening sends nothing else
+    # Opening sends nothing else but the reads of the lens registers (protocol 1.3).
+    assert link.types() == ["IDENTIFY"] + ["READ_REG"] * 7 and meta["lens"] == info.lens.to_json()
 
 
 def test_a_hardware_board_is_recorded_as_hardware():
