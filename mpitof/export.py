@@ -42,10 +42,14 @@ __all__ = [
     "FORMATS",
     "Export",
     "export_file",
+    "calibration_lens",
     "layer_points",
+    "plane_rms",
+    "read_ply",
     "read_png16",
     "recorded_lens",
     "resolve_lens",
+    "set_calibration_lens",
     "write_png16",
     "write_ply",
 ]
@@ -263,6 +267,9 @@ def export_file(
     origin = (0, 0) if roi is None else (int(roi[0]), int(roi[2]))
     result = Export(lens=chosen, lens_source=source, quantity="z" if chosen is not None else "range")
     targets = _targets(path, out, fmt, wanted)
+    for target in targets:
+        if target.exists() and target.resolve() == path.resolve():
+            raise ConfigError(f"-o {target}: that is the sweep file itself; give another name")
     for k, target in zip(wanted, targets, strict=True):
         r = layers.depth[k - 1]
         present = np.isfinite(r)

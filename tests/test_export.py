@@ -102,12 +102,17 @@ def test_png16_writes_zero_where_there_is_no_path(tmp_path):
         (["--format", "ply", "--layer", "0"], 2, "--layer 0: the file has 1 layer (1..1, nearest first)"),
         (["--format", "ply", "--layer", "2"], 2, "--layer 2: the file has 1 layer"),
         (["--format", "ply", "--lens", "1,2"], 2, "--lens '1,2': 2 numbers; give fx,fy,cx,cy"),
+        (["--format", "npy", "--layer", "1", "-o", "{file}"], 2, "that is the sweep file itself"),
     ],
 )
 def test_bad_export_arguments_are_one_line(files, tmp_path, capsys, args, code, message):
-    assert main(["export", str(files / "wall.h5"), *args, "-o", str(tmp_path)]) == code
+    args = [a.replace("{file}", str(files / "wall.h5")) for a in args]
+    before = (files / "wall.h5").read_bytes()
+    out = [] if "-o" in args else ["-o", str(tmp_path)]
+    assert main(["export", str(files / "wall.h5"), *args, *out]) == code
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert (files / "wall.h5").read_bytes() == before
 
 
 def test_a_file_without_a_decomposition_says_to_run_solve_first(files, tmp_path, capsys):

@@ -166,7 +166,7 @@ def parse_lens(value: Any, *, name: str = "lens") -> Lens:
     if isinstance(value, str):
         parts = [p.strip() for p in value.split(",")]
         if not 4 <= len(parts) <= 7:
-            raise ConfigError(f"{name} {value!r}: {len(parts)} numbers; {form}")
+            raise ConfigError(f"{name} {value!r}: {len(parts)} number{'s' if len(parts) != 1 else ''}; {form}")
         try:
             numbers = [float(p) for p in parts]
         except ValueError:
