@@ -17,6 +17,7 @@ import math
 import time
 from typing import Any, TypeVar
 
+import numpy as np
 from pydantic import ValidationError
 
 from mpitof import errors
@@ -220,7 +221,9 @@ class Settings:
         values = []
         for address in LENS_REGISTERS:
             reply = self._session.transact(PacketType.READ_REG, RegisterAddress(address).pack(), RegisterValue)
-            values.append(unpack_float(reply.value))
+            # The shortest decimal that is the same float32: 0.12, not 0.11999999731779099.
+            single = np.float32(unpack_float(reply.value))
+            values.append(float(np.format_float_positional(single, unique=True, trim="0")))
         fields = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "k3"), values, strict=True))
         try:
             if not all(math.isfinite(v) for v in values):
