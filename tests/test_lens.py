@@ -195,3 +195,20 @@ def test_every_shipped_scene_but_flat_perspective_is_layered():
     geometries = {name: Scene.load(name).geometry for name in Scene.available()}
     assert geometries.pop("flat-perspective") == "perspective"
     assert set(geometries.values()) == {"layered"} and set(geometries) == {k.rsplit("-", 1)[0] for k in LAYERED_FRAMES}
+
+
+@pytest.mark.parametrize("name", ["corner", "moving", "paper"])
+def test_any_scene_renders_in_perspective(name):
+    # Interreflection spread (corner), motion (moving) and several layers (paper), per pixel.
+    layered = SensorModel(_scene(name))
+    perspective = SensorModel(_scene(name, geometry="perspective"))
+    f = 7 * 793_700.0
+    a = layered.expected_counts(f, 20_000.0)
+    b = perspective.expected_counts(f, 20_000.0)
+    assert np.all(np.isfinite(b)) and b.shape == a.shape and not np.array_equal(a, b)
+    frame = perspective.render(f, 20_000.0, frequency_index=7, time_s=1.0)
+    assert frame.shape == a.shape
+    depth, _ = perspective.true_components()
+    corner, centre = depth[0, 0], depth[12, 16]
+    covered = np.isfinite(corner) & np.isfinite(centre)
+    assert np.all(corner[covered] > centre[covered])
