@@ -137,6 +137,7 @@ def test_the_lens_given_or_configured_wins_over_the_file_s(files, tmp_path, caps
     assert np.ptp(given["x"]) > np.ptp(configured["x"])
 
 
+@pytest.mark.slow  # a capture of its own; the depth-image and --lens paths run in the fast tests too
 def test_a_file_from_a_board_without_a_lens_exports_depth_images_only(tmp_path, capsys):
     path = _capture(URL + "&firmware=1.2.0", tmp_path / "old.h5")
     assert main(["export", str(path), "--format", "ply"]) == 2

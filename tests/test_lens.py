@@ -181,7 +181,11 @@ LAYERED_FRAMES = {
 }
 
 
-@pytest.mark.parametrize("key", sorted(LAYERED_FRAMES))
+@pytest.mark.parametrize(
+    "key",
+    # The realistic board's frames take the same layered path through more of the model: slow subset.
+    [pytest.param(k, marks=pytest.mark.slow) if k.endswith("-real") else k for k in sorted(LAYERED_FRAMES)],
+)
 def test_layered_scenes_render_bit_for_bit_as_before(key):
     name, model = key.rsplit("-", 1)
     with mpitof.open_camera(f"emulator://{name}?seed=1&{SMALL}&model={model}") as cam:
