@@ -35,6 +35,7 @@ SCHEMES: dict[str, tuple[str, str]] = {
     "socket": ("socket://127.0.0.1:7001", "a TCP byte stream, via pyserial's socket handler"),
     "rfc2217": ("rfc2217://host:7000", "a remote serial port (RFC 2217), via pyserial"),
     "usb": ("usb://1209:0001?serial=SN", "the board on USB bulk endpoints, via pyusb/libusb"),
+    "replay": ("replay://captures/sweep.h5", "a recorded sweep file played back as a board, in-process"),
 }
 
 #: Query options of ``serial://`` URLs and how to parse each.
@@ -135,6 +136,8 @@ def open_transport(url: str) -> Transport:
     parts = urllib.parse.urlsplit(url)
     if scheme.startswith("emulator"):
         return _open_emulator(url, scheme, parts)
+    if scheme == "replay":
+        return _open_replay(url, parts)
     if scheme == "serial":
         port = parts.netloc + parts.path
         if not port:
@@ -182,6 +185,30 @@ def _open_usb(url: str, parts: urllib.parse.SplitResult) -> Transport:
     if unknown:
         raise ConfigError(f"{url}: unknown usb option(s) {sorted(unknown)}; valid: serial")
     return UsbTransport(vid, pid, serial_number=options.get("serial") or None, url=url)
+
+
+def replay_path(url: str, parts: urllib.parse.SplitResult | None = None) -> str:
+    """The file a ``replay://`` URL names: ``replay://dir/f.h5`` is the relative
+    ``dir/f.h5``, ``replay:///abs/f.h5`` the absolute ``/abs/f.h5`` (%-escapes decoded).
+
+    Raises
+    ------
+    ConfigError
+        If the URL names no file.
+    """
+    parts = parts or urllib.parse.urlsplit(url)
+    path = urllib.parse.unquote(parts.netloc + parts.path)
+    if not path:
+        raise ConfigError(f"{url}: no file given; e.g. {SCHEMES['replay'][0]}")
+    return path
+
+
+def _open_replay(url: str, parts: urllib.parse.SplitResult) -> Transport:
+    from mpitof.driver.transports.inprocess import InProcessTransport
+    from mpitof.emulator.replay import make_replay_board
+
+    board = make_replay_board(replay_path(url, parts), query_options(url, parts.query), url=url)
+    return InProcessTransport(board, url=url)
 
 
 def _open_emulator(url: str, scheme: str, parts: urllib.parse.SplitResult) -> Transport:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import threading
 import zlib
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 from mpitof.emulator.clock import Clock, SimulatedClock
@@ -107,6 +108,11 @@ class Board:
         would clear it).
     warmup_time_constant_s : float, optional
         Time constant of the sensor's warm-up from 30 to 36 C, seconds (900).
+    core : callable, optional
+        Builds the device state behind the packets, with
+        :class:`~mpitof.emulator.core.BoardCore`'s arguments (the default: that
+        class).  A subclass changes what the board accepts, as the replay board of
+        :mod:`mpitof.emulator.replay` does.
 
     Notes
     -----
@@ -132,6 +138,7 @@ class Board:
         frame_buffer_depth: int = FRAME_BUFFER_DEPTH,
         emulator: bool = True,
         warmup_time_constant_s: float = WARMUP_TIME_CONSTANT_S,
+        core: Callable[..., BoardCore] = BoardCore,
     ):
         if not (serial_number.isascii() and 1 <= len(serial_number) <= SERIAL_NUMBER_BYTES):
             raise SettingError(
@@ -143,7 +150,7 @@ class Board:
         #: Counts of what the board did: requests by type name, errors by code
         #: name, ``cache_hits``, ``frames_rendered``, ``resets``.
         self.counters: Counter[str] = Counter()
-        self._core = BoardCore(  # checks the other settings
+        self._core = core(  # checks the other settings
             sensor,
             self.clock,
             firmware_version=firmware_version,
