@@ -266,13 +266,14 @@ class _RecordedPll(PllSetting):
     """A PLL setting that reports the frequency the recorded board read back."""
 
     __slots__ = ("recorded_hz",)
+    recorded_hz: float
 
     def __init__(self, pll: PllSetting, recorded_hz: float):
         super().__init__(pll.m, pll.n, pll.c, pll.reference_clock_hz)
         object.__setattr__(self, "recorded_hz", float(recorded_hz))
 
     @property
-    def frequency_hz(self) -> float:  # type: ignore[override]
+    def frequency_hz(self) -> float:
         """The frequency read back when the sweep was recorded, Hz."""
         return self.recorded_hz
 
@@ -424,7 +425,7 @@ def make_replay_board(path: str | Path, options: dict[str, str] | None = None, *
         serial = FALLBACK_SERIAL
     clock: Clock = RealTimeClock() if realtime == "1" else SimulatedClock()
     return Board(
-        ReplaySensor(recording),  # type: ignore[arg-type]
+        ReplaySensor(recording),
         clock=clock,
         serial_number=serial,
         firmware_version=_firmware(device.get("firmware_version")),
@@ -443,7 +444,7 @@ def _firmware(text: object) -> tuple[int, int, int]:
         return FIRMWARE_VERSION
     if len(parts) != 3 or not all(0 <= p <= 255 for p in parts):
         return FIRMWARE_VERSION
-    return parts  # type: ignore[return-value]
+    return (parts[0], parts[1], parts[2])
 
 
 def _positive_int(value: object, default: int) -> int:

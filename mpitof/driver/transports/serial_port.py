@@ -277,3 +277,17 @@ class SerialTransport(Transport):
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<SerialTransport {self.url} ({state})>"
+
+
+def list_serial_ports() -> list[tuple[str, str, str]]:
+    """The serial ports the operating system lists, as pyserial's ``list_ports`` finds them.
+
+    Returns
+    -------
+    list of (device, description, hwid)
+        E.g. ``("/dev/ttyUSB0", "FT232R USB UART", "USB VID:PID=0403:6001 ...")``;
+        ``hwid`` is ``"n/a"`` for a port with no hardware behind it that pyserial knows.
+    """
+    from serial.tools import list_ports
+
+    return [(str(p.device), str(p.description or ""), str(p.hwid or "n/a")) for p in list_ports.comports()]

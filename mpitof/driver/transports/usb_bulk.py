@@ -377,3 +377,70 @@ class UsbTransport(Transport):
     def __repr__(self) -> str:
         state = "closed" if self._closed else ("open" if self._device else "disconnected")
         return f"<UsbTransport {self.url} ({state})>"
+
+
+def list_usb_devices(vid: int, pid: int, *, backend: Backend | None = None) -> list[dict[str, Any]]:
+    """The USB devices with this VID:PID, without claiming them.
+
+    Parameters
+    ----------
+    vid, pid : int
+        USB vendor and product ID.
+    backend : usb.backend.IBackend, optional
+        The pyusb backend; by default pyusb picks libusb as usual.
+
+    Returns
+    -------
+    list of dict
+        One per device: ``bus``, ``address``, ``port_numbers`` (tuple or None),
+        ``serial_number`` (None when it cannot be read), ``accessible`` (False when
+        opening the device is refused) and ``error`` (why, with the udev hint).
+
+    Raises
+    ------
+    DeviceError
+        If pyusb finds no backend (libusb missing); the message says how to install it.
+    TransportError
+        If the enumeration itself fails.
+    """
+    try:
+        devices = list(usb.core.find(find_all=True, backend=backend, idVendor=vid, idProduct=pid))
+    except usb.core.NoBackendError as exc:
+        raise DeviceError(_LIBUSB_HINT) from exc
+    except usb.core.USBError as exc:
+        raise TransportError(
+            f"USB enumeration failed: {exc}", backend_error_code=exc.backend_error_code
+        ) from exc
+    found: list[dict[str, Any]] = []
+    for device in devices:
+        entry: dict[str, Any] = {
+            "bus": device.bus,
+            "address": device.address,
+            "port_numbers": tuple(device.port_numbers) if device.port_numbers else None,
+            "serial_number": None,
+            "accessible": True,
+            "error": "",
+        }
+        try:
+            try:
+                # Opens a handle (nothing is claimed): a refused open is an access error
+                # here, where reading the serial number would only say "no langid".
+                device.get_active_configuration()
+            except usb.core.USBError as exc:
+                if _is_permission(exc):
+                    raise
+                # else: not configured yet, which is no obstacle to reading strings
+            entry["serial_number"] = device.serial_number
+        except (usb.core.USBError, ValueError) as exc:
+            if _is_permission(exc):
+                entry["accessible"] = False
+                entry["error"] = f"permission denied: {_UDEV_HINT}"
+            else:
+                entry["error"] = f"cannot read its serial number: {exc}"
+        finally:
+            try:
+                usb.util.dispose_resources(device)
+            except usb.core.USBError:
+                pass
+        found.append(entry)
+    return found
