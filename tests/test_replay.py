@@ -95,6 +95,29 @@ def test_a_frequency_or_time_not_recorded_is_refused_naming_what_the_file_has(re
             camera.capture_frame(3)
 
 
+
+def test_eight_bucket_frames_replay_with_eight_buckets_only(tmp_path):
+    path = tmp_path / "eight.h5"
+    with mpitof.open_camera(IDEAL) as camera:
+        camera.set_buckets(8)
+        sweep = camera.sweep(frequencies=[2, 3], path=path)
+    with mpitof.open_camera(f"replay://{path}") as camera:
+        with pytest.raises(BoardError, match="the recording has 8-bucket frames; set that bucket count"):
+            camera.capture_frame(2)
+        camera.set_buckets(8)
+        assert np.array_equal(camera.capture_frame(3).buckets, sweep.raw[1])
+
+
+def test_an_older_board_replays_as_that_board(tmp_path):
+    path = tmp_path / "old.h5"
+    with mpitof.open_camera(f"{IDEAL}&firmware=1.1.0") as camera:
+        camera.sweep(frequencies=[4], path=path)
+    with mpitof.open_camera(f"replay://{path}") as camera:
+        assert (camera.info.firmware_version, camera.info.protocol_version) == ("1.1.0", "1.1")
+        assert not camera.info.window
+        with pytest.raises(SettingError, match="1.1"):  # the host refuses a window on a 1.1 board
+            camera.set_roi((0, 8, 0, 8))
+
 def test_cli_capture_beyond_the_recorded_range_is_refused_before_the_file(recorded, tmp_path):
     out = tmp_path / "part.h5"
     code, _, err = run_cli("capture", "-q", "--device", f"replay://{recorded}", "-f", "10:14", "-o", str(out))
@@ -216,3 +239,24 @@ def test_adaptive_file_replays_its_captured_frames_only(tmp_path):
             assert np.array_equal(camera.capture_frame(n).buckets, sweep.raw[slot])
         with pytest.raises(BoardError, match=f"frequency index {skipped[0]} is not in the recording"):
             camera.capture_frame(skipped[0])
+
+
+@pytest.mark.slow
+def test_the_daemon_captures_from_a_replay_url(recorded):
+    import shutil
+    import tempfile
+
+    from test_daemon import running_daemon, wait_sweep
+
+    directory = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
+    try:
+        with running_daemon(
+            directory, device=f"replay://{recorded}", frequencies="1:12", integration_time_us=47000.0,
+            solve=True, max_components=3,
+        ) as daemon, daemon.client() as client:
+            job = client.submit({"output": "replayed.h5"})
+            done = wait_sweep(client, job["id"])
+            assert done["state"] == "done", done
+            assert_same_decomposition(recorded, daemon.data / "replayed.h5")
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
