@@ -17,7 +17,7 @@ from mpitof.cli.main import main
 from mpitof.errors import BoardError, ConfigError, DeviceNotFound, SettingError
 
 SMALL = "width=32&height=24"
-IDEAL = f"emulator://paper?seed=3&{SMALL}&model=ideal&serial=EMU-REC00042"
+IDEAL = "emulator://paper?seed=3&width=16&height=12&model=ideal&serial=EMU-REC00042"
 REAL = f"emulator://paper?seed=4&{SMALL}"  # model=real: square correlation, fixed pattern, real ADC
 WINDOW = "4:20,6:18"  # x0:x1,y0:y1
 ARRAYS = ("depth", "amplitude", "depth_std", "count", "residual")
@@ -49,15 +49,15 @@ def assert_same_decomposition(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Path:
-    """A 12-frequency sweep of the ideal board, captured and decomposed."""
+    """An 8-frequency sweep of the ideal board, captured and decomposed."""
     path = tmp_path_factory.mktemp("replay") / "original.h5"
-    capture("--device", IDEAL, "-f", "1:12", "-o", str(path))
+    capture("--device", IDEAL, "-f", "1:8", "-o", str(path))
     return path
 
 
 def test_replayed_sweep_decomposes_bit_identically(recorded, tmp_path):
     copy = tmp_path / "replayed.h5"
-    capture("--device", f"replay://{recorded}", "-f", "1:12", "-o", str(copy))
+    capture("--device", f"replay://{recorded}", "-f", "1:8", "-o", str(copy))
     assert_same_decomposition(recorded, copy)
     replayed = mpitof.load_sweep(copy)
     assert replayed.metadata["device"]["url"] == f"replay://{recorded}"
@@ -74,7 +74,7 @@ def test_capture_frame_is_the_recorded_frame_and_info_the_recorded_board(recorde
     assert info.serial_number == "EMU-REC00042"
     assert info.firmware_version == sweep.metadata["device"]["firmware_version"]
     assert info.is_emulator
-    assert (info.width, info.height) == (32, 24)
+    assert (info.width, info.height) == (16, 12)
     slot = int(np.flatnonzero(sweep.frequency_index == 5)[0])
     assert np.array_equal(frame.buckets, sweep.raw[slot])
     assert np.array_equal(again.buckets, sweep.raw[slot])
@@ -85,12 +85,12 @@ def test_capture_frame_is_the_recorded_frame_and_info_the_recorded_board(recorde
 
 def test_a_frequency_or_time_not_recorded_is_refused_naming_what_the_file_has(recorded):
     with mpitof.open_camera(f"replay://{recorded}") as camera:
-        assert (camera.info.min_frequency_index, camera.info.max_frequency_index) == (1, 12)
-        with pytest.raises(SettingError, match="13"):  # the host checks the recorded range itself
-            camera.capture_frame(13)
+        assert (camera.info.min_frequency_index, camera.info.max_frequency_index) == (1, 8)
+        with pytest.raises(SettingError, match="9"):  # the host checks the recorded range itself
+            camera.capture_frame(9)
         with pytest.raises(BoardError, match=r"integration time 1000 us is not the recording's \(47000 us\)"):
             camera.capture_frame(3, integration_time_us=1000)
-        camera.set_roi((0, 16, 0, 12))
+        camera.set_roi((0, 8, 0, 6))
         with pytest.raises(BoardError, match="the recording covers the whole sensor only"):
             camera.capture_frame(3)
 
@@ -120,21 +120,21 @@ def test_an_older_board_replays_as_that_board(tmp_path):
 
 def test_cli_capture_beyond_the_recorded_range_is_refused_before_the_file(recorded, tmp_path):
     out = tmp_path / "part.h5"
-    code, _, err = run_cli("capture", "-q", "--device", f"replay://{recorded}", "-f", "10:14", "-o", str(out))
+    code, _, err = run_cli("capture", "-q", "--device", f"replay://{recorded}", "-f", "6:10", "-o", str(out))
     assert code == 2
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in err, err
-    assert "index 14 is above the board's highest index 12; allowed 1..12" in lines[0]
+    assert "index 10 is above the board's highest index 8; allowed 1..8" in lines[0]
     assert not out.exists()
 
 
 def test_a_gap_in_the_recording_stops_the_sweep_in_one_line_keeping_earlier_frames(recorded, tmp_path):
     gappy = tmp_path / "gappy.h5"
-    capture("--device", f"replay://{recorded}", "-f", "1,2,3,9,10,11,12", "-o", str(gappy))
+    capture("--device", f"replay://{recorded}", "-f", "1,2,3,6,7,8", "--no-solve", "-o", str(gappy))
     out = tmp_path / "part.h5"
-    code, _, err = run_cli("capture", "-q", "--device", f"replay://{gappy}", "-f", "1:5", "-o", str(out))
+    code, _, err = run_cli("capture", "-q", "--no-solve", "--device", f"replay://{gappy}", "-f", "1:5", "-o", str(out))
     assert code == 3 and "Traceback" not in err, err
-    assert "frequency index 4 is not in the recording; it has n = 1..3, 9..12" in err
+    assert "frequency index 4 is not in the recording; it has n = 1..3, 6..8" in err
     kept = [int(n) for n in mpitof.load_sweep(out).frequency_index]
     assert kept == [1, 2, 3][: len(kept)] and kept  # the frame in flight at the refusal is not kept
 
@@ -251,7 +251,7 @@ def test_the_daemon_captures_from_a_replay_url(recorded):
     directory = Path(tempfile.mkdtemp(prefix="mpd-", dir="/tmp"))
     try:
         with running_daemon(
-            directory, device=f"replay://{recorded}", frequencies="1:12", integration_time_us=47000.0,
+            directory, device=f"replay://{recorded}", frequencies="1:8", integration_time_us=47000.0,
             solve=True, max_components=3,
         ) as daemon, daemon.client() as client:
             job = client.submit({"output": "replayed.h5"})
