@@ -27,7 +27,7 @@ from __future__ import annotations
 import functools
 import math
 import os
-from collections import Counter, defaultdict
+from collections import Counter, OrderedDict, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,8 @@ __all__ = ["REPLAY_OPTIONS", "Recording", "ReplayCore", "ReplaySensor", "load_re
 REPLAY_OPTIONS = ("realtime",)
 #: Serial number reported when the file records none the protocol can carry.
 FALLBACK_SERIAL = "REPLAY"
+#: Exposures whose recorded frame is remembered (more than any frame buffer holds).
+_ASSIGNED_KEPT = 64
 #: Longest list of frequency indices an error message spells out.
 _MAX_LISTED = 150
 
@@ -233,11 +235,13 @@ class ReplaySensor:
         self.recording = recording
         self.width = recording.width
         self.height = recording.height
-        self._slots: dict[tuple[int, int], int] = {}
+        self._slots: OrderedDict[tuple[int, int], int] = OrderedDict()
 
     def assign(self, exposure: Exposure, slot: int) -> None:
         """Make ``slot`` the frame of ``exposure`` (by its frequency and exposure number)."""
         self._slots[(exposure.frequency_index, exposure.exposure_number)] = slot
+        while len(self._slots) > _ASSIGNED_KEPT:  # a board keeps at most 16 frames
+            self._slots.popitem(last=False)
 
     def render(
         self,
