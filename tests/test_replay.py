@@ -136,7 +136,7 @@ def test_a_gap_in_the_recording_stops_the_sweep_in_one_line_keeping_earlier_fram
     assert code == 3 and "Traceback" not in err, err
     assert "frequency index 4 is not in the recording; it has n = 1..3, 6..8" in err
     kept = [int(n) for n in mpitof.load_sweep(out).frequency_index]
-    assert kept == [1, 2, 3][: len(kept)] and kept  # the frame in flight at the refusal is not kept
+    assert kept == [1, 2, 3]  # the frame complete when the next one was refused is kept too
 
 
 def _not_hdf5(directory: Path) -> Path:

@@ -104,7 +104,8 @@ class Readout:
             If a frame was lost more than ``retries`` times in a row, or a request
             failed for good (the cause is chained).
         BoardError, IncompatibleFirmware, ImplausibleReply
-            As they come.
+            As they come.  A BoardError refusing the next exposure while a frame is
+            complete is raised after that frame is delivered, so it is kept.
         """
         counts = self._session.counts
         queue: deque[int] = deque(plan)
@@ -113,6 +114,7 @@ class Readout:
         losses = 0
         delivered_before = counts["frames"]
         while queue or inflight:
+            refused: errors.BoardError | None = None
             try:
                 if lost is not None:
                     recover(lost)
@@ -123,8 +125,13 @@ class Readout:
                 head = inflight[0]
                 self.wait_complete(head)
                 if queue and len(inflight) == 1:
-                    inflight.append(self.shoot(queue[0]))
-                    queue.popleft()
+                    try:
+                        inflight.append(self.shoot(queue[0]))
+                        queue.popleft()
+                    except errors.BoardError as exc:
+                        # The board refused the next exposure: the one it holds is
+                        # still read out and delivered before the refusal is raised.
+                        refused = exc
                 frame = self.read_frame(head)
             except (errors.BoardError, errors.IncompatibleFirmware, errors.ImplausibleReply):
                 raise
@@ -151,6 +158,8 @@ class Readout:
             losses = 0
             counts["frames"] += 1
             yield frame
+            if refused is not None:
+                raise refused
 
     def shoot(self, index: int) -> Shot:
         """Program frequency ``index`` (and the phase shift) and start an exposure."""
