@@ -5,13 +5,27 @@ of *that* pixel: on the paper scene it is the left sheet in the left half of the
 image and the wall in the right half, and the wall's "MIT" is split between paths 2
 and 3.  A figure, a viewer or an export wants the scene's surfaces instead.
 
-:func:`assign_layers` finds them from the depths of every path of every pixel: the
-depths are sorted and split where consecutive depths are further apart than a gap
-(a few times the typical ``depth_std``, at least ``min_gap_m``).  Each run of depths
-that holds enough of the paths is a layer; its paths keep their depth, amplitude and
-``depth_std``, placed in the layer's map.  Depths in no layer (scattered ghosts) and
-a pixel's second path in the same layer (the weaker one) are left out and counted.
-A slanted surface has no gap in its depths and stays one layer.
+:func:`assign_layers` finds them from the depths of every path of every pixel:
+
+1. **Dense depths.**  A depth with fewer than ``min_share`` of the lit pixels'
+   paths within one gap of it is scattered (a ghost of an uncalibrated board's
+   response, a false alarm) and takes no part in finding layers.
+2. **Runs.**  The dense depths are sorted and split where consecutive depths are
+   further apart than the gap: a few times the typical ``depth_std``
+   (``GAP_STDS``), at least ``min_gap_m``.  A slanted surface has no gap in its
+   depths and stays one run; so does a surface whose depth an uncalibrated board
+   bends by some centimetres where the paths in front of it change.
+3. **Placement.**  Every pixel's paths, strongest first, go into the run whose
+   depth range holds them; a pixel's second path in the same run (the weaker one)
+   is left out.
+4. **Judgement.**  A run is a layer if it covers at least ``min_share`` of the lit
+   pixels, if most of its pixels have a 4-neighbour in it (a surface is
+   contiguous; ghosts are scattered: ``MIN_COHERENCE``), and if its paths are not
+   all weak echoes of a stronger path of the same pixel (median amplitude at least
+   ``GHOST_RATIO`` of the pixel's strongest).  Runs that fail are dropped and the
+   paths placed again.
+
+Paths in no layer are counted in :attr:`Layers.unassigned`.
 """
 
 from __future__ import annotations
@@ -20,14 +34,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Smallest gap between two layers' depths, metres.
-MIN_GAP_M = 0.05
+#: Smallest gap between two layers' depths, metres.  Larger than the bias an
+#: uncalibrated board's response puts between parts of one surface (a few cm to
+#: 0.3 m), smaller than the paper scene's closest layers (3.4 m apart).
+MIN_GAP_M = 0.4
 
 #: The gap is at least this many times the median ``depth_std`` of the paths.
 GAP_STDS = 8.0
 
-#: A run of depths holding fewer than this share of all paths is not a layer.
-MIN_SHARE = 0.002
+#: A layer covers at least this share of the pixels that have a path.
+MIN_SHARE = 0.01
+
+#: At least this share of a layer's pixels have a 4-neighbour in the same layer.
+MIN_COHERENCE = 0.5
+
+#: A layer's median amplitude is at least this share of its pixels' strongest path.
+GHOST_RATIO = 0.12
 
 
 @dataclass(frozen=True)
@@ -62,10 +84,30 @@ class Layers:
         """Number of layers."""
         return int(self.centre_m.size)
 
+    def pixels(self, layer: int) -> int:
+        """Pixels that have a path in ``layer``."""
+        return int(np.count_nonzero(self.component[layer] >= 0))
+
+    def label(self, layer: int) -> str:
+        """The layer's name by its depth, as figures show it: ``"layer 2: 3.68 m"``."""
+        return f"layer {layer + 1}: {float(self.centre_m[layer]):.2f} m"
+
     def depth_range(self, layer: int, *, pad: float = 0.05) -> tuple[float, float]:
-        """A colour range for one layer's depth map: its bounds, widened by ``pad`` of their span."""
-        lo, hi = (float(v) for v in self.bounds_m[layer])
-        span = max(hi - lo, 1e-3)
+        """A colour range for one layer's depth map.
+
+        The 0.5th to 99.5th percentile of the layer's depths (so a handful of edge
+        pixels do not stretch it), widened by ``pad`` of their span, and at least
+        1 cm wide.
+        """
+        values = self.depth[layer][np.isfinite(self.depth[layer])]
+        if values.size:
+            lo, hi = (float(v) for v in np.percentile(values, [0.5, 99.5]))
+        else:
+            lo, hi = (float(v) for v in self.bounds_m[layer])
+        span = hi - lo
+        if span < 0.01:
+            middle = 0.5 * (lo + hi)
+            return middle - 0.005 - pad * 0.01, middle + 0.005 + pad * 0.01
         return lo - pad * span, hi + pad * span
 
 
@@ -77,7 +119,7 @@ def assign_layers(
     min_gap_m: float = MIN_GAP_M,
     min_share: float = MIN_SHARE,
 ) -> Layers:
-    """Group every pixel's paths into the scene's layers.
+    """Group every pixel's paths into the scene's layers (see the module's text).
 
     Parameters
     ----------
@@ -85,13 +127,14 @@ def assign_layers(
         The decomposition as the file stores it: NaN depth (or zero amplitude) where
         a pixel has no k-th path.
     depth_std : (K, H, W) float ndarray, optional
-        Each path's standard deviation; sets the gap between layers (``GAP_STDS`` of
-        its median) and is carried into the layer maps.  Without it the gap is
+        Each path's standard deviation; widens the gap between layers (``GAP_STDS``
+        of its median) and is carried into the layer maps.  Without it the gap is
         ``min_gap_m`` and the maps hold NaN.
     min_gap_m : float
         Smallest gap between two layers' depths, metres.
     min_share : float
-        A run of depths with fewer than this share of all paths is not a layer.
+        A layer covers at least this share of the pixels that have a path (and a
+        depth is dense when this share of the paths lies within one gap of it).
 
     Returns
     -------
@@ -109,42 +152,94 @@ def assign_layers(
     std = np.full_like(depth, np.nan) if depth_std is None else np.asarray(depth_std, dtype=np.float64)
     if std.shape != depth.shape:
         raise ValueError(f"depth_std must be {depth.shape}; got {std.shape}")
-    _, h, w = depth.shape
     present = np.isfinite(depth) & np.isfinite(amplitude) & (amplitude > 0)
-    values = np.sort(depth[present])
+    lit = int(np.count_nonzero(present.any(axis=0)))
+    least = max(3, int(np.ceil(min_share * lit)))
     finite_std = std[present & np.isfinite(std)]
     gap = max(min_gap_m, GAP_STDS * float(np.median(finite_std))) if finite_std.size else min_gap_m
-    runs: list[tuple[float, float, float]] = []
-    if values.size:
-        cuts = np.flatnonzero(np.diff(values) > gap) + 1
-        least = max(1, int(np.ceil(min_share * values.size)))
-        for run in np.split(values, cuts):
-            if run.size >= least:
-                runs.append((float(run[0]), float(run[-1]), float(np.median(run))))
-    n_layers = len(runs)
-    bounds = np.array([(lo, hi) for lo, hi, _ in runs], dtype=np.float64).reshape(n_layers, 2)
-    centre = np.array([c for _, _, c in runs], dtype=np.float64)
+    bounds = _dense_runs(np.sort(depth[present]), gap, least)
+    strongest = np.max(np.where(present, amplitude, 0.0), axis=0)
+    relative = np.where(present, amplitude / np.where(strongest > 0, strongest, 1.0), 0.0)
+    while True:
+        placed = _place(depth, present, amplitude, bounds)
+        keep = [
+            index
+            for index in range(len(bounds))
+            if _is_layer(placed[index], relative, least)
+        ]
+        if len(keep) == len(bounds):
+            break
+        bounds = [bounds[i] for i in keep]
+    n_layers = len(bounds)
+    h, w = depth.shape[1:]
     out_depth = np.full((n_layers, h, w), np.nan)
     out_amp = np.full((n_layers, h, w), np.nan)
     out_std = np.full((n_layers, h, w), np.nan)
-    out_comp = np.full((n_layers, h, w), -1, dtype=np.int8)
+    rows, cols = np.indices((h, w))
+    for index, comp in enumerate(placed):
+        where = comp >= 0
+        sel = (comp[where], rows[where], cols[where])
+        out_depth[index][where] = depth[sel]
+        out_amp[index][where] = amplitude[sel]
+        out_std[index][where] = std[sel]
+    out_comp = np.stack(placed).astype(np.int8) if n_layers else np.full((0, h, w), -1, dtype=np.int8)
+    centre = np.array([float(np.median(d[np.isfinite(d)])) for d in out_depth], dtype=np.float64)
+    bounds_m = np.array(
+        [(float(np.nanmin(d)), float(np.nanmax(d))) for d in out_depth], dtype=np.float64
+    ).reshape(n_layers, 2)
+    unassigned = (present.sum(axis=0) - (out_comp >= 0).sum(axis=0)).astype(np.int16)
+    return Layers(centre, bounds_m, out_depth, out_amp, out_std, out_comp, unassigned)
+
+
+def _dense_runs(values: np.ndarray, gap: float, least: int) -> list[tuple[float, float]]:
+    """Depth ranges of the runs of dense sorted ``values`` split at gaps over ``gap``."""
+    if values.size == 0:
+        return []
+    around = np.searchsorted(values, values + gap, side="right") - np.searchsorted(values, values - gap, side="left")
+    dense = values[around >= least]
+    if dense.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(dense) > gap) + 1
+    return [(float(run[0]), float(run[-1])) for run in np.split(dense, cuts) if run.size >= least]
+
+
+def _place(
+    depth: np.ndarray, present: np.ndarray, amplitude: np.ndarray, bounds: list[tuple[float, float]]
+) -> list[np.ndarray]:
+    """For each depth range, the (H, W) index of the path placed in it (-1: none).
+
+    Strongest paths first, so that a pixel's weaker second path in one range is the
+    one left out.
+    """
+    k_count, h, w = depth.shape
     layer_of = np.full(depth.shape, -1, dtype=np.int64)
     for index, (lo, hi) in enumerate(bounds):
         layer_of[present & (depth >= lo) & (depth <= hi)] = index
-    # Strongest first, so that a pixel's weaker second path in one layer is the one left out.
+    out = np.full((len(bounds), h, w), -1, dtype=np.int64)
     order = np.argsort(-np.where(present, amplitude, -np.inf), axis=0, kind="stable")
     rows, cols = np.indices((h, w))
-    for rank in range(depth.shape[0]):
+    for rank in range(k_count):
         k = order[rank]
         layer = layer_of[k, rows, cols]
         free = layer >= 0
-        free[free] = out_comp[layer[free], rows[free], cols[free]] < 0
-        sel = (layer[free], rows[free], cols[free])
-        ks = k[free]
-        out_depth[sel] = depth[ks, rows[free], cols[free]]
-        out_amp[sel] = amplitude[ks, rows[free], cols[free]]
-        out_std[sel] = std[ks, rows[free], cols[free]]
-        out_comp[sel] = ks
-    placed = (out_comp >= 0).sum(axis=0)
-    unassigned = (present.sum(axis=0) - placed).astype(np.int16)
-    return Layers(centre, bounds, out_depth, out_amp, out_std, out_comp, unassigned)
+        free[free] = out[layer[free], rows[free], cols[free]] < 0
+        out[layer[free], rows[free], cols[free]] = k[free]
+    return list(out)
+
+
+def _is_layer(component: np.ndarray, relative: np.ndarray, least: int) -> bool:
+    """Whether the paths placed in one range (``component``, (H, W)) make a layer."""
+    mask = component >= 0
+    pixels = int(np.count_nonzero(mask))
+    if pixels < least:
+        return False
+    neighbour = np.zeros_like(mask)
+    neighbour[1:] |= mask[:-1]
+    neighbour[:-1] |= mask[1:]
+    neighbour[:, 1:] |= mask[:, :-1]
+    neighbour[:, :-1] |= mask[:, 1:]
+    if np.count_nonzero(mask & neighbour) < MIN_COHERENCE * pixels:
+        return False
+    rows, cols = np.nonzero(mask)
+    strength = relative[component[mask], rows, cols]
+    return float(np.median(strength)) >= GHOST_RATIO
