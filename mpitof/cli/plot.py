@@ -11,8 +11,8 @@ import numpy as np
 #: The figures ``mpitof plot`` can draw, and what each shows.
 FIGURES = {
     "fig2": "mixed depth and amplitude at one frequency (default 3*f0)",
-    "fig3": "depth and amplitude map of each recovered path",
-    "fig4": "histogram of the mixed-pixel depths against the recovered depths",
+    "fig3": "depth and amplitude map of each layer of the scene (paths grouped across pixels)",
+    "fig4": "histogram of the mixed-pixel depths against the recovered depths of each layer",
 }
 #: The frequency index of the paper's Fig. 2 (omega = 3 omega_0).
 MIXED_FREQUENCY_INDEX = 3
@@ -99,6 +99,7 @@ def plot_file(
     from mpitof.capture.output import prepare_directory
     from mpitof.capture.reader import load_sweep
     from mpitof.errors import ConfigError, SolverError
+    from mpitof.plotinfo import FigureInfo
     from mpitof.solver import phasors
 
     path = Path(path)
@@ -123,19 +124,28 @@ def plot_file(
     if h is not None:
         z = z / h
     stem = path.stem
+    info = FigureInfo.from_sweep(sweep)
+    layers = None
+    if decomposition is not None:
+        layers = plots.layers_of(decomposition["depth"], decomposition["amplitude"], decomposition.get("depth_std"))
     written: list[Path] = []
     for name in figures:
         target = out / f"{stem}-{name}.png"
         if name == "fig2":
-            written.append(plots.plot_mixed(z, f_hz, target, roi=sweep.roi))
+            written.append(plots.plot_mixed(z, f_hz, target, roi=sweep.roi, info=info))
         elif name == "fig3":
+            assert decomposition is not None
             written.extend(
                 plots.plot_components(
-                    decomposition["depth"], decomposition["amplitude"], decomposition["count"], target, roi=sweep.roi
+                    decomposition["depth"], decomposition["amplitude"], decomposition["count"], target,
+                    roi=sweep.roi, info=info, layers=layers,
                 )
             )
         else:
-            written.append(plots.plot_histogram(plots.mixed_depth(z, f_hz), decomposition["depth"], target))
+            assert decomposition is not None
+            written.append(
+                plots.plot_histogram(plots.mixed_depth(z, f_hz), decomposition["depth"], target, info=info, layers=layers)
+            )
     return written
 
 
