@@ -64,6 +64,12 @@ class SolveSummary:
                 )
         return out
 
+    def _repr_html_(self) -> str:
+        """Jupyter's view: a summary table (:func:`mpitof.notebook.summary_html`)."""
+        from mpitof.notebook import summary_html
+
+        return summary_html(self)
+
 
 def summarise(depth: np.ndarray, amplitude: np.ndarray, count: np.ndarray) -> list[ComponentSummary]:
     """Per-component summary of (H, W, K) depth and amplitude maps."""

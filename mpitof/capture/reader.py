@@ -111,6 +111,12 @@ class Sweep:
     def __len__(self) -> int:
         return int(self.raw.shape[0])
 
+    def _repr_html_(self) -> str:
+        """Jupyter's view: thumbnails and a summary table (:func:`mpitof.notebook.sweep_html`)."""
+        from mpitof.notebook import sweep_html
+
+        return sweep_html(self)
+
 
 def load_sweep(path: str | Path, *, rows: tuple[int, int] | None = None) -> Sweep:
     """Load a sweep file: its captured frames, headers, metadata and decomposition.

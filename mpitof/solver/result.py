@@ -114,6 +114,12 @@ class Decomposition:
         ph = np.where(present, self.phase, 0.0)
         return amp * np.exp(1j * ph)
 
+    def _repr_html_(self) -> str:
+        """Jupyter's view: a thumbnail and a summary table (:func:`mpitof.notebook.decomposition_html`)."""
+        from mpitof.notebook import decomposition_html
+
+        return decomposition_html(self)
+
 
 @dataclass(frozen=True, eq=False)
 class BlockResult:
