@@ -59,7 +59,7 @@ def measure(*, quick: bool = False, seed: int = 5, directory: Path | None = None
                 summary = decompose_file(path, calibration=calibration)
                 dec = load_sweep(path).decomposition
                 start = time.perf_counter()
-                layers = layers_of(dec["depth"], dec["amplitude"], dec.get("depth_std"))
+                layers = layers_of(dec["depth"], dec["amplitude"], dec.get("depth_std"), dec.get("misfit"))
                 assign_s = time.perf_counter() - start
                 start = time.perf_counter()
                 plot_file(path, work / "png")

@@ -64,7 +64,7 @@ def sweep_html(sweep: Any) -> str:
         attrs = dec.get("attrs", {})
         rows.append(("calibration", info.calibration))
         rows.append(("decomposition", f"method {attrs.get('method', '?')}, K <= {attrs.get('max_components', '?')}"))
-        rows += _paths_rows(dec["depth"], dec["amplitude"], dec.get("depth_std"), dec["count"], images)
+        rows += _paths_rows(dec["depth"], dec["amplitude"], dec.get("depth_std"), dec["count"], images, dec.get("misfit"))
     return _render("Sweep", rows, images)
 
 
@@ -89,7 +89,7 @@ def decomposition_html(result: Any) -> str:
     ]
     images: list[tuple[str, np.ndarray, str, str]] = []
     if depth.ndim == 3:
-        rows += _paths_rows(depth, result.amplitude, result.depth_std, result.count, images)
+        rows += _paths_rows(depth, result.amplitude, result.depth_std, result.count, images, result.misfit)
     else:
         rows.append(("paths per pixel", _count_text(np.asarray(result.count))))
     return _render("Decomposition", rows, images)
@@ -121,7 +121,8 @@ def summary_html(summary: Any) -> str:
 
 
 def _paths_rows(
-    depth: Any, amplitude: Any, depth_std: Any, count: Any, images: list[tuple[str, np.ndarray, str, str]]
+    depth: Any, amplitude: Any, depth_std: Any, count: Any, images: list[tuple[str, np.ndarray, str, str]],
+    misfit: Any = None,
 ) -> list[tuple[str, str]]:
     """Rows on paths per pixel, layers and depth_std; the nearest layer's depth map into ``images``."""
     from mpitof.solver.layers import assign_layers
@@ -129,7 +130,7 @@ def _paths_rows(
     d = np.moveaxis(np.asarray(depth, dtype=np.float64), -1, 0)
     a = np.moveaxis(np.asarray(amplitude, dtype=np.float64), -1, 0)
     s = None if depth_std is None else np.moveaxis(np.asarray(depth_std, dtype=np.float64), -1, 0)
-    layers = assign_layers(d, a, s)
+    layers = assign_layers(d, a, s, misfit=None if misfit is None else np.asarray(misfit, dtype=bool))
     rows = [("paths per pixel", _count_text(np.asarray(count)))]
     if layers.count == 0:
         rows.append(("layers", "none"))

@@ -59,13 +59,13 @@ def colour_map(name: str):  # noqa: ANN201 - a matplotlib Colormap
 
 
 def layers_of(
-    depth: np.ndarray, amplitude: np.ndarray, depth_std: np.ndarray | None = None
+    depth: np.ndarray, amplitude: np.ndarray, depth_std: np.ndarray | None = None, misfit: np.ndarray | None = None
 ) -> Layers:
     """:func:`~mpitof.solver.layers.assign_layers` of maps in the solver's (H, W, K) order."""
     d = np.moveaxis(np.asarray(depth, dtype=np.float64), -1, 0)
     a = np.moveaxis(np.asarray(amplitude, dtype=np.float64), -1, 0)
     s = None if depth_std is None else np.moveaxis(np.asarray(depth_std, dtype=np.float64), -1, 0)
-    return assign_layers(d, a, s)
+    return assign_layers(d, a, s, misfit=misfit)
 
 
 def plot_components(

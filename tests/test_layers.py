@@ -158,3 +158,14 @@ def realistic(tmp_path_factory):
         decompose_file(work / f"{scene}-raw.h5")
         decompose_file(work / f"{scene}-cal.h5", calibration=cal)
     return work
+
+
+def test_a_mostly_misfit_layer_says_so_in_its_label():
+    depth, amp, std, left, _ = paper_like()
+    layers = assign_layers(depth, amp, std, misfit=~left)  # the right half does not fit (motion, say)
+    np.testing.assert_allclose(layers.misfit_share, [0.5, 0.0, 0.5])
+    assert [layers.label(i) for i in range(3)] == [
+        "layer 1: 0.30 m (misfit)", "layer 2: 3.68 m", "layer 3: 8.07 m (misfit)"
+    ]
+    with pytest.raises(ValueError, match="misfit must be"):
+        assign_layers(depth, amp, misfit=np.zeros((2, 2), bool))

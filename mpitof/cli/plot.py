@@ -127,7 +127,9 @@ def plot_file(
     info = FigureInfo.from_sweep(sweep)
     layers = None
     if decomposition is not None:
-        layers = plots.layers_of(decomposition["depth"], decomposition["amplitude"], decomposition.get("depth_std"))
+        layers = plots.layers_of(
+            decomposition["depth"], decomposition["amplitude"], decomposition.get("depth_std"), decomposition.get("misfit")
+        )
     written: list[Path] = []
     for name in figures:
         target = out / f"{stem}-{name}.png"

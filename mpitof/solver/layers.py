@@ -69,6 +69,10 @@ class Layers:
         where none.
     unassigned : (H, W) int16 ndarray
         Paths of each pixel that are in no layer.
+    misfit_share : (L,) float ndarray or None
+        Share of each layer's pixels whose fit is not within the noise (the
+        decomposition's ``misfit``: an uncalibrated board, motion during the sweep,
+        continuous multi-path), when ``misfit`` was given.
     """
 
     centre_m: np.ndarray
@@ -78,6 +82,7 @@ class Layers:
     depth_std: np.ndarray
     component: np.ndarray
     unassigned: np.ndarray
+    misfit_share: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -89,8 +94,15 @@ class Layers:
         return int(np.count_nonzero(self.component[layer] >= 0))
 
     def label(self, layer: int) -> str:
-        """The layer's name by its depth, as figures show it: ``"layer 2: 3.68 m"``."""
-        return f"layer {layer + 1}: {float(self.centre_m[layer]):.2f} m"
+        """The layer's name by its depth, as figures show it: ``"layer 2: 3.68 m"``.
+
+        ``"layer 2: 3.68 m (misfit)"`` when most of its pixels are misfit: their
+        depths are the best fit of a model that does not hold there.
+        """
+        text = f"layer {layer + 1}: {float(self.centre_m[layer]):.2f} m"
+        if self.misfit_share is not None and float(self.misfit_share[layer]) >= 0.5:
+            text += " (misfit)"
+        return text
 
     def depth_range(self, layer: int, *, pad: float = 0.05) -> tuple[float, float]:
         """A colour range for one layer's depth map.
@@ -118,6 +130,7 @@ def assign_layers(
     *,
     min_gap_m: float = MIN_GAP_M,
     min_share: float = MIN_SHARE,
+    misfit: np.ndarray | None = None,
 ) -> Layers:
     """Group every pixel's paths into the scene's layers (see the module's text).
 
@@ -135,6 +148,9 @@ def assign_layers(
     min_share : float
         A layer covers at least this share of the pixels that have a path (and a
         depth is dense when this share of the paths lies within one gap of it).
+    misfit : (H, W) bool ndarray, optional
+        The decomposition's ``misfit`` map; gives :attr:`Layers.misfit_share` (and
+        ``"(misfit)"`` in a mostly misfit layer's label).
 
     Returns
     -------
@@ -188,7 +204,13 @@ def assign_layers(
         [(float(np.nanmin(d)), float(np.nanmax(d))) for d in out_depth], dtype=np.float64
     ).reshape(n_layers, 2)
     unassigned = (present.sum(axis=0) - (out_comp >= 0).sum(axis=0)).astype(np.int16)
-    return Layers(centre, bounds_m, out_depth, out_amp, out_std, out_comp, unassigned)
+    share = None
+    if misfit is not None:
+        bad = np.asarray(misfit, dtype=bool)
+        if bad.shape != (h, w):
+            raise ValueError(f"misfit must be {(h, w)}; got {bad.shape}")
+        share = np.array([float(np.mean(bad[c >= 0])) for c in out_comp], dtype=np.float64)
+    return Layers(centre, bounds_m, out_depth, out_amp, out_std, out_comp, unassigned, share)
 
 
 def _dense_runs(values: np.ndarray, gap: float, least: int) -> list[tuple[float, float]]:
