@@ -81,12 +81,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=5, help="emulator noise seed (default 5)")
     args = parser.parse_args()
     rows = measure(quick=args.quick, seed=args.seed)
-    print(f"{'scene':<12} {'cal':<4} {'scene surfaces':<22} {'layers found (pixels)':<62} "
+    print(f"{'scene':<12} {'cal':<4} {'scene surfaces':<22} {'layers found (pixels)':<84} "
           f"{'left out':>9} {'assign/solve':>12} {'plot/solve':>10}")
     for row in rows:
         found = ", ".join(f"{label.split(': ')[1]} ({px})" for label, px in row["layers"]) or "none"
         truth = "/".join(f"{d:.2f}" for d in row["truth_m"])
-        print(f"{row['scene']:<12} {'yes' if row['calibrated'] else 'no':<4} {truth:<22} {found:<62} "
+        print(f"{row['scene']:<12} {'yes' if row['calibrated'] else 'no':<4} {truth:<22} {found:<84} "
               f"{row['left_out']:>5}/{row['paths']:<5} {row['assign_ratio']:>11.3f}x {row['plot_ratio']:>9.2f}x")
 
 
