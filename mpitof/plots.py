@@ -360,8 +360,10 @@ def thumbnail_png(
 
 
 def _amplitude_top(amp: np.ndarray) -> float:
+    """The top of an amplitude colour bar: a quarter above the brightest pixels, so
+    that a uniform surface is drawn light grey rather than the figure's white."""
     finite = amp[np.isfinite(amp) & (amp > 0)]
-    top = float(np.percentile(finite, 99.5)) if finite.size else 1.0
+    top = 1.25 * float(np.percentile(finite, 99.5)) if finite.size else 1.0
     return top if top > 0 else 1.0
 
 
