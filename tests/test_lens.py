@@ -4,8 +4,10 @@ the emulator's perspective rendering (with the layered scenes unchanged bit for 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 
+import h5py
 import numpy as np
 import pytest
 from test_roi import ask
@@ -216,3 +218,17 @@ def test_any_scene_renders_in_perspective(name):
     corner, centre = depth[0, 0], depth[12, 16]
     covered = np.isfinite(corner) & np.isfinite(centre)
     assert np.all(corner[covered] > centre[covered])
+
+
+def test_a_replayed_sweep_reports_the_recorded_lens(tmp_path):
+    path = tmp_path / "s.h5"
+    with mpitof.open_camera(f"emulator://flat?seed=1&{SMALL}&model=ideal") as cam:
+        cam.sweep(frequencies=[1, 2, 3], integration_time_us=20_000, path=path)
+    with h5py.File(path, "r+") as h5:  # as if another board's lens had been recorded
+        device = json.loads(h5["entry"].attrs["device"])
+        device["lens"] = LENS.to_json()
+        h5["entry"].attrs["device"] = json.dumps(device)
+    with mpitof.open_camera(f"replay://{path}") as cam:
+        lens = cam.info.lens
+    assert lens is not None
+    np.testing.assert_allclose(list(lens.to_json().values()), list(LENS.to_json().values()), rtol=1e-7)
