@@ -28,7 +28,7 @@ from mpitof import __version__, errors, extras, interrupts
 from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate", "daemon", "status", "queue")
+COMMANDS = ("capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate", "daemon", "status", "queue", "view")
 
 _EXIT_FOR = (
     (extras.MissingExtra, exitcodes.MISSING_EXTRA),

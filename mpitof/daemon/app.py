@@ -10,6 +10,9 @@ Routes (``docs/daemon.md`` has examples with ``curl --unix-socket``)::
     POST /v1/sweeps/{id}/cancel    cancel it
     POST /v1/queue/pause           start no new sweep
     POST /v1/queue/resume          start sweeps again
+    GET  /v1/events                the event stream (text/event-stream, docs/viewer.md)
+    GET  /v1/sweeps/{id}/runs/{n}/layers   a decomposed run's layer maps (the viewer's)
+    GET  /v1/sweeps/{id}/runs/{n}/pixel    one pixel's phasors and fitted paths (?x=&y=)
     GET  /metrics                  Prometheus text (OpenMetrics on request)
     GET  /openapi.json             the OpenAPI document
 
@@ -28,7 +31,7 @@ from mpitof.extras import needs
 with needs("daemon", "mpitof.daemon.app"):
     from fastapi import FastAPI, Query, Request
     from fastapi.exceptions import RequestValidationError
-    from fastapi.responses import JSONResponse, PlainTextResponse, Response
+    from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
     from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mpitof import __version__
@@ -207,6 +210,32 @@ def create_app(
         """Start sweeps again, also after a storage error paused the queue."""
         return service.resume()
 
+    @app.get(f"{API_PREFIX}/events", responses=_responses(), tags=["viewer"])
+    async def events(request: Request) -> StreamingResponse:
+        """Server-sent events: sweep state changes, each frame's amplitude and phase
+        (8-bit, base64), each completed decomposition (docs/viewer.md)."""
+        stream = service.events.stream(stopping=lambda: service.stopping, disconnected=request.is_disconnected)
+        return StreamingResponse(
+            stream, media_type="text/event-stream",
+            headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+        )
+
+    @app.get(f"{API_PREFIX}/sweeps/{{sweep_id}}/runs/{{run}}/layers", responses=_responses(404, 409, 422), tags=["viewer"])
+    def layers(sweep_id: int, run: int) -> JSONResponse:
+        """A decomposed run's layer maps, path-count map and Fig. 4 histogram (docs/viewer.md)."""
+        from mpitof.viewer.data import layers_payload
+
+        return JSONResponse(_viewer_answer(layers_payload, service.solved_path(sweep_id, run)))
+
+    @app.get(f"{API_PREFIX}/sweeps/{{sweep_id}}/runs/{{run}}/pixel", responses=_responses(404, 409, 422), tags=["viewer"])
+    def pixel(
+        sweep_id: int, run: int, x: int = Query(..., ge=0, le=10_000), y: int = Query(..., ge=0, le=10_000)
+    ) -> JSONResponse:
+        """One pixel's |z(f)| and arg z(f) with the fitted paths' model (docs/viewer.md)."""
+        from mpitof.viewer.data import pixel_payload
+
+        return JSONResponse(_viewer_answer(pixel_payload, service.solved_path(sweep_id, run), x, y))
+
     @app.get(
         "/metrics",
         response_class=PlainTextResponse,
@@ -227,6 +256,16 @@ def create_app(
         app, policy=policy, max_body_bytes=max_body_bytes, token=token, body_timeout_s=body_timeout_s
     )
     return CatchAllMiddleware(guard)
+
+
+def _viewer_answer(build: Any, *args: Any) -> Any:
+    """``build(*args)``, a refusal of the file or pixel turned into the API's 422."""
+    from mpitof.errors import MpitofError
+
+    try:
+        return build(*args)
+    except MpitofError as exc:
+        raise DaemonError(str(exc), status_code=422, code="invalid_request") from None
 
 
 def _allowed_methods(app: FastAPI, path: str) -> list[str]:

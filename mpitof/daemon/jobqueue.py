@@ -77,6 +77,8 @@ class JobQueue:
         self.reserved = reserved
         self.counters = counters
         self._stopping = stopping
+        self.events: Any = None
+        """The :class:`~mpitof.daemon.events.EventHub` told of each state change (set by the service)."""
         self._jobs: dict[int, Job] = {}
         self._order: collections.deque[int] = collections.deque()
         self._next_id = 1
@@ -356,11 +358,15 @@ class JobQueue:
                 return 0
             if self._journal.lines > 4 * len(self._jobs) + 1_000:
                 self.compact_journal()
+            if self.events is not None:
+                self.events.publish("sweep", _job_event(job, self.data_root))
             return ticket
 
     def journal_queue(self) -> int:
         """Queue the queue's pause state for the journal; return the ticket."""
         with self._lock:
+            if self.events is not None:
+                self.events.publish("queue", {"paused": self.paused, "pause_reason": self.pause_reason})
             try:
                 return self._journal.append(self._queue_record())
             except StorageError as exc:  # only before the journal's thread runs
@@ -415,3 +421,15 @@ class JobQueue:
         extra = len(finished) - self.settings.history_size
         for job_id in finished[: max(0, extra)]:
             del self._jobs[job_id]
+
+
+def _job_event(job: Job, data_root: Path) -> dict[str, Any]:
+    """The ``sweep`` event of the event stream: the plan's state and its latest run's."""
+    data: dict[str, Any] = {"id": job.id, "state": job.state, "label": job.label}
+    if job.runs:
+        run = job.runs[-1]
+        data.update(
+            run=run.number, run_state=run.state, path=str(run.path), frames_done=run.frames_done,
+            frames_total=run.frames_total, solve=run.solve_state(job.plan.solve),
+        )
+    return data

@@ -93,6 +93,9 @@ class CaptureRunner:
         #: The loaded ``[solver] calibration`` (set by the service once read): an
         #: adaptive sweep's planner decomposes with it between stages.
         self.calibration: Any = None
+        #: The :class:`~mpitof.daemon.events.EventHub` each captured frame goes to
+        #: (set by the service); publishing never blocks this thread.
+        self.events: Any = None
 
     def main(self) -> None:
         """The capture thread: open the device, capture plans, until the daemon stops."""
@@ -156,6 +159,9 @@ class CaptureRunner:
                 run.stalled_attempts = 0
                 self.counters.frames += 1
                 self.device.note_stats(camera)
+                sequence = run.frames_captured
+            if self.events is not None:
+                self.events.publish_frame(job.id, run.number, sequence, event.frame)
 
         start = time.perf_counter()
         outcome: str = "complete"

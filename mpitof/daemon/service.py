@@ -39,6 +39,7 @@ from mpitof import __version__
 from mpitof.config import Config
 from mpitof.daemon import metrics
 from mpitof.daemon.device import CameraFactory, DeviceOwner, reopen_policy
+from mpitof.daemon.events import EventHub
 from mpitof.daemon.jobqueue import JobQueue
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.models import (
@@ -135,6 +136,9 @@ class CaptureService:
             self._lock, config=config, data_root=self.data_root, reserved=self.reserved,
             jobs=self._jobs, device=self._device, solving=self._solving, counters=counters, stopping=stopping,
         )
+        self.events = EventHub()
+        """The event stream's hub (``GET /v1/events``): state changes, frames, decompositions."""
+        self._jobs.events = self._runner.events = self._solving.events = self.events
         self._capture_thread = threading.Thread(target=self._runner.main, name="mpitof-capture", daemon=True)
         self._solver_thread = threading.Thread(target=self._solving.main, name="mpitof-solver", daemon=True)
 
@@ -333,6 +337,29 @@ class CaptureService:
             status = self._jobs.status()
         self._jobs.durable(ticket, "the queue runs")
         return status
+
+    def solved_path(self, job_id: int, run_number: int) -> Path:
+        """The file of run ``run_number`` of plan ``job_id``, once decomposed.
+
+        Raises
+        ------
+        DaemonError
+            404 (``not_found``) for an unknown plan or run, 409 (``conflict``) while
+            its decomposition is not done.
+        """
+        with self._lock:
+            job = self._jobs.job(job_id)
+            runs = [r for r in job.runs if r.number == int(run_number)]
+            if not runs:
+                raise refuse(404, "not_found", f"sweep {job_id} has no run {run_number}")
+            run = runs[0]
+            if run.solve.state != "done":
+                raise refuse(
+                    409, "conflict",
+                    f"run {run_number} of sweep {job_id} is not decomposed (its solve is {run.solve.state}); "
+                    "wait for its decomposition event",
+                )
+            return Path(run.path)
 
     def ping(self) -> Ping:
         """Who answers on this socket."""

@@ -67,6 +67,8 @@ class SolveHandoff:
         self._stopping = stopping
         self._backlog: collections.deque[tuple[Job, Run]] = collections.deque()
         self._solving: Run | None = None
+        self.events: Any = None
+        """The :class:`~mpitof.daemon.events.EventHub` told of each decomposition (set by the service)."""
         self.worker: SolverWorker | ClusterWorker
         if solver.scheduler is not None and solver.enabled:
             cluster_worker.prepare()
@@ -185,3 +187,5 @@ class SolveHandoff:
             log_event("solve_done", solve_time_s=reply.get("solve_time_s"), **fields)
         else:
             log_event("solve_failed", level=30, error=run.solve.error, traceback=reply.get("traceback"), **fields)
+        if self.events is not None:
+            self.events.publish_decomposition(job.id, run.number, str(run.path), run.solve.state)
