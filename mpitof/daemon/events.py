@@ -58,9 +58,11 @@ def encode_images(buckets: np.ndarray) -> dict[str, Any]:
         ``width``, ``height``, ``amplitude_max`` (counts), and ``amplitude`` and
         ``phase`` as base64 text (see the module docstring for the scales).
     """
-    from mpitof.solver import phasors
-
-    z = phasors(np.asarray(buckets)[None])[..., 0]
+    m = np.asarray(buckets, dtype=np.float32)
+    n = m.shape[0]
+    # The first DFT bin over the buckets: (m0 - m2) + 1j (m3 - m1) for N = 4, as the solver's phasors.
+    weights = np.exp(-2j * np.pi * np.arange(n) / n).astype(np.complex64)
+    z = np.tensordot(weights, m, axes=1)
     amplitude = np.abs(z)
     top = float(np.max(amplitude)) if amplitude.size else 0.0
     scale = 255.0 / top if top > 0 else 0.0

@@ -94,13 +94,15 @@ function showFrame(data, size) {
   paint($("frame-amplitude"), data.width, data.height, (i) => colour(GREY, amp[i] / 255));
   paint($("frame-phase"), data.width, data.height, (i) => colour(PHASE, phase[i] / 256));
   const shown = Date.now();
+  let signature = 0;
+  for (let i = 0; i < phase.length; i++) signature = (signature * 31 + phase[i]) >>> 0;
   $("frame-info").textContent =
     `sweep ${data.sweep} run ${data.run}: frame ${data.sequence}, n = ${data.frequency_index} ` +
     `(${(data.frequency_hz / 1e6).toFixed(4)} MHz)`;
   $("frame-amp-range").textContent = `0 to ${data.amplitude_max.toFixed(0)} counts`;
   stats.frames.push({
     sweep: data.sweep, sequence: data.sequence, frequency_index: data.frequency_index,
-    delay_ms: shown - data.daemon_ms, decode_ms: shown - arrived, bytes: size,
+    delay_ms: shown - data.daemon_ms, decode_ms: shown - arrived, bytes: size, signature,
   });
 }
 
@@ -157,6 +159,7 @@ async function loadDecomposition(layersUrl, pixelUrl, title) {
     div.append(h, row); box.append(div);
   });
   paintMap($("count-map"), d.count, d.width, d.height, VIRIDIS);
+  $("count-map").onclick = inspect;
   colourBar($("count-bar"), d.count, VIRIDIS);
   $("count-figure").hidden = false;
   drawHistogram(d.histogram);
