@@ -2,7 +2,10 @@
 print the same summary as a direct capture.
 
 The daemon writes the file (under its data root) exactly as a direct capture would,
-and decomposes it in its worker; this side only polls ``GET /v1/sweeps/{id}``.
+and decomposes it in its worker.  This side follows the daemon's event stream
+(``GET /v1/events``, :class:`EventWatch`) and reads ``GET /v1/sweeps/{id}`` when
+an event concerns its sweep (and once a second regardless); if the stream cannot
+be opened or drops, it polls every :data:`POLL_S` instead.
 SIGINT/SIGTERM cancel the sweep on the daemon (it finishes the frame in flight and
 marks the file ``aborted``) and end with the interrupted exit code.
 """
@@ -10,8 +13,10 @@ marks the file ``aborted``) and end with the interrupted exit code.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+import threading
 import time
 import types
 from pathlib import Path
@@ -32,8 +37,88 @@ from mpitof.errors import (
     StorageError,
 )
 
-#: Seconds between two polls of the sweep's progress.
+#: Seconds between two polls of the sweep's progress without the event stream.
 POLL_S = 0.1
+#: Longest wait for an event before the sweep is read anyway, seconds.
+EVENT_WAIT_S = 1.0
+
+
+class EventWatch:
+    """Wakes the follower of sweep ``job_id`` when the daemon's event stream mentions it.
+
+    A thread reads ``GET /v1/events`` on the daemon's socket; :meth:`wait` returns
+    when an event about the sweep (or the queue) arrived, or after
+    :data:`EVENT_WAIT_S`.  Without the stream (an older daemon, or it dropped),
+    :meth:`wait` sleeps :data:`POLL_S`, as polling did.
+
+    Parameters
+    ----------
+    path : Path
+        The daemon's socket.
+    job_id : int, optional
+        The sweep to follow (:meth:`follow` sets it once it is known).
+    """
+
+    def __init__(self, path: Path, job_id: int | None = None):
+        import httpx
+
+        self.job_id = job_id
+        self.alive = False
+        self.events = 0
+        """Events about the sweep seen so far."""
+        self._changed = threading.Event()
+        self._ready = threading.Event()
+        self._http = httpx.Client(
+            transport=httpx.HTTPTransport(uds=str(path)), base_url="http://localhost",
+            timeout=httpx.Timeout(5.0, read=None),
+        )
+        self._thread = threading.Thread(target=self._run, name="mpitof-events", daemon=True)
+        self._thread.start()
+        self._ready.wait(2.0)
+
+    def _run(self) -> None:
+        import httpx
+
+        try:
+            with self._http.stream("GET", "/v1/events") as response:
+                if response.status_code != 200:
+                    return
+                kind = None
+                for line in response.iter_lines():
+                    if line.startswith("event: "):
+                        kind = line[7:]
+                        if kind == "hello":
+                            self.alive = True
+                            self._ready.set()
+                    elif line.startswith("data: ") and kind in ("sweep", "frame", "decomposition", "queue"):
+                        data = json.loads(line[6:])
+                        if kind == "queue" or data.get("id", data.get("sweep")) == self.job_id:
+                            self.events += 1
+                            self._changed.set()
+        except (httpx.HTTPError, OSError, ValueError):
+            pass
+        finally:
+            self.alive = False
+            self._ready.set()
+            self._changed.set()
+
+    def wait(self) -> None:
+        """Until the next event about the sweep, at most :data:`EVENT_WAIT_S` (:data:`POLL_S` without the stream)."""
+        if not self.alive:
+            time.sleep(POLL_S)
+            return
+        self._changed.wait(EVENT_WAIT_S)
+        self._changed.clear()
+
+    def close(self) -> None:
+        """Stop reading the stream.  Idempotent."""
+        self._http.close()
+
+    def __enter__(self) -> EventWatch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 _FINAL = ("done", "cancelled", "failed", "interrupted")
 
@@ -129,8 +214,14 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
         data_root = Path(ping["data_root"])
         plan = _plan(args, config, data_root)
         before = client.status()["driver"]
-        job = client.submit(plan)
+        watch = EventWatch(client.path)
+        try:
+            job = client.submit(plan)
+        except BaseException:
+            watch.close()
+            raise
         job_id = int(job["id"])
+        watch.job_id = job_id
         on_disk = job["runs"][0]["frames_done"] if job["runs"] else 0
         total = len(job["plan"]["frequency_index"]) - on_disk
         print(
@@ -138,13 +229,14 @@ def capture_through_daemon(args: argparse.Namespace, config: Config, client: Dae
             file=sys.stderr,
         )
         desc = "resume" if args.resume else "capture"
-        with FrameProgress(total, quiet=args.quiet, desc=desc) as progress, stop_on_signals() as stop:
-            job, run = _follow(client, job_id, on_disk, progress, stop)
-        if run is None or run["state"] != "complete":
-            _raise_for(job, run)
-        while run["solve"]["state"] in ("pending", "running"):
-            time.sleep(POLL_S)
-            run = _poll(client, job_id, run)["runs"][-1]
+        with watch:
+            with FrameProgress(total, quiet=args.quiet, desc=desc) as progress, stop_on_signals() as stop:
+                job, run = _follow(client, job_id, on_disk, progress, stop, watch)
+            if run is None or run["state"] != "complete":
+                _raise_for(job, run)
+            while run["solve"]["state"] in ("pending", "running"):
+                watch.wait()
+                run = _poll(client, job_id, run)["runs"][-1]
         after = client.status()["driver"]
     from mpitof.capture.reader import load_sweep
     from mpitof.driver.models import Stats
@@ -181,9 +273,10 @@ def _poll(client: DaemonClient, job_id: int, run: dict[str, Any] | None) -> dict
 
 
 def _follow(
-    client: DaemonClient, job_id: int, on_disk: int, progress: Any, stop: Any
+    client: DaemonClient, job_id: int, on_disk: int, progress: Any, stop: Any, watch: EventWatch | None = None
 ) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """Poll the sweep until it ends, feeding the progress bar; cancel it on a signal."""
+    """Read the sweep at each of its events (or every :data:`POLL_S` without them) until
+    it ends, feeding the progress bar; cancel it on a signal."""
     shown = 0
     cancelled = False
     said: set[str] = set()
@@ -221,7 +314,10 @@ def _follow(
                         "mpitof queue --resume (Ctrl-C cancels)",
                         file=sys.stderr,
                     )
-        time.sleep(POLL_S)
+        if watch is None:
+            time.sleep(POLL_S)
+        else:
+            watch.wait()
 
 
 def _frame_seen(run: dict[str, Any], plan: list[int], on_disk: int, done: int) -> Any:
