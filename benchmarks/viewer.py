@@ -1,0 +1,196 @@
+"""The viewer's figures: frame delay from the daemon to the page, bytes per frame, and
+the sweep's wall time with and without a page attached.
+
+    python benchmarks/viewer.py [--url emulator://paper?seed=1&realtime=1] [--repeat 3] [--quick]
+
+Starts a capture daemon (solver off, so that only the capture is timed) and an
+``mpitof view`` front on it, and a headless Chromium (Debian's ``chromium``, driven
+by Playwright).  Then, ``--repeat`` times and interleaved, one 77-frame sweep with no
+page open and one with the page attached.  For the latter the page records, for
+every frame, ``Date.now()`` once it has drawn it minus the daemon's stamp taken when
+the frame reached the capture thread's progress callback (one clock: same machine),
+and the size of the event's data.  Printed:
+
+* **delay daemon -> page**, median and p95 over every frame of the attached sweeps;
+* **bytes per frame**: the event's ``data`` (JSON with the 8-bit amplitude and
+  phase images in base64), and the whole SSE event;
+* **sweep wall time** (the daemon's ``capture_time_s``), median of each kind, and
+  their ratio (goal: within 5 %).
+
+The emulated board runs in real time (``realtime=1``: a 47 ms exposure takes 47 ms,
+as on the camera), so the sweep's pace is the board's and not how much CPU the
+simulation gets on a shared machine.  ``--quick``: a 32 x 24 sensor and one repeat.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The sweep wall times with and without a page may differ by at most this share.
+GOAL = 0.05
+FREQUENCIES = "1:77"
+T_US = 47_000.0
+
+
+def _config(directory: Path, url: str) -> Path:
+    path = directory / "daemon.toml"
+    path.write_text(
+        "\n".join(
+            [
+                "[device]", f'url = "{url}"',
+                "[sweep]", f'frequencies = "{FREQUENCIES}"', f"integration_time_us = {T_US}",
+                "[solver]", "enabled = false",
+                "[daemon]", f'socket_directory = "{directory / "run"}"', f'lock_directory = "{directory / "lock"}"',
+                f'data_root = "{directory / "data"}"',
+            ]
+        )
+        + "\n"
+    )
+    return path
+
+
+def _wait_socket(path: Path, proc: subprocess.Popen, log: Path) -> None:
+    from mpitof.daemon.client import probe_socket
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"the daemon exited: {log.read_text()[-2000:]}")
+        if path.is_socket() and probe_socket(path) == "accepting":
+            return
+        time.sleep(0.05)
+    raise SystemExit("the daemon did not come up")
+
+
+def _sweep(client: Any) -> dict[str, Any]:
+    job = client.submit({"frequencies": FREQUENCIES, "integration_time_us": T_US, "solve": False})
+    while True:
+        info = client.sweep(job["id"])
+        if info["state"] in ("done", "cancelled", "failed", "interrupted"):
+            if info["state"] != "done":
+                raise SystemExit(f"sweep {job['id']} ended {info['state']}: {info.get('error')}")
+            return info["runs"][-1]
+        time.sleep(0.05)
+
+
+def measure(url: str, *, repeat: int = 3) -> dict[str, Any]:
+    """Run the interleaved sweeps and return the figures (see the module docstring)."""
+    from playwright.sync_api import sync_playwright
+
+    from mpitof.daemon.client import DaemonClient
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        raise SystemExit("no chromium on PATH: apt-get install chromium")
+    directory = Path(tempfile.mkdtemp(prefix="mpvb-", dir="/tmp"))
+    procs: list[subprocess.Popen] = []
+    try:
+        config = _config(directory, url)
+        log = directory / "daemon.log"
+        with log.open("ab") as err:
+            daemon = subprocess.Popen(
+                [sys.executable, "-m", "mpitof", "daemon", "--config", str(config)],
+                cwd=directory, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+            )
+        procs.append(daemon)
+        socket = directory / "run" / "mpitof.sock"
+        _wait_socket(socket, daemon, log)
+        front = subprocess.Popen(
+            [sys.executable, "-m", "mpitof", "view", "--socket", str(socket)],
+            cwd=directory, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )
+        procs.append(front)
+        assert front.stdout is not None
+        page_url = front.stdout.readline().split()[1]
+        without: list[float] = []
+        attached: list[float] = []
+        frames: list[dict[str, Any]] = []
+        with DaemonClient(socket, timeout_s=30) as client, sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
+            _sweep(client)  # warm-up: the camera is opened, the first file written
+            for _ in range(max(1, repeat)):
+                without.append(float(_sweep(client)["capture_time_s"]))
+                page = browser.new_page()
+                page.goto(page_url)
+                page.wait_for_function("document.getElementById('connection').textContent === 'live'")
+                run = _sweep(client)
+                page.wait_for_function(f"window.mpitofViewer.frames.length >= {run['frames_done']}", timeout=60_000)
+                attached.append(float(run["capture_time_s"]))
+                frames.extend(page.evaluate("window.mpitofViewer.frames"))
+                page.close()
+            browser.close()
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
+        shutil.rmtree(directory, ignore_errors=True)
+    delays = sorted(f["delay_ms"] for f in frames)
+    data_bytes = statistics.median(f["bytes"] for f in frames)
+    # The SSE framing around the data line: "id: N\nevent: frame\ndata: " and "\n\n".
+    event_bytes = data_bytes + len("id: 1000\nevent: frame\ndata: \n\n")
+    without_s, attached_s = statistics.median(without), statistics.median(attached)
+    return {
+        "url": url,
+        "frames": len(frames),
+        "delay_ms_median": statistics.median(delays),
+        "delay_ms_p95": delays[min(len(delays) - 1, round(0.95 * (len(delays) - 1)))],
+        "delay_ms_max": delays[-1],
+        "data_bytes": data_bytes,
+        "event_bytes": event_bytes,
+        "without_s": without_s,
+        "attached_s": attached_s,
+        "without_all": without,
+        "attached_all": attached,
+        "ratio": attached_s / without_s,
+    }
+
+
+def table(f: dict[str, Any]) -> list[str]:
+    """The figures of :func:`measure` as the lines of a table."""
+    verdict = "ok" if abs(f["ratio"] - 1.0) <= GOAL else "MISSED"
+    return [
+        f"viewer on {f['url']}: {len(f['attached_all'])} sweeps of 77 frames at {T_US / 1000:g} ms with a "
+        f"page attached, interleaved with as many without",
+        f"{'delay daemon -> page, ms':<34}{'median':>10}{'p95':>10}{'max':>10}",
+        f"{'':<34}{f['delay_ms_median']:>10.1f}{f['delay_ms_p95']:>10.1f}{f['delay_ms_max']:>10.1f}"
+        f"   over {f['frames']} frames",
+        f"{'bytes per frame':<34}{f['data_bytes']:>10,.0f} data{f['event_bytes']:>10,.0f} SSE event",
+        f"{'sweep wall time, s':<34}{'without':>10}{'attached':>10}{'ratio':>10}{'goal':>8}",
+        f"{'':<34}{f['without_s']:>10.3f}{f['attached_s']:>10.3f}{f['ratio']:>9.3f}x"
+        f"{'1 ± ' + format(GOAL, 'g'):>8}  {verdict}",
+        "  each: without " + ", ".join(f"{v:.3f}" for v in f["without_all"])
+        + "; attached " + ", ".join(f"{v:.3f}" for v in f["attached_all"]),
+    ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", default=None, help="device URL (default: the emulated board, whole sensor)")
+    parser.add_argument("--repeat", type=int, default=3, help="sweeps of each kind, interleaved (default 3)")
+    parser.add_argument("--quick", action="store_true", help="a 32x24 sensor and one repeat")
+    args = parser.parse_args()
+    url = args.url or (
+        "emulator://paper?width=32&height=24&seed=1&realtime=1" if args.quick else "emulator://paper?seed=1&realtime=1"
+    )
+    for line in table(measure(url, repeat=1 if args.quick else args.repeat)):
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
