@@ -5,7 +5,7 @@ the sweep's wall time with and without a page attached.
 
 Starts a capture daemon (solver off, so that only the capture is timed) and an
 ``mpitof view`` front on it, and a headless Chromium (Debian's ``chromium``, driven
-by Playwright).  Then, ``--repeat`` times and interleaved, one 77-frame sweep with no
+by Playwright).  Then, ``--repeat`` times and interleaved (A B B A ...), one 77-frame sweep with no
 page open and one with the page attached.  For the latter the page records, for
 every frame, ``Date.now()`` once it has drawn it minus the daemon's stamp taken when
 the frame reached the capture thread's progress callback (one clock: same machine),
@@ -71,6 +71,14 @@ def _wait_socket(path: Path, proc: subprocess.Popen, log: Path) -> None:
     raise SystemExit("the daemon did not come up")
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system, every thread) of process ``pid`` so far, seconds."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _sweep(client: Any) -> dict[str, Any]:
     job = client.submit({"frequencies": FREQUENCIES, "integration_time_us": T_US, "solve": False})
     while True:
@@ -113,16 +121,25 @@ def measure(url: str, *, repeat: int = 3) -> dict[str, Any]:
         page_url = front.stdout.readline().split()[1]
         without: list[float] = []
         attached: list[float] = []
+        cpu: dict[bool, list[float]] = {False: [], True: []}
         frames: list[dict[str, Any]] = []
         with DaemonClient(socket, timeout_s=30) as client, sync_playwright() as p:
             browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
             _sweep(client)  # warm-up: the camera is opened, the first file written
-            for _ in range(max(1, repeat)):
-                without.append(float(_sweep(client)["capture_time_s"]))
+            # A B B A ...: a drift of the machine's load over the run falls on both kinds alike.
+            order = [kind for i in range(max(1, repeat)) for kind in ((0, 1) if i % 2 == 0 else (1, 0))]
+            for with_page in order:
+                if not with_page:
+                    before = _cpu_s(daemon.pid)
+                    without.append(float(_sweep(client)["capture_time_s"]))
+                    cpu[False].append(_cpu_s(daemon.pid) - before)
+                    continue
                 page = browser.new_page()
                 page.goto(page_url)
                 page.wait_for_function("document.getElementById('connection').textContent === 'live'")
+                before = _cpu_s(daemon.pid)
                 run = _sweep(client)
+                cpu[True].append(_cpu_s(daemon.pid) - before)
                 page.wait_for_function(f"window.mpitofViewer.frames.length >= {run['frames_done']}", timeout=60_000)
                 attached.append(float(run["capture_time_s"]))
                 frames.extend(page.evaluate("window.mpitofViewer.frames"))
@@ -158,6 +175,8 @@ def measure(url: str, *, repeat: int = 3) -> dict[str, Any]:
         "without_all": without,
         "attached_all": attached,
         "ratio": attached_s / without_s,
+        "cpu_without_s": statistics.median(cpu[False]),
+        "cpu_attached_s": statistics.median(cpu[True]),
     }
 
 
@@ -176,19 +195,22 @@ def table(f: dict[str, Any]) -> list[str]:
         f"{'1 ± ' + format(GOAL, 'g'):>8}  {verdict}",
         "  each: without " + ", ".join(f"{v:.3f}" for v in f["without_all"])
         + "; attached " + ", ".join(f"{v:.3f}" for v in f["attached_all"]),
+        f"{'daemon CPU per sweep, s':<34}{f['cpu_without_s']:>10.3f}{f['cpu_attached_s']:>10.3f}"
+        f"{f['cpu_attached_s'] / f['cpu_without_s']:>9.3f}x  (the daemon's own cost of the stream; no goal)",
     ]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", default=None, help="device URL (default: the emulated board, whole sensor)")
-    parser.add_argument("--repeat", type=int, default=3, help="sweeps of each kind, interleaved (default 3)")
+    parser.add_argument("--repeat", type=int, default=None, help="sweeps of each kind, interleaved (default 3; --quick 1)")
     parser.add_argument("--quick", action="store_true", help="a 32x24 sensor and one repeat")
     args = parser.parse_args()
     url = args.url or (
         "emulator://paper?width=32&height=24&seed=1&realtime=1" if args.quick else "emulator://paper?seed=1&realtime=1"
     )
-    for line in table(measure(url, repeat=1 if args.quick else args.repeat)):
+    repeat = args.repeat if args.repeat is not None else (1 if args.quick else 3)
+    for line in table(measure(url, repeat=repeat)):
         print(line)
 
 

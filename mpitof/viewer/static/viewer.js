@@ -109,7 +109,12 @@ function showFrame(data, size) {
 function connect() {
   const source = new EventSource("/v1/events");
   source.addEventListener("open", () => { $("connection").textContent = "live"; $("connection").className = "badge ok"; });
-  source.addEventListener("error", () => { $("connection").textContent = "reconnecting"; $("connection").className = "badge bad"; });
+  source.addEventListener("error", () => {
+    $("connection").textContent = "reconnecting"; $("connection").className = "badge bad";
+    // The browser retries by itself after a dropped stream, but not after an error answer
+    // (the daemon was away): start again in a few seconds.
+    if (source.readyState === EventSource.CLOSED) setTimeout(connect, 3000);
+  });
   source.addEventListener("frame", (e) => {
     stats.events++; stats.bytes += e.data.length;
     showFrame(JSON.parse(e.data), e.data.length);
