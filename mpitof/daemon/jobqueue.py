@@ -351,6 +351,8 @@ class JobQueue:
     def journal_job(self, job: Job) -> int:
         """Queue the job's record for the journal; return the ticket to wait on."""
         with self._lock:
+            if self.events is not None:  # every state change is journaled, so told from here
+                self.events.publish("sweep", _job_event(job))
             try:
                 ticket = self._journal.append(job.record())
             except StorageError as exc:  # only before the journal's thread runs
@@ -358,8 +360,6 @@ class JobQueue:
                 return 0
             if self._journal.lines > 4 * len(self._jobs) + 1_000:
                 self.compact_journal()
-            if self.events is not None:
-                self.events.publish("sweep", _job_event(job, self.data_root))
             return ticket
 
     def journal_queue(self) -> int:
@@ -423,7 +423,7 @@ class JobQueue:
             del self._jobs[job_id]
 
 
-def _job_event(job: Job, data_root: Path) -> dict[str, Any]:
+def _job_event(job: Job) -> dict[str, Any]:
     """The ``sweep`` event of the event stream: the plan's state and its latest run's."""
     data: dict[str, Any] = {"id": job.id, "state": job.state, "label": job.label}
     if job.runs:
