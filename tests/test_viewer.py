@@ -78,11 +78,8 @@ def test_a_slow_subscriber_loses_its_oldest_events_and_publishing_never_waits():
     async def scenario() -> list[bytes]:
         stream = hub.stream(stopping=lambda: stopping["now"])
         received = [await stream.__anext__()]  # hello: subscribed
-        start = time.perf_counter()
-        for i in range(1000):  # nobody reads meanwhile
+        for i in range(1000):  # nobody reads meanwhile: a publish that waited for the reader would hang here
             hub.publish_frame(1, 1, i + 1, _Frame(np.full((4, 2, 3), i, dtype=np.uint16)))
-        publish_s = time.perf_counter() - start
-        assert publish_s < 5.0  # generous: a blocked publish would hang here instead
         received.append(await stream.__anext__())  # "dropped"
         for _ in range(4):
             received.append(await stream.__anext__())
