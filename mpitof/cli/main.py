@@ -30,7 +30,7 @@ from mpitof.cli import exitcodes
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMANDS = (
     "capture", "info", "inspect", "solve", "calibrate", "plot", "export", "demo", "emulate", "devices", "daemon",
-    "status", "queue",
+    "status", "queue", "view",
 )
 
 _EXIT_FOR = (
