@@ -135,10 +135,12 @@ def test_layer_maps_are_the_layers_of_assign_layers_with_their_own_ranges(files)
     for k, layer in enumerate(payload["layers"]):
         depth = decode(layer["depth"], shape)
         np.testing.assert_array_equal(np.isnan(depth), np.isnan(layers.depth[k]))  # "no path" kept apart
-        span = layer["depth"]["hi"] - layer["depth"]["lo"]
-        assert np.nanmax(np.abs(depth - layers.depth[k])) <= span / 65534
+        lo, hi = layer["depth"]["lo"], layer["depth"]["hi"]
+        # The colour range is the layer's own (robust percentiles): depths beyond it are drawn at its ends.
+        assert np.nanmax(np.abs(depth - np.clip(layers.depth[k], lo, hi))) <= (hi - lo) / 65534
         assert layer["depth"]["unit"] == "m" and layer["amplitude"]["unit"] == "counts"
-        assert layer["bounds_m"][0] >= layer["depth"]["lo"] and layer["bounds_m"][1] <= layer["depth"]["hi"]
+        assert lo < layers.centre_m[k] < hi
+        assert layer["bounds_m"] == [float(v) for v in layers.bounds_m[k]]
     hist = payload["histogram"]
     assert len(hist["edges_m"]) == len(hist["mixed"]) + 1 and len(hist["layers"]) == layers.count
     assert sum(hist["mixed"]) > 0.9 * 16 * 12

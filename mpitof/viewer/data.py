@@ -9,6 +9,9 @@ path's depth and ``depth_std``.
 
 Maps travel as base64 of little-endian uint16, row-major: value = lo + q / 65534 *
 (hi - lo) for q < 65535, and q = 65535 where the map has no value (no path).
+``[lo, hi]`` is the map's colour range (a layer's own, from robust percentiles):
+values beyond it are sent as its ends, as the colours draw them.  Exact values
+are the pixel inspector's (:func:`pixel_payload`).
 """
 
 from __future__ import annotations
