@@ -83,7 +83,7 @@ def test_serial_probe_finds_the_board_and_skips_a_silent_port(ptys):
     (board,) = found.devices
     assert board.kind == "serial" and board.port == served
     assert board.url == f"serial://{served}"
-    assert board.serial_number == "EMU-DISCOVER1" and board.firmware_version == "1.2.0"
+    assert board.serial_number == "EMU-DISCOVER1" and board.firmware_version == "1.3.0"
     assert "32x24" in board.description
     assert found.skipped == [(silent, f"no answer to IDENTIFY within {TIMEOUT_S:g} s")]
 

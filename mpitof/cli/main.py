@@ -29,8 +29,8 @@ from mpitof.cli import exitcodes
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMANDS = (
-    "capture", "info", "inspect", "solve", "calibrate", "plot", "demo", "emulate", "devices", "daemon", "status", "queue",
-    "view",
+    "capture", "info", "inspect", "solve", "calibrate", "plot", "export", "demo", "emulate", "devices", "daemon",
+    "status", "queue", "view",
 )
 
 _EXIT_FOR = (

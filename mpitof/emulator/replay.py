@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from mpitof import constants
+from mpitof.driver.lens import Lens
 from mpitof.emulator.board import Board
 from mpitof.emulator.clock import Clock, RealTimeClock, SimulatedClock
 from mpitof.emulator.core import BoardCore, Refusal
@@ -235,6 +236,9 @@ class ReplaySensor:
         self.recording = recording
         self.width = recording.width
         self.height = recording.height
+        #: The recorded board's lens (its ``@device`` lens, protocol 1.3), which a 1.3
+        #: replay board reports in its lens registers; None: the default for the size.
+        self.lens = _recorded_lens(recording.device)
         self._slots: OrderedDict[tuple[int, int], int] = OrderedDict()
 
     def assign(self, exposure: Exposure, slot: int) -> None:
@@ -437,6 +441,14 @@ def make_replay_board(path: str | Path, options: dict[str, str] | None = None, *
         emulator=recording.emulator,
         core=functools.partial(ReplayCore, recording=recording),
     )
+
+
+def _recorded_lens(device: object) -> Lens | None:
+    lens = device.get("lens") if isinstance(device, dict) else None
+    try:
+        return Lens.model_validate(lens) if isinstance(lens, dict) else None
+    except ValueError:  # a damaged record: the board then reports the default lens
+        return None
 
 
 def _firmware(text: object) -> tuple[int, int, int]:
