@@ -6,7 +6,8 @@ The base install (driver, emulator, HDF5 store, solver, CLI) needs none of them:
 - ``[plot]``: matplotlib, for ``mpitof plot`` and the figures of ``mpitof demo``;
 - ``[daemon]``: fastapi, uvicorn, httpx and prometheus_client, for ``mpitof daemon``
   and its clients (``mpitof status``, ``mpitof queue``, ``mpitof capture`` through a
-  running daemon).
+  running daemon);
+- ``[bluesky]``: ophyd-async, bluesky and event-model, for :mod:`mpitof.bluesky`.
 
 A module that needs an extra imports it inside :func:`needs`, which turns the
 ``ModuleNotFoundError`` of one of that extra's modules into :class:`MissingExtra`::
@@ -32,6 +33,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "plot": ("matplotlib",),
     "daemon": ("fastapi", "starlette", "uvicorn", "httpx", "prometheus_client"),
     "cluster": ("dask", "distributed"),
+    "bluesky": ("ophyd_async", "bluesky", "event_model"),
 }
 
 

@@ -174,6 +174,8 @@ class DeviceOwner:
                 max_frequency_index=info.get("max_frequency_index"),
                 min_integration_time_us=info.get("min_integration_time_us"),
                 max_integration_time_us=info.get("max_integration_time_us"),
+                width=info.get("width"),
+                height=info.get("height"),
                 error=self.error,
                 reopens=self.counters.device_reopens,
             )

@@ -312,6 +312,10 @@ class DeviceStatus(_Model):
     """The board's shortest integration time."""
     max_integration_time_us: float | None = None
     """The board's longest integration time."""
+    width: int | None = None
+    """The board's frame width, pixels."""
+    height: int | None = None
+    """The board's frame height, pixels."""
     error: str | None = None
     """The last device error."""
     reopens: int = 0

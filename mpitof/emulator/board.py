@@ -245,6 +245,73 @@ class Board:
         :meth:`~mpitof.emulator.core.BoardCore.temperature_mc`)."""
         return self._core.temperature_mc()
 
+    # -- the scene (the emulator's stand-in for moving things in front of the camera) ---
+
+    def scene_parameter(self, name: str) -> Any:
+        """The current value of a scene parameter: a name from the scene's
+        ``[parameters]`` table (``sheet_distance_m``) or a dotted path
+        (``layers.0.depth_m``, ``ambient``).
+
+        Raises
+        ------
+        ConfigError
+            If the sensor has no scene, or the scene has no such parameter.
+        """
+        from mpitof.errors import ConfigError
+
+        scene = self._scene()
+        value: Any = scene
+        for part in scene.parameters.get(name, name).split("."):
+            try:
+                value = value[int(part)] if part.isdigit() else getattr(value, part)
+            except (AttributeError, IndexError, TypeError):
+                parameters = ", ".join(sorted(scene.parameters)) or "(none)"
+                raise ConfigError(
+                    f"scene {scene.name!r} has no parameter {name!r}; its parameters: {parameters}, "
+                    "or a dotted path such as layers.0.depth_m"
+                ) from None
+        return value
+
+    def set_scene_parameter(self, name: str, value: float | int | str) -> Any:
+        """Change one scene parameter on the running board, as a URL override would
+        at start-up: the next exposure sees the new value.
+
+        Parameters
+        ----------
+        name : str
+            A scene parameter or dotted path (as :meth:`scene_parameter` takes).
+        value : float, int or str
+            The new value; converted and range-checked like the scene file's own.
+
+        Returns
+        -------
+        The value now in the scene (as :meth:`scene_parameter` reads it).
+
+        Raises
+        ------
+        ConfigError
+            If the name is unknown or the value is out of range (one line each).
+        """
+        from mpitof.emulator.scene import Scene
+
+        text = repr(float(value)) if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+        with self._lock:
+            scene = self._scene()
+            self.scene_parameter(name)  # names an existing parameter
+            changed = Scene.from_dict(
+                scene.model_dump(mode="json"), source="live scene", overrides={name: text}
+            )
+            self.sensor.set_scene(changed)  # type: ignore[attr-defined]
+        return self.scene_parameter(name)
+
+    def _scene(self) -> Any:
+        from mpitof.errors import ConfigError
+
+        scene = getattr(self.sensor, "scene", None)
+        if scene is None or not hasattr(self.sensor, "set_scene"):
+            raise ConfigError("this emulated board's sensor has no scene to change")
+        return scene
+
     # -- power-on --------------------------------------------------------------------
 
     def _power_on(self, *, keep_output: bool) -> None:

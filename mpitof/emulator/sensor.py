@@ -160,6 +160,31 @@ class SensorModel:
         self.depth_m = self._returns.depth_m
         self.velocity_m_s = self._returns.velocity_m_s
 
+    def set_scene(self, scene: Scene) -> None:
+        """Replace the scene the sensor sees, live: the next exposure renders it.
+
+        The board's parts (response, waveform, fixed pattern, ADC) and the
+        photometric settings stay as they are; only the layers and the ambient light
+        change.  :meth:`mpitof.emulator.board.Board.set_scene_parameter` changes one
+        parameter this way.
+
+        Raises
+        ------
+        SettingError
+            If the new scene's frame size differs from the sensor's.
+        """
+        if (scene.width, scene.height) != (self.width, self.height):
+            raise SettingError(
+                f"the new scene is {scene.width}x{scene.height} pixels, the sensor {self.width}x{self.height}; "
+                "a live scene change keeps the frame size"
+            )
+        returns = SceneReturns.of(scene)
+        self.scene = scene
+        self._returns = returns
+        self._windows = {}
+        self.depth_m = returns.depth_m
+        self.velocity_m_s = returns.velocity_m_s
+
     # -- public API ----------------------------------------------------------------
 
     def render(
