@@ -105,6 +105,8 @@ class SweepController(DetectorAcquireLogic):
         self.stop_event = threading.Event()
         self.task: asyncio.Task[None] | None = None
         self._sweeps = 1
+        #: Frames captured by this detector's sweeps so far (updated by the capture thread).
+        self.frames_captured = 0
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpitof-sweep")
         self.sweeps_written, self._set_written = soft_signal_r_and_setter(int, 0)
 
@@ -133,10 +135,14 @@ class SweepController(DetectorAcquireLogic):
         loop = asyncio.get_running_loop()
         set_progress = self.detector._set_frames_done
 
+        base = self.frames_captured
+
         def progress(done: int, total: int) -> None:
+            self.frames_captured = base + done
             loop.call_soon_threadsafe(set_progress, done)
 
         for _ in range(sweeps):
+            base = self.frames_captured
             outcome = await self._run(self.backend.capture, settings, self.stop_event, progress)
             self.outcomes.append(outcome)
             self.detector._update_readback(outcome.readback)
@@ -402,6 +408,10 @@ class TofDetector(StandardDetector):
             await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
             if task is not None and task.done() and not task.cancelled() and task.exception() is not None:
                 following.cancel()
+                if self.controller.stop_event.is_set() and isinstance(task.exception(), CaptureInterrupted):
+                    # Stopped on purpose (the RunEngine paused, aborted or stopped the plan):
+                    # the file is kept, aborted; a resumed plan takes the sweep again.
+                    return
                 raise task.exception()  # type: ignore[misc]
             if following.done():
                 done, following = following, None
