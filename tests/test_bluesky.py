@@ -77,7 +77,19 @@ def calibration(tmp_path_factory) -> Path:
     return path
 
 
+#: Back ends the tests opened, closed after each test (their camera or socket).
+_OPENED: list[Any] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_backends():
+    yield
+    while _OPENED:
+        _OPENED.pop().close()
+
+
 def detector(engine, backend, **settings: Any) -> TofDetector:
+    _OPENED.append(backend)
     with init_devices():
         tof = TofDetector(backend, SweepSettings(**{**PLAN, **settings}))
     tof.timeout_margin_s = 60.0
@@ -144,6 +156,7 @@ def test_count_takes_three_sweeps_whose_documents_point_at_the_files(engine, tmp
     assert np.isfinite(readings).all()  # uncalibrated: the board's delay is in it (the scan test calibrates)
 
 
+@pytest.mark.slow  # a multi-second scenario: calibration and five sweeps
 def test_scan_of_the_sheet_is_followed_by_the_first_layer_within_a_centimetre(engine, tmp_path, calibration):
     RE, documents = engine
     documents.clear()
@@ -206,6 +219,7 @@ def _when(predicate, then) -> threading.Thread:
 REALTIME = f"emulator://small-sheet?{SMALL}&seed=1&realtime=1"
 
 
+@pytest.mark.slow  # a real-time board; the abort test runs the same stop path
 def test_pause_mid_sweep_keeps_the_file_and_resume_finishes_the_count(engine, tmp_path):
     RE, documents = engine
     documents.clear()
@@ -261,6 +275,7 @@ def daemon(tmp_path_factory):
         shutil.rmtree(directory, ignore_errors=True)
 
 
+@pytest.mark.slow  # a daemon process; the count test runs the detector's path
 def test_count_through_the_daemon(engine, daemon):
     RE, documents = engine
     documents.clear()
@@ -282,6 +297,7 @@ def test_count_through_the_daemon(engine, daemon):
     assert len({arrays[seq]["_path"] for seq in (1, 2, 3)}) == 3
 
 
+@pytest.mark.slow  # a daemon process; the direct refusal test runs the same check
 def test_the_daemon_refuses_at_staging_what_its_board_refuses(engine, daemon):
     RE, _ = engine
     tof = detector(engine, DaemonBackend(daemon.socket), integration_time_us=5e6)
@@ -295,6 +311,7 @@ def test_the_motor_refuses_a_value_the_scene_refuses_and_a_device_without_a_scen
     from mpitof.errors import ConfigError
 
     backend = DirectBackend(SCENE, tmp_path)
+    _OPENED.append(backend)
     with pytest.raises(ConfigError, match="has no parameter 'nope'; its parameters: sheet_distance_m, wall_distance_m"):
         backend.board.scene_parameter("nope")
     with pytest.raises(ConfigError, match="Input should be greater than 0"):
