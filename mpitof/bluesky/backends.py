@@ -8,7 +8,7 @@ worker thread of its own):
   board's one-line reason;
 - :meth:`~SweepBackend.capture`: one sweep into one new HDF5 file, decomposed once
   complete, until it ends or ``stop`` is set (the file is then kept, ``aborted``);
-- :meth:`~SweepBackend.readback`: what the board last reported (temperature,
+- and with the sweep's :class:`SweepOutcome`, what the board read back (temperature,
   frequencies, integration time) and the driver's counters.
 """
 
@@ -90,12 +90,19 @@ class SweepOutcome:
         Whether ``/entry/decomposition`` is in the file.
     readback : dict
         :meth:`SweepBackend.readback` right after the sweep.
+    shapes : dict of str to tuple
+        The shape of each array of :data:`ARRAYS` in the file, by its short name.
+    first_layer_depth_m : float
+        The median depth of the nearest layer across pixels
+        (:func:`mpitof.solver.layers.assign_layers`), NaN when unsolved.
     """
 
     path: Path
     status: str
     solved: bool
     readback: dict[str, Any]
+    shapes: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
+    first_layer_depth_m: float = float("nan")
 
 
 Progress = Callable[[int, int], None]
@@ -110,36 +117,57 @@ class SweepBackend(Protocol):
 
     def capture(self, settings: SweepSettings, stop: threading.Event, progress: Progress) -> SweepOutcome: ...
 
-    def readback(self) -> dict[str, Any]: ...
-
     def close(self) -> None: ...
 
 
-def file_readback(path: Path) -> dict[str, Any]:
-    """Temperature, read-back frequencies and integration time of a sweep file's
-    captured frames (NaN where none was captured)."""
+#: The arrays of a sweep file the documents point at: short name, dataset, dtype, units.
+ARRAYS = (
+    ("raw", "/entry/sweep/raw", "<u2", "counts"),
+    ("depth", "/entry/decomposition/depth", "<f4", "m"),
+    ("amplitude", "/entry/decomposition/amplitude", "<f4", "counts"),
+    ("count", "/entry/decomposition/count", "|u1", ""),
+    ("depth_std", "/entry/decomposition/depth_std", "<f4", "m"),
+)
+
+
+def read_outcome(path: Path, counters: dict[str, int]) -> SweepOutcome:
+    """What the detector reports of a sweep file, read in one opening: its status,
+    the read-back values of its last captured frame, its arrays' shapes and, once
+    solved, the first layer's depth."""
+    from mpitof.solver.layers import assign_layers
+
     try:
         with h5py.File(path, "r") as h5:
+            status = h5["entry"].attrs.get("status", "")
             sweep = h5["entry/sweep"]
-            captured = np.asarray(sweep["captured"][()], dtype=bool)
-            frequency = np.asarray(sweep["frequency_hz"][()], dtype=np.float64)
-            integration = np.asarray(sweep["integration_time_us"][()], dtype=np.float64)
-            temperature = np.asarray(sweep["temperature_c"][()], dtype=np.float64)
+            captured = np.flatnonzero(np.asarray(sweep["captured"][()], dtype=bool))
+            last = int(captured[-1]) if captured.size else None
+
+            def at_last(name: str) -> float:
+                return float(sweep[name][last]) if last is not None else float("nan")
+
+            readback = {
+                "frequency_hz": np.asarray(sweep["frequency_hz"][()], dtype=np.float64),
+                "integration_time_us": at_last("integration_time_us"),
+                "temperature_c": at_last("temperature_c"),
+                **counters,
+            }
+            shapes = {name: tuple(int(n) for n in h5[dataset].shape) for name, dataset, _, _ in ARRAYS if dataset in h5}
+            solved = "entry/decomposition" in h5
+            depth = float("nan")
+            if solved:
+                group = h5["entry/decomposition"]
+                layers = assign_layers(group["depth"][()], group["amplitude"][()], group["depth_std"][()])
+                depth = float(layers.centre_m[0]) if layers.count else float("nan")
     except (OSError, KeyError) as exc:
-        raise StorageError(f"{path}: cannot read the sweep's read-back values: {exc}") from None
-    last = int(np.flatnonzero(captured)[-1]) if captured.any() else None
-    return {
-        "frequency_hz": frequency,
-        "integration_time_us": float(integration[last]) if last is not None else float("nan"),
-        "temperature_c": float(temperature[last]) if last is not None else float("nan"),
-    }
+        raise StorageError(f"{path}: cannot read the sweep file back: {exc}") from None
+    status = status.decode() if isinstance(status, bytes) else str(status)
+    return SweepOutcome(Path(path), status, solved, readback, shapes, depth)
 
 
-def file_status(path: Path) -> tuple[str, bool]:
-    """``/entry@status`` of a sweep file and whether it holds a decomposition."""
+def _solved(path: Path) -> bool:
     with h5py.File(path, "r") as h5:
-        status = h5["entry"].attrs.get("status", "")
-        return (status.decode() if isinstance(status, bytes) else str(status)), "entry/decomposition" in h5
+        return "entry/decomposition" in h5
 
 
 class DirectBackend:
@@ -161,7 +189,6 @@ class DirectBackend:
         self.directory = Path(directory)
         self.prefix = prefix
         self.camera: Any = None
-        self._last: dict[str, Any] = {}
         self._calibration: tuple[Path, Any] | None = None
 
     def connect(self) -> None:
@@ -264,23 +291,15 @@ class DirectBackend:
             self.camera.sweep(indices, "auto", path=path, stop=stop, progress=report)
         else:
             run_sweep(self.camera, indices, settings.integration_time_us, path=path, stop=stop, progress=report)
-        status, solved = file_status(path)
-        if settings.solve and not solved:
+        if settings.solve and not (settings.adaptive is not None and _solved(path)):
             decompose_file(
                 path, max_components=settings.max_components, method=settings.method, calibration=calibration
             )
-            solved = True
-        return SweepOutcome(path, status, solved, self.readback(path))
+        return read_outcome(path, self._counters())
 
-    def readback(self, path: Path | None = None) -> dict[str, Any]:
-        """The last sweep's read-back values (from its file) and the driver's counters."""
-        if path is not None:
-            self._last = file_readback(path)
-        out = dict(self._last)
-        if self.camera is not None:
-            stats = self.camera.stats
-            out.update({name: int(getattr(stats, name)) for name in COUNTERS})
-        return out
+    def _counters(self) -> dict[str, int]:
+        stats = self.camera.stats
+        return {name: int(getattr(stats, name)) for name in COUNTERS}
 
     def _load_calibration(self, path: Path | None) -> Any:
         if path is None:
@@ -331,8 +350,6 @@ class DaemonBackend:
         self.poll_s = poll_s
         self.timeout_s = timeout_s
         self.client: Any = None
-        self._last: dict[str, Any] = {}
-        self._driver: dict[str, Any] = {}
 
     def connect(self) -> None:
         """Open the client and check that the daemon answers."""
@@ -372,7 +389,6 @@ class DaemonBackend:
         check_plan(limits, indices, settings.integration_time_us or limits.min_integration_time_us)
         width = int(device.get("width") or 0)
         height = int(device.get("height") or 0)
-        self._driver = dict(status.get("driver") or {})
         return SweepShape(len(indices), 4, height, width, settings.max_components)
 
     def capture(self, settings: SweepSettings, stop: threading.Event, progress: Progress) -> SweepOutcome:
@@ -426,15 +442,9 @@ class DaemonBackend:
             raise DaemonError(f"daemon sweep {sweep_id} {info['state']}: {info.get('error') or run.get('error')}")
         if run["solve"]["state"] == "failed":
             raise DaemonError(f"daemon sweep {sweep_id}: the decomposition failed: {run['solve'].get('error')}")
-        self._last = file_readback(path)
-        self._driver = dict(self.client.status().get("driver") or {})
-        status, solved = file_status(path)
-        return SweepOutcome(path, status, solved, self.readback())
-
-    def readback(self) -> dict[str, Any]:
-        """The last sweep's read-back values (from its file) and the daemon's driver
-        counters, summed over its camera sessions (``mpitof status``)."""
-        return {**self._last, **{name: int(self._driver.get(name, 0)) for name in COUNTERS}}
+        # The driver's counters are the daemon's, summed over its camera sessions (mpitof status).
+        driver = dict(self.client.status().get("driver") or {})
+        return read_outcome(path, {name: int(driver.get(name, 0)) for name in COUNTERS})
 
 
 def _indices(spec: str, top: int) -> list[int]:

@@ -46,17 +46,8 @@ from ophyd_async.core import (
     soft_signal_rw,
 )
 
-from mpitof.bluesky.backends import COUNTERS, SweepBackend, SweepOutcome, SweepSettings, SweepShape
+from mpitof.bluesky.backends import ARRAYS, COUNTERS, SweepBackend, SweepOutcome, SweepSettings, SweepShape
 from mpitof.errors import CaptureInterrupted
-
-#: The arrays of a sweep file the documents point at: data key suffix, dataset, dtype, units.
-ARRAYS = (
-    ("raw", "/entry/sweep/raw", "<u2", "counts"),
-    ("depth", "/entry/decomposition/depth", "<f4", "m"),
-    ("amplitude", "/entry/decomposition/amplitude", "<f4", "counts"),
-    ("count", "/entry/decomposition/count", "|u1", ""),
-    ("depth_std", "/entry/decomposition/depth_std", "<f4", "m"),
-)
 
 #: Seconds a sweep may take beyond its frames' exposure before a trigger times out.
 SWEEP_MARGIN_S = 600.0
@@ -201,7 +192,7 @@ class SweepFiles(StreamableDataProvider):
         outcomes = self.controller.outcomes[self.last_emitted : collections_written]
         self.last_emitted = max(self.last_emitted, collections_written)
         for outcome in outcomes:
-            shapes = _file_shapes(outcome.path)
+            shapes = outcome.shapes
             for suffix, dataset, _dtype, _units in ARRAYS:
                 if suffix != "raw" and not outcome.solved:
                     continue
@@ -238,9 +229,8 @@ class _LayerProvider(ReadableDataProvider):
     async def make_readings(self) -> dict[str, Reading]:
         import time
 
-        value = float("nan")
-        if self.controller.outcomes and self.controller.outcomes[-1].solved:
-            value = await asyncio.to_thread(first_layer_depth, self.controller.outcomes[-1].path)
+        outcomes = self.controller.outcomes
+        value = outcomes[-1].first_layer_depth_m if outcomes else float("nan")
         return {self.key: {"value": value, "timestamp": time.time()}}
 
 
@@ -275,17 +265,10 @@ def first_layer_depth(path: str | Path) -> float:
     return float(layers.centre_m[0]) if layers.count else float("nan")
 
 
-def _file_shapes(path: Path) -> dict[str, tuple[int, ...]]:
-    import h5py
-
-    with h5py.File(path, "r") as h5:
-        return {suffix: tuple(int(n) for n in h5[dataset].shape) for suffix, dataset, _, _ in ARRAYS if dataset in h5}
-
-
 def _shapes(controller: SweepController) -> dict[str, tuple[int, ...]]:
     """The arrays' shapes: the last sweep's file when there is one, else the plan's."""
     if controller.outcomes:
-        shapes = _file_shapes(controller.outcomes[-1].path)
+        shapes = controller.outcomes[-1].shapes
         if len(shapes) == len(ARRAYS) or not controller.detector.solve:
             return shapes
     shape = controller.shape
