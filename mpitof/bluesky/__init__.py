@@ -5,12 +5,15 @@ motor for the emulated scene (``pip install 'mpitof[bluesky]'``; ``docs/bluesky.
 
     from bluesky import RunEngine
     import bluesky.plans as bp
+    from ophyd_async.core import init_devices
     from mpitof.bluesky import DirectBackend, SceneMotor, SweepSettings, TofDetector
 
-    backend = DirectBackend("emulator://small-sheet?width=32&height=24", "captures/")
-    tof = TofDetector(backend, SweepSettings(frequencies="8:72:8", integration_time_us=2000, max_components=2))
-    sheet = SceneMotor(backend, "sheet_distance_m")
     RE = RunEngine()
+    backend = DirectBackend("emulator://small-sheet?width=32&height=24", "captures/")
+    settings = SweepSettings(frequencies="8,16,24,32,40,48,56,64,72", integration_time_us=2000, max_components=2)
+    with init_devices():
+        tof = TofDetector(backend, settings)
+        sheet = SceneMotor(backend, "sheet_distance_m")
     RE(bp.scan([tof], sheet, 0.3, 1.3, 5))
 
 Each trigger is one sweep, one HDF5 file; the documents point at its arrays

@@ -1,0 +1,105 @@
+"""The cost of Bluesky: ``bp.count([tof], num=3)`` against three direct sweeps.
+
+    python benchmarks/bluesky.py [--quick] [--repeat 5]
+
+For each case, in one run and interleaved, the same camera settings are timed two
+ways, each sweep written to its own HDF5 file and decomposed (K = 2):
+
+* **direct:** ``run_sweep`` then ``decompose_file``, three times, on a camera
+  opened beforehand;
+* **bluesky:** ``RE(bp.count([tof], num=3))`` with :class:`mpitof.bluesky.TofDetector`
+  on the direct back end: staging, the documents (StreamResource and StreamDatum of
+  five arrays per sweep, validated by event-model's composers), the read-back and
+  the first-layer reading included.
+
+The cases: the small frames the tests use (32 x 24, 9 frequencies, a simulated
+clock: a sweep is ~0.1 s of computation, the worst case for a fixed per-event
+cost) and the whole 160 x 120 sensor with 19 frequencies.  The figure is the
+ratio of the medians over ``--repeat`` rounds.  Goal: at most 1.05.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+# This script is named like the package it measures: run as a script, its own
+# directory comes first on sys.path and would shadow the bluesky package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+GOAL = 1.05
+SMALL = ("32 x 24, 9 freq.", "emulator://small-sheet?width=32&height=24&model=ideal&seed=1", "8,16,24,32,40,48,56,64,72")
+FULL = ("160 x 120, 19 freq.", "emulator://small-sheet?model=ideal&seed=1", ",".join(str(n) for n in range(4, 77, 4)))
+T_US = 2000.0
+
+
+def _direct(camera: Any, indices: list[int], directory: Path, tag: str) -> float:
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.capture.sweep import run_sweep
+
+    start = time.perf_counter()
+    for i in range(3):
+        path = directory / f"direct-{tag}-{i}.h5"
+        run_sweep(camera, indices, T_US, path=path)
+        decompose_file(path, max_components=2)
+    return time.perf_counter() - start
+
+
+def measure(case: tuple[str, str, str], repeat: int, directory: Path) -> dict[str, Any]:
+    """Median wall times of three direct sweeps and of ``bp.count([tof], num=3)``."""
+    import bluesky.plans as bp
+    from bluesky import RunEngine
+    from ophyd_async.core import init_devices
+
+    import mpitof
+    from mpitof.bluesky import DirectBackend, SweepSettings, TofDetector
+    from mpitof.config import parse_frequencies
+
+    label, url, spec = case
+    indices = parse_frequencies(spec, max_index=77)
+    frequencies = ",".join(str(n) for n in indices)
+    RE = RunEngine(call_returns_result=True)
+    backend = DirectBackend(url, directory / f"bluesky-{len(indices)}")
+    with init_devices():
+        tof = TofDetector(backend, SweepSettings(frequencies=frequencies, integration_time_us=T_US, max_components=2))
+    camera = mpitof.open_camera(url)
+    try:
+        RE(bp.count([tof], num=1))  # warm both paths: imports, first solve
+        _direct(camera, indices, directory, "warm")
+        direct, blue = [], []
+        for r in range(repeat):
+            direct.append(_direct(camera, indices, directory, f"{len(indices)}-{r}"))
+            start = time.perf_counter()
+            result = RE(bp.count([tof], num=3))
+            blue.append(time.perf_counter() - start)
+            assert result.exit_status == "success"
+    finally:
+        camera.close()
+        backend.close()
+    d, b = statistics.median(direct), statistics.median(blue)
+    return {"case": label, "direct_s": d, "bluesky_s": b, "ratio": b / d}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="the small case only, 3 rounds")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds per case (default 5)")
+    args = parser.parse_args()
+    cases = [SMALL] if args.quick else [SMALL, FULL]
+    repeat = 3 if args.quick else args.repeat
+    with tempfile.TemporaryDirectory(prefix="mpitof-bluesky-bench-") as tmp:
+        rows = [measure(case, repeat, Path(tmp)) for case in cases]
+    print(f"bp.count([tof], num=3) against three direct sweeps (median of {repeat}; goal <= {GOAL:.2f})")
+    print(f"{'case':<22}{'direct [s]':>12}{'bluesky [s]':>13}{'ratio':>8}  goal")
+    for row in rows:
+        ok = "met" if row["ratio"] <= GOAL else "missed"
+        print(f"{row['case']:<22}{row['direct_s']:>12.3f}{row['bluesky_s']:>13.3f}{row['ratio']:>8.3f}  {ok}")
+
+
+if __name__ == "__main__":
+    main()
