@@ -364,13 +364,25 @@ class TofDetector(StandardDetector):
             self._set_readback_time(float(values["integration_time_us"]))
         self.counters.update(values)
 
+    async def _sweep_timeout_s(self) -> float:
+        settings = await self.settings()
+        frames = len(_frequency_list(settings.frequencies))
+        return frames * (settings.integration_time_us or 1e6) * 1e-6 + self.timeout_margin_s
+
+    @AsyncStatus.wrap
+    async def stage(self) -> None:
+        """As :meth:`StandardDetector.stage` (which checks the plan against the board),
+        then prepared for one sweep per trigger, so that a step plan needs no prepare."""
+        await super().stage()
+        timeout = await self._sweep_timeout_s()
+        # Both timeouts given: TriggerInfo's own defaults need pydantic >= 2.10.
+        await self.prepare(TriggerInfo(exposure_timeout=timeout, collection_timeout=timeout))
+
     @AsyncStatus.wrap
     async def prepare(self, value: TriggerInfo) -> None:
         """As :meth:`StandardDetector.prepare`, with timeouts long enough for a sweep
-        (its frames' exposure plus :data:`SWEEP_MARGIN_S`) unless the plan gave longer."""
-        settings = await self.settings()
-        frames = len(_frequency_list(settings.frequencies))
-        need = frames * (settings.integration_time_us or 1e6) * 1e-6 + self.timeout_margin_s
+        (its frames' exposure plus ``timeout_margin_s``) unless the plan gave longer."""
+        need = await self._sweep_timeout_s()
         update = {
             key: need for key in ("exposure_timeout", "collection_timeout") if getattr(value, key) < need
         }
