@@ -226,7 +226,7 @@ class _LayerProvider(ReadableDataProvider):
     async def make_datakeys(self) -> dict[str, DataKey]:
         return {self.key: DataKey(source="mpitof:assign_layers", shape=[], dtype="number", units="m", precision=4)}
 
-    async def make_readings(self) -> dict[str, Reading]:
+    async def make_readings(self) -> dict[str, Reading[float]]:
         import time
 
         outcomes = self.controller.outcomes
