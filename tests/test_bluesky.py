@@ -317,6 +317,8 @@ def test_the_motor_refuses_a_value_the_scene_refuses_and_a_device_without_a_scen
     with pytest.raises(ConfigError, match="Input should be greater than 0"):
         backend.board.set_scene_parameter("sheet_distance_m", -1.0)
     assert backend.board.scene_parameter("sheet_distance_m") == pytest.approx(1.2)
+    assert backend.board.set_scene_parameter("sheet_distance_m", 0.7) == pytest.approx(0.7)
+    assert backend.board.sensor.depth_m[0] == pytest.approx(0.7)  # the scene the next exposure renders
     pty = DirectBackend(f"emulator+pty://small-sheet?{SMALL}", tmp_path)
     try:
         with pytest.raises(ConfigError, match="only an in-process emulator"):

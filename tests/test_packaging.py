@@ -269,13 +269,13 @@ def test_the_extras_of_pyproject_are_those_mpitof_extras_knows():
         # module is its own distribution.
         assert names == {canonicalize_name(m) for m in modules if m not in ("starlette", "distributed")}, extra
     assert {r.name for r in requirements("test") if r.name == "mpitof"} == {"mpitof"}
-    assert Requirement(optional["test"][0]).extras == {"plot", "daemon", "cluster"}
+    assert Requirement(optional["test"][0]).extras == {"plot", "daemon", "cluster", "bluesky"}
     base = {canonicalize_name(r.name) for r in requirements("base")}
     assert not base & {canonicalize_name(m) for m in OPTIONAL}
 
 
 def test_every_dependency_has_a_lower_bound():
-    for requirement in requirements("base", "plot", "daemon", "test"):
+    for requirement in requirements("base", "plot", "daemon", "bluesky", "test"):
         if requirement.name != "mpitof":
             assert any(spec.operator == ">=" for spec in requirement.specifier), requirement
 
@@ -285,7 +285,7 @@ def test_the_lower_bounds_file_is_up_to_date():
     text = (REPO / "constraints" / "lower-bounds.txt").read_text(encoding="utf-8")
     assert text == tool.render(tool.lower_bounds(PYPROJECT)), "run: python tools/lower_bounds.py"
     pins = dict(line.split("==") for line in text.splitlines() if "==" in line and not line.startswith("#"))
-    for requirement in requirements("base", "plot", "daemon", "test"):
+    for requirement in requirements("base", "plot", "daemon", "bluesky", "test"):
         if requirement.name == "mpitof":
             continue
         bound = next(spec.version for spec in requirement.specifier if spec.operator == ">=")
