@@ -325,3 +325,20 @@ def test_the_motor_refuses_a_value_the_scene_refuses_and_a_device_without_a_scen
             pty.board  # noqa: B018
     finally:
         pty.close()
+
+
+@pytest.mark.slow  # the count test runs the detector's path; this adds the adaptive capture
+def test_an_adaptive_sweep_per_trigger(engine, tmp_path):
+    from mpitof.capture.adaptive import AdaptiveSettings
+
+    RE, documents = engine
+    documents.clear()
+    tof = detector(engine, DirectBackend(SCENE, tmp_path), frequencies="1:77",
+                   adaptive=AdaptiveSettings(max_frames=8))
+    assert RE(bp.count([tof])).exit_status == "success"
+    (descriptor,) = documents.of("descriptor")
+    assert descriptor["data_keys"]["tof-raw"]["shape"] == [1, 77, 4, 24, 32]  # one slot per candidate
+    arrays = stream_arrays(documents)[1]
+    sweep = load_sweep(arrays["_path"])
+    assert sweep.metadata["mode"] == "adaptive" and len(sweep) <= 8
+    np.testing.assert_array_equal(arrays["tof-count"], sweep.decomposition["count"])
