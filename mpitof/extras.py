@@ -6,8 +6,13 @@ The base install (driver, emulator, HDF5 store, solver, CLI) needs none of them:
 - ``[plot]``: matplotlib, for ``mpitof plot`` and the figures of ``mpitof demo``;
 - ``[daemon]``: fastapi, uvicorn, httpx and prometheus_client, for ``mpitof daemon``
   and its clients (``mpitof status``, ``mpitof queue``, ``mpitof capture`` through a
+<<<<<<< HEAD
   running daemon).
 - ``[export]``: tifffile, for ``mpitof export --format tiff``.
+=======
+  running daemon);
+- ``[bluesky]``: ophyd-async, bluesky and event-model, for :mod:`mpitof.bluesky`.
+>>>>>>> i13-bluesky
 
 A module that needs an extra imports it inside :func:`needs`, which turns the
 ``ModuleNotFoundError`` of one of that extra's modules into :class:`MissingExtra`::
@@ -34,6 +39,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "daemon": ("fastapi", "starlette", "uvicorn", "httpx", "prometheus_client"),
     "cluster": ("dask", "distributed"),
     "export": ("tifffile",),
+    "bluesky": ("ophyd_async", "bluesky", "event_model"),
 }
 
 
