@@ -12,9 +12,10 @@ ways, each sweep written to its own HDF5 file and decomposed (K = 2):
   five arrays per sweep, validated by event-model's composers), the read-back and
   the first-layer reading included.
 
-The cases: the small frames the tests use (32 x 24, 9 frequencies, a simulated
-clock: a sweep is ~0.1 s of computation, the worst case for a fixed per-event
-cost) and the whole 160 x 120 sensor with 19 frequencies.  The figure is the
+The cases: the small frames the tests use (32 x 24, 9 frequencies, 2 ms on a
+simulated clock: a sweep is ~0.1 s of computation, the worst case for a fixed
+per-event cost); the same at the paper's 47 ms exposed in real time, as the camera
+does; and the whole 160 x 120 sensor with 19 frequencies.  The figure is the
 ratio of the best of ``--repeat`` rounds (the machine is shared and noisy; the
 ratio of the medians is printed beside it).  Goal: at most 1.05.
 """
@@ -34,19 +35,24 @@ from typing import Any
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 GOAL = 1.05
-SMALL = ("32 x 24, 9 freq.", "emulator://small-sheet?width=32&height=24&model=ideal&seed=1", "8,16,24,32,40,48,56,64,72")
-FULL = ("160 x 120, 19 freq.", "emulator://small-sheet?model=ideal&seed=1", ",".join(str(n) for n in range(4, 77, 4)))
-T_US = 2000.0
+#: (label, URL, frequencies, integration time in µs).
+SMALL = ("32 x 24, 9 freq.", "emulator://small-sheet?width=32&height=24&model=ideal&seed=1",
+         "8,16,24,32,40,48,56,64,72", 2000.0)
+#: The same at the paper's 47 ms, exposed in real time as on the camera.
+REAL_TIME = ("32 x 24, 9 freq., 47 ms", "emulator://small-sheet?width=32&height=24&model=ideal&seed=1&realtime=1",
+             "8,16,24,32,40,48,56,64,72", 47_000.0)
+FULL = ("160 x 120, 19 freq.", "emulator://small-sheet?model=ideal&seed=1",
+        ",".join(str(n) for n in range(4, 77, 4)), 2000.0)
 
 
-def _direct(camera: Any, indices: list[int], directory: Path, tag: str) -> float:
+def _direct(camera: Any, indices: list[int], t_us: float, directory: Path, tag: str) -> float:
     from mpitof.capture.decompose import decompose_file
     from mpitof.capture.sweep import run_sweep
 
     start = time.perf_counter()
     for i in range(3):
         path = directory / f"direct-{tag}-{i}.h5"
-        run_sweep(camera, indices, T_US, path=path)
+        run_sweep(camera, indices, t_us, path=path)
         decompose_file(path, max_components=2)
     return time.perf_counter() - start
 
@@ -61,20 +67,20 @@ def measure(case: tuple[str, str, str], repeat: int, directory: Path) -> dict[st
     from mpitof.bluesky import DirectBackend, SweepSettings, TofDetector
     from mpitof.config import parse_frequencies
 
-    label, url, spec = case
+    label, url, spec, t_us = case
     indices = parse_frequencies(spec, max_index=77)
     frequencies = ",".join(str(n) for n in indices)
     RE = RunEngine(call_returns_result=True)
-    backend = DirectBackend(url, directory / f"bluesky-{len(indices)}")
+    backend = DirectBackend(url, directory / f"bluesky-{len(indices)}-{t_us:g}")
     with init_devices():
-        tof = TofDetector(backend, SweepSettings(frequencies=frequencies, integration_time_us=T_US, max_components=2))
+        tof = TofDetector(backend, SweepSettings(frequencies=frequencies, integration_time_us=t_us, max_components=2))
     camera = mpitof.open_camera(url)
     try:
         RE(bp.count([tof], num=1))  # warm both paths: imports, first solve
-        _direct(camera, indices, directory, f"warm-{len(indices)}")
+        _direct(camera, indices, t_us, directory, f"warm-{len(indices)}-{t_us:g}")
         direct, blue = [], []
         for r in range(repeat):
-            direct.append(_direct(camera, indices, directory, f"{len(indices)}-{r}"))
+            direct.append(_direct(camera, indices, t_us, directory, f"{len(indices)}-{t_us:g}-{r}"))
             start = time.perf_counter()
             result = RE(bp.count([tof], num=3))
             blue.append(time.perf_counter() - start)
@@ -92,7 +98,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the small case only, 3 rounds")
     parser.add_argument("--repeat", type=int, default=5, help="rounds per case (default 5)")
     args = parser.parse_args()
-    cases = [SMALL] if args.quick else [SMALL, FULL]
+    cases = [SMALL] if args.quick else [SMALL, REAL_TIME, FULL]
     repeat = 3 if args.quick else args.repeat
     with tempfile.TemporaryDirectory(prefix="mpitof-bluesky-bench-") as tmp:
         rows = [measure(case, repeat, Path(tmp)) for case in cases]
