@@ -157,9 +157,77 @@ def test_pixel_data_has_the_fitted_model_over_the_measured_phasors(files):
         viewer_data.pixel_payload(files["solved"], 16, 0)
 
 
+def test_payloads_are_computed_once_per_version_of_the_file(files, tmp_path):
+    import os
+
+    from mpitof.capture.decompose import decompose_file
+
+    path = tmp_path / "again.h5"
+    shutil.copy2(files["solved"], path)
+    viewer_data.clear_cache()
+    first = viewer_data.layers_payload(path)
+    assert viewer_data.layers_payload(path) is first  # a second click: the cached payload, nothing read
+    assert viewer_data.pixel_payload(path, 3, 4)["paths"]
+    assert viewer_data.cached_files() == 1
+    # Re-solved with K = 1: the new decomposition is served, never the cached one.
+    stat = path.stat()
+    decompose_file(path, max_components=1)
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # even with the old modification time
+    again = viewer_data.layers_payload(path)
+    assert again is not first and again != first
+    assert len(viewer_data.pixel_payload(path, 3, 4)["paths"]) == 1
+    # Bounded: the least recently used files are forgotten.
+    for k in range(viewer_data.CACHE_SIZE + 1):
+        copy = tmp_path / f"copy{k}.h5"
+        shutil.copy2(files["solved"], copy)
+        viewer_data.layers_payload(copy)
+    assert viewer_data.cached_files() == viewer_data.CACHE_SIZE
+
+
 def test_an_unsolved_file_is_refused_naming_mpitof_solve(files):
     with pytest.raises(SolverError, match="run mpitof solve"):
         viewer_data.layers_payload(files["raw"])
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 16x12 paper scene on the realistic board, solved with a phase-step calibration."""
+    import mpitof
+    from mpitof.calibration import calibrate_phase_steps, save_calibration
+    from mpitof.calibration.capture import capture_calibration
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.capture.sweep import run_sweep
+
+    directory = tmp_path_factory.mktemp("viewer-calibrated")
+    small, indices, t_us = "width=16&height=12", list(range(1, 21)), 47_000.0
+    frames = capture_calibration(f"emulator://flat?distance_m=2&seed=3&{small}", indices, t_us, phase_steps=32)
+    cal, _ = calibrate_phase_steps(frames, 2.0)
+    save_calibration(cal, directory / "cal.h5")
+    with mpitof.open_camera(f"emulator://paper?seed=4&{small}") as camera:
+        run_sweep(camera, indices, t_us, path=directory / "paper.h5")
+    decompose_file(directory / "paper.h5", calibration=directory / "cal.h5")
+    return directory / "paper.h5"
+
+
+@pytest.mark.slow  # a phase-step calibration of the realistic board; the ideal model's line has a fast test above
+def test_the_model_line_of_a_calibrated_file_is_the_solvers_fit(calibrated):
+    ratios = [
+        (p := viewer_data.pixel_payload(calibrated, x, y))["model_residual"] / p["residual"]
+        for y in range(12) for x in range(16)
+    ]
+    # The line goes through the measured points as the solver's fit does: its residual.  (The
+    # solver's recorded residual is a little below the exact one of its answer on some pixels.)
+    assert abs(float(np.median(ratios)) - 1.0) < 1e-3 and 0.99 < min(ratios) and max(ratios) < 1.15
+    for x, y in [(2, 3), (12, 6)]:  # three paths on the left, two on the right
+        p = viewer_data.pixel_payload(calibrated, x, y)
+        assert p["model"].startswith("calibrated with cal.h5: harmonic atoms")
+        measured = np.array(p["magnitude"]) * np.exp(1j * np.array(p["phase_rad"]))
+        model = np.array(p["model_magnitude"]) * np.exp(1j * np.array(p["model_phase_rad"]))
+        # Ideal atoms at the recorded depths (the line before the calibration was used) miss by far more.
+        f = np.array(p["frequency_hz"])
+        ideal = sum(q["amplitude"] * np.exp(4j * math.pi * f * q["depth_m"] / 299_792_458.0) for q in p["paths"])
+        assert np.linalg.norm(measured - model) < 0.2 * np.linalg.norm(measured - ideal)
+    assert viewer_data.layers_payload(calibrated)["calibrated"] is True
 
 
 # --------------------------------------------------------------------------- the front
