@@ -190,6 +190,26 @@ def test_live_page_submits_a_sweep_shows_its_frames_and_decomposition(daemon, fr
     page.close()
 
 
+def test_the_page_opens_on_the_latest_decomposition(daemon, front, browser):
+    from test_daemon import wait_sweep
+
+    with daemon.client() as client:
+        done = [s for s in client.sweeps(limit=20)["sweeps"] if any(r["solve"]["state"] == "done" for r in s["runs"])]
+        if not done:  # run alone: decompose one
+            job = client.submit({"frequencies": "1:20", "integration_time_us": 10_000, "max_components": 2})
+            done = [wait_sweep(client, job["id"])]
+    latest = done[-1]
+    run = [r for r in latest["runs"] if r["solve"]["state"] == "done"][-1]
+    page = browser.new_page(viewport={"width": 1300, "height": 1400})
+    page.goto(front)
+    # No event and no click: the page shows the newest decomposed run by itself.
+    page.wait_for_function("window.mpitofViewer.decompositions >= 1", timeout=WAIT_MS)
+    assert page.inner_text("#dec-title").startswith(f"sweep {latest['id']} run {run['number']}:")
+    assert page.query_selector_all("#layers canvas.map")
+    assert "model:" in page.inner_text("#dec-info")
+    page.close()
+
+
 def test_requests_without_the_right_token_are_refused(front):
     base, token = front.split("/?token=")
     with httpx.Client(base_url=base) as http:

@@ -14,7 +14,7 @@ const PHASE = [[230, 60, 60], [230, 230, 60], [60, 200, 60], [60, 200, 230], [80
 const stats = { frames: [], decompositions: 0, events: 0, bytes: 0 };
 window.mpitofViewer = stats;
 
-const state = { mode: null, pixelUrl: null, width: 0, height: 0 };
+const state = { mode: null, pixelUrl: null, layersUrl: null, width: 0, height: 0 };
 
 function $(id) { return document.getElementById(id); }
 
@@ -146,12 +146,14 @@ function mapFigure(title, map, width, height, stops) {
 }
 
 async function loadDecomposition(layersUrl, pixelUrl, title) {
+  state.layersUrl = layersUrl;  // asked for: an older answer arriving later is not drawn
   const d = await api(layersUrl);
+  if (state.layersUrl !== layersUrl) return;
   state.pixelUrl = pixelUrl; state.width = d.width; state.height = d.height;
   $("dec-title").textContent = `${title}: ${d.file}`;
   $("dec-info").textContent =
     `${d.layers.length} layers, ${d.width}x${d.height} pixels, source ${d.source || "?"}, ` +
-    `${d.calibrated ? "calibrated" : "uncalibrated"}, ${d.start_time}`;
+    `${d.calibrated ? "calibrated" : "uncalibrated"}, ${d.start_time}; model: ${d.model}`;
   const box = $("layers"); box.innerHTML = "";
   d.layers.forEach((layer, k) => {
     const div = document.createElement("div"); div.className = "layer";
@@ -210,7 +212,9 @@ async function inspect(e) {
   const px = Math.floor(e.offsetX * canvas.width / canvas.clientWidth);
   const py = Math.floor(e.offsetY * canvas.height / canvas.clientHeight);
   const p = await api(`${state.pixelUrl}?x=${px}&y=${py}`);
-  $("pixel-info").textContent = `pixel (${p.x}, ${p.y}): ${p.paths.length} paths, ${p.frequency_hz.length} frequencies`;
+  const fit = p.residual === null ? "" : `, residual ${p.model_residual.toPrecision(3)} (solver ${p.residual.toPrecision(3)})`;
+  $("pixel-info").textContent =
+    `pixel (${p.x}, ${p.y}): ${p.paths.length} paths, ${p.frequency_hz.length} frequencies; ${p.model}${fit}`;
   plot($("plot-magnitude"), p.frequency_hz, p.magnitude, p.model_magnitude, "|z(f)| [counts]", null);
   plot($("plot-phase"), p.frequency_hz, p.phase_rad, p.model_phase_rad, "arg z(f) [rad]", [-Math.PI, Math.PI]);
   const list = $("pixel-paths"); list.innerHTML = "";
@@ -240,9 +244,28 @@ function plot(c, f, measured, model, label, range) {
 
 // ------------------------------------------------------------------ queue and controls
 
+// The newest decomposed run of a sweep listing (oldest first), or null.
+function latestSolved(sweeps) {
+  for (let i = sweeps.length - 1; i >= 0; i--) {
+    const runs = sweeps[i].runs;
+    for (let j = runs.length - 1; j >= 0; j--) {
+      if (runs[j].solve.state === "done") return { sweep: sweeps[i].id, run: runs[j].number };
+    }
+  }
+  return null;
+}
+
 async function refreshQueue() {
   if (state.mode !== "live") return;
   const [list, status] = await Promise.all([api("/v1/sweeps?limit=20"), api("/v1/status")]);
+  // On opening, the newest decomposition there is, unless one was shown meanwhile.
+  if (!state.layersUrl) {
+    const last = latestSolved(list.sweeps);
+    if (last) {
+      const base = `/v1/sweeps/${last.sweep}/runs/${last.run}`;
+      loadDecomposition(`${base}/layers`, `${base}/pixel`, `sweep ${last.sweep} run ${last.run}`).catch(() => {});
+    }
+  }
   const q = status.queue;
   $("queue-state").textContent = q.paused ? `paused (${q.pause_reason})` : `running, ${q.depth} waiting`;
   const body = $("queue").querySelector("tbody"); body.innerHTML = "";
