@@ -1,7 +1,7 @@
 """The viewer's figures: frame delay from the daemon to the page, bytes per frame, and
 the sweep's wall time with and without a page attached.
 
-    python benchmarks/viewer.py [--url emulator://paper?seed=1&realtime=1] [--repeat 3] [--quick]
+    python benchmarks/viewer.py [--url emulator://paper?seed=1&realtime=1] [--repeat 3] [--quick] [--clicks]
 
 Starts a capture daemon (solver off, so that only the capture is timed) and an
 ``mpitof view`` front on it, and a headless Chromium (Debian's ``chromium``, driven
@@ -20,6 +20,14 @@ and the size of the event's data.  Printed:
 The emulated board runs in real time (``realtime=1``: a 47 ms exposure takes 47 ms,
 as on the camera), so the sweep's pace is the board's and not how much CPU the
 simulation gets on a shared machine.  ``--quick``: a 32 x 24 sensor and one repeat.
+
+Then the cost of the decomposition view and the pixel inspector on one solved file
+(the whole sensor, 77 frequencies, K = 3; 32 x 24 with ``--quick``), in this
+process, as the daemon's and ``mpitof view FILE.h5``'s routes compute them (the
+payload and its JSON): the **first click** (the page opens: the layer payload,
+then one pixel, from a cold cache) against a **second click** (another pixel,
+and the layer payload again, as "Show" asks for it), median over ``--rounds``,
+and their ratio.  ``--clicks``: this part alone.
 """
 
 from __future__ import annotations
@@ -180,6 +188,65 @@ def measure(url: str, *, repeat: int = 3) -> dict[str, Any]:
     }
 
 
+def measure_clicks(url: str, *, rounds: int = 5) -> dict[str, Any]:
+    """Capture and solve one file, then time first and second clicks on it (module docstring)."""
+    import json
+
+    import mpitof
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.capture.sweep import run_sweep
+    from mpitof.viewer import data
+
+    directory = Path(tempfile.mkdtemp(prefix="mpvc-", dir="/tmp"))
+    try:
+        path = directory / "sweep.h5"
+        with mpitof.open_camera(url.replace("realtime=1", "realtime=0")) as camera:
+            run_sweep(camera, list(range(1, 78)), T_US, path=path)
+        decompose_file(path, max_components=3)
+        layers = data.layers_payload(path)
+        width, height = layers["width"], layers["height"]
+        pixels = [(int(width * (k + 1) / (2 * rounds + 2)), int(height * (k + 1) / (2 * rounds + 2)))
+                  for k in range(2 * rounds)]
+
+        def click(x: int, y: int, *, with_layers: bool) -> float:
+            start = time.perf_counter()
+            if with_layers:
+                json.dumps(data.layers_payload(path))
+            json.dumps(data.pixel_payload(path, x, y))
+            return time.perf_counter() - start
+
+        first, second_pixel, second_layers = [], [], []
+        for k in range(rounds):
+            data.clear_cache()
+            first.append(click(*pixels[2 * k], with_layers=True))
+            second_pixel.append(click(*pixels[2 * k + 1], with_layers=False))
+            start = time.perf_counter()
+            json.dumps(data.layers_payload(path))
+            second_layers.append(time.perf_counter() - start)
+        size = path.stat().st_size
+    finally:
+        data.clear_cache()
+        shutil.rmtree(directory, ignore_errors=True)
+    first_s, pixel_s, layers_s = (statistics.median(v) for v in (first, second_pixel, second_layers))
+    return {
+        "url": url, "width": width, "height": height, "rounds": rounds, "file_bytes": size,
+        "first_s": first_s, "second_pixel_s": pixel_s, "second_layers_s": layers_s,
+        "pixel_ratio": pixel_s / first_s, "layers_ratio": layers_s / first_s,
+    }
+
+
+def clicks_table(f: dict[str, Any]) -> list[str]:
+    """The figures of :func:`measure_clicks` as the lines of a table."""
+    return [
+        f"clicks on one solved {f['width']}x{f['height']} file, 77 frequencies, K = 3 "
+        f"({f['file_bytes'] / 1e6:.1f} MB), median of {f['rounds']} rounds",
+        f"{'':<44}{'ms':>10}{'vs first':>10}",
+        f"{'first click (layer payload + a pixel, cold)':<44}{1000 * f['first_s']:>10.2f}{1.0:>9.3f}x",
+        f"{'second click (another pixel)':<44}{1000 * f['second_pixel_s']:>10.2f}{f['pixel_ratio']:>9.4f}x",
+        f"{'layer payload again (Show)':<44}{1000 * f['second_layers_s']:>10.2f}{f['layers_ratio']:>9.4f}x",
+    ]
+
+
 def table(f: dict[str, Any]) -> list[str]:
     """The figures of :func:`measure` as the lines of a table."""
     verdict = "ok" if abs(f["ratio"] - 1.0) <= GOAL else "MISSED"
@@ -205,12 +272,17 @@ def main() -> None:
     parser.add_argument("--url", default=None, help="device URL (default: the emulated board, whole sensor)")
     parser.add_argument("--repeat", type=int, default=None, help="sweeps of each kind, interleaved (default 3; --quick 1)")
     parser.add_argument("--quick", action="store_true", help="a 32x24 sensor and one repeat")
+    parser.add_argument("--clicks", action="store_true", help="only the first and second clicks on a solved file")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of first and second clicks (default 5)")
     args = parser.parse_args()
     url = args.url or (
         "emulator://paper?width=32&height=24&seed=1&realtime=1" if args.quick else "emulator://paper?seed=1&realtime=1"
     )
     repeat = args.repeat if args.repeat is not None else (1 if args.quick else 3)
-    for line in table(measure(url, repeat=repeat)):
+    if not args.clicks:
+        for line in table(measure(url, repeat=repeat)):
+            print(line)
+    for line in clicks_table(measure_clicks(url, rounds=max(1, args.rounds))):
         print(line)
 
 
