@@ -56,7 +56,7 @@ class _Solved:
     phasors as the solver saw them and the decomposition, in (H, W, ...) order."""
 
     key: tuple[Any, ...]
-    z: np.ndarray  # (H, W, F) complex128, divided by h(f) when calibrated, frames in file order
+    z: np.ndarray  # (H, W, F) complex64 (half the memory), divided by h(f) when calibrated, file order
     frequency_hz: np.ndarray  # (F,)
     frequency_index: np.ndarray  # (F,)
     weights: np.ndarray  # (F,) |h|^2 (ones without a response): the solver's weights
@@ -230,7 +230,7 @@ def _build(path: Path, key: tuple[Any, ...]) -> _Solved:
     layers = assign_layers(np.moveaxis(depth, -1, 0), np.moveaxis(amplitude, -1, 0), np.moveaxis(std, -1, 0))
     return _Solved(
         key=key,
-        z=z,
+        z=z.astype(np.complex64),
         frequency_hz=np.asarray(sweep.frequency_hz, dtype=np.float64),
         frequency_index=np.asarray(sweep.frequency_index),
         weights=weights,
@@ -282,7 +282,7 @@ def _fitted(entry: _Solved, x: int, y: int) -> tuple[np.ndarray, np.ndarray, lis
     depths = entry.depth[y, x, :]
     amps = entry.amplitude[y, x, :]
     used = [k for k in range(depths.size) if np.isfinite(depths[k]) and np.isfinite(amps[k])]
-    z = entry.z[y, x, :]
+    z = entry.z[y, x, :].astype(np.complex128)
     if not used:
         return np.zeros_like(z), np.zeros(0), used
     d = depths[used] + (0.0 if entry.offset_m is None else entry.offset_m[y, x])
@@ -427,7 +427,7 @@ def pixel_payload(path: str | Path, x: int, y: int) -> dict[str, Any]:
     if not (0 <= int(x) < width and 0 <= int(y) < height):
         raise SettingError(f"pixel ({x}, {y}) is outside the {width}x{height} maps; give 0 <= x < {width}, 0 <= y < {height}")
     x, y = int(x), int(y)
-    z = entry.z[y, x, :]
+    z = entry.z[y, x, :].astype(np.complex128)
     model, _, used = _fitted(entry, x, y)
     keep = np.ones(z.size, dtype=bool) if entry.mask is None else ~entry.mask[y, x, :]
     misfit = float(np.sum(entry.weights[keep] * np.abs(z[keep] - model[keep]) ** 2))
