@@ -54,6 +54,10 @@ class SweepSettings:
     adaptive : AdaptiveSettings or None
         Capture adaptively (:mod:`mpitof.capture.adaptive`): ``frequencies`` are the
         candidates, ``integration_time_us`` and ``max_components`` as above.
+    roi : str or None
+        Read out only this window of the sensor, ``x0:x1,y0:y1`` in sensor pixels,
+        half-open (protocol 1.2 boards).  None: the camera's window as it is (direct
+        back end), or the daemon's ``[sweep] roi`` (daemon back end).
     """
 
     frequencies: str = "77"
@@ -63,6 +67,7 @@ class SweepSettings:
     calibration: Path | None = None
     method: str = "auto"
     adaptive: Any = None
+    roi: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +170,41 @@ def read_outcome(path: Path, counters: dict[str, int]) -> SweepOutcome:
     return SweepOutcome(Path(path), status, solved, readback, shapes, depth)
 
 
+def outcome_in_memory(
+    path: Path, sweep: Any, decomposition: dict[str, np.ndarray] | None, counters: dict[str, int]
+) -> SweepOutcome | None:
+    """What :func:`read_outcome` reads from a sweep file, from the complete sweep
+    (:class:`mpitof.capture.reader.Sweep`) just captured into it and the arrays its
+    decomposition wrote (``decompose_file(record=...)``), without opening the file.
+
+    None when the sweep is not a complete plain one (then read the file back): the
+    values are the file's, cast to the dtypes it stores.
+    """
+    from mpitof.solver.layers import assign_layers
+
+    raw = getattr(sweep, "raw", None)
+    if raw is None or not getattr(sweep, "complete", False):
+        return None
+    frames = int(raw.shape[0])
+    if frames == 0 or len(sweep.frequency_hz) != frames:
+        return None
+    readback = {
+        "frequency_hz": np.asarray(sweep.frequency_hz, dtype=np.float64),
+        "integration_time_us": float(sweep.integration_time_us[-1]),
+        "temperature_c": float(sweep.temperature_c[-1]),
+        **counters,
+    }
+    shapes: dict[str, tuple[int, ...]] = {"raw": tuple(int(n) for n in raw.shape)}
+    depth = float("nan")
+    solved = decomposition is not None
+    if decomposition is not None:
+        stored = {name: np.asarray(decomposition[name], dtype=dtype) for name, _, dtype, _ in ARRAYS if name != "raw"}
+        shapes.update({name: tuple(int(n) for n in array.shape) for name, array in stored.items()})
+        layers = assign_layers(stored["depth"], stored["amplitude"], stored["depth_std"])
+        depth = float(layers.centre_m[0]) if layers.count else float("nan")
+    return SweepOutcome(Path(path), "complete", solved, readback, shapes, depth)
+
+
 def _solved(path: Path) -> bool:
     with h5py.File(path, "r") as h5:
         return "entry/decomposition" in h5
@@ -243,7 +283,7 @@ class DirectBackend:
             check_plan(self.camera, indices, settings.integration_time_us)
         else:
             check_plan(self.camera, indices, float(info.min_integration_time_us))
-        roi = self.camera.roi
+        roi = _window(settings.roi) if settings.roi is not None else self.camera.roi
         height, width = (info.height, info.width) if roi is None else (roi[3] - roi[2], roi[1] - roi[0])
         return SweepShape(len(indices), int(self.camera.buckets), int(height), int(width), settings.max_components)
 
@@ -278,6 +318,9 @@ class DirectBackend:
 
         calibration = self._load_calibration(settings.calibration)
         indices = _indices(settings.frequencies, int(self.camera.info.max_frequency_index))
+        if settings.roi is not None and self.camera.roi != _window(settings.roi):
+            self.camera.set_roi(_window(settings.roi))
+        sweep: Any = None
         if settings.adaptive is not None:
             adaptive = dataclasses.replace(
                 settings.adaptive,
@@ -288,14 +331,19 @@ class DirectBackend:
             )
             self.camera.adaptive_sweep(adaptive, path=path, stop=stop, progress=report, calibration=calibration)
         elif settings.integration_time_us is None:
-            self.camera.sweep(indices, "auto", path=path, stop=stop, progress=report)
+            sweep = self.camera.sweep(indices, "auto", path=path, stop=stop, progress=report)
         else:
-            run_sweep(self.camera, indices, settings.integration_time_us, path=path, stop=stop, progress=report)
+            sweep = run_sweep(self.camera, indices, settings.integration_time_us, path=path, stop=stop, progress=report)
+        record: dict[str, np.ndarray] | None = None
         if settings.solve and not (settings.adaptive is not None and _solved(path)):
+            record = {}
             decompose_file(
-                path, max_components=settings.max_components, method=settings.method, calibration=calibration
+                path, max_components=settings.max_components, method=settings.method, calibration=calibration,
+                record=record,
             )
-        return read_outcome(path, self._counters())
+        # A plain sweep's values are in memory: the file is read back only for an adaptive one.
+        outcome = None if sweep is None else outcome_in_memory(path, sweep, record, self._counters())
+        return outcome if outcome is not None else read_outcome(path, self._counters())
 
     def _counters(self) -> dict[str, int]:
         stats = self.camera.stats
@@ -389,6 +437,15 @@ class DaemonBackend:
         check_plan(limits, indices, settings.integration_time_us or limits.min_integration_time_us)
         width = int(device.get("width") or 0)
         height = int(device.get("height") or 0)
+        # The plan's window, else the one the daemon gives a plan without its own ([sweep] roi).
+        roi = _window(settings.roi) if settings.roi is not None else device.get("roi")
+        if roi is not None:
+            x0, x1, y0, y1 = (int(n) for n in roi)
+            if width and height and not (x1 <= width and y1 <= height):
+                raise SettingError(
+                    f"roi {settings.roi or roi} is outside the {width}x{height} sensor; x1 <= {width}, y1 <= {height}"
+                )
+            width, height = x1 - x0, y1 - y0
         return SweepShape(len(indices), 4, height, width, settings.max_components)
 
     def capture(self, settings: SweepSettings, stop: threading.Event, progress: Progress) -> SweepOutcome:
@@ -414,6 +471,8 @@ class DaemonBackend:
             plan["auto_exposure"] = True
         else:
             plan["integration_time_us"] = float(settings.integration_time_us)
+        if settings.roi is not None:
+            plan["roi"] = settings.roi
         sweep_id = int(self.client.submit(plan)["id"])
         cancelled = False
         while True:
@@ -445,6 +504,12 @@ class DaemonBackend:
         # The driver's counters are the daemon's, summed over its camera sessions (mpitof status).
         driver = dict(self.client.status().get("driver") or {})
         return read_outcome(path, {name: int(driver.get(name, 0)) for name in COUNTERS})
+
+
+def _window(spec: str) -> tuple[int, int, int, int]:
+    from mpitof.config import parse_roi
+
+    return parse_roi(str(spec))
 
 
 def _indices(spec: str, top: int) -> list[int]:

@@ -348,6 +348,7 @@ class TofDetector(StandardDetector):
             calibration=self._fixed.calibration,
             method=self._fixed.method,
             adaptive=self._fixed.adaptive,
+            roi=self._fixed.roi,
         )
 
     @property

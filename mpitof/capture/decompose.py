@@ -307,6 +307,7 @@ def decompose_file(
     amplitudes: str = "auto",
     attributes: dict[str, Any] | None = None,
     workers: int | None = None,
+    record: dict[str, np.ndarray] | None = None,
 ) -> SolveSummary:
     """Decompose the sweep in ``path`` and write ``/entry/decomposition`` into it.
 
@@ -326,6 +327,10 @@ def decompose_file(
     workers : int, optional
         The solver's worker threads (:func:`mpitof.solver.decompose`; default: the
         CPU count, at most 2).  A batch runs one per worker process.
+    record : dict, optional
+        Filled with the arrays written (``depth``, ``amplitude``, ``depth_std``
+        (K, H, W), ``count``, ...; :func:`decomposition_record`), for a caller that
+        needs them without reading the file back.
 
     Returns
     -------
@@ -365,6 +370,8 @@ def decompose_file(
     )
     with critical_section():  # a Ctrl-C waits until the file is whole again
         write_decomposition(path, arrays, attrs)
+    if record is not None:
+        record.update(arrays)
     return solve_summary(path, arrays, attrs)
 
 

@@ -316,6 +316,9 @@ class DeviceStatus(_Model):
     """The board's frame width, pixels."""
     height: int | None = None
     """The board's frame height, pixels."""
+    roi: list[int] | None = None
+    """The readout window ``[x0, x1, y0, y1]`` a plan without its own ``roi`` gets
+    (``[sweep] roi``); null: the whole sensor."""
     error: str | None = None
     """The last device error."""
     reopens: int = 0

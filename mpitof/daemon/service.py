@@ -44,6 +44,7 @@ from mpitof.daemon.jobqueue import JobQueue
 from mpitof.daemon.logs import log_event
 from mpitof.daemon.models import (
     DaemonStatus,
+    DeviceStatus,
     IncompleteFile,
     Ping,
     QueueStatus,
@@ -377,7 +378,7 @@ class CaptureService:
                 state="stopping" if self.stopping else "running",
                 socket=str(self.socket_path),
                 data_root=str(self.data_root),
-                device=self._device.status(),
+                device=self._device_status(),
                 queue=self._jobs.status(),
                 solver=self._solving.status(),
                 driver=self._device.driver_totals(),
@@ -385,6 +386,12 @@ class CaptureService:
                 sweeps_total=dict(self.counters.sweeps),
                 incomplete=list(self.incomplete),
             )
+
+    def _device_status(self) -> DeviceStatus:
+        """The device's status with the readout window plans get by default."""
+        status = self._device.status()
+        window = self.config.sweep.roi_window
+        return status if window is None else status.model_copy(update={"roi": list(window)})
 
     def status_line(self) -> str:
         """One line for systemd's ``STATUS=``."""
