@@ -27,6 +27,7 @@ from event_model import DocumentNames, schema_validators  # noqa: E402
 from ophyd_async.core import init_devices  # noqa: E402
 
 from mpitof.bluesky import DaemonBackend, DirectBackend, SceneMotor, SweepSettings, TofDetector  # noqa: E402
+from mpitof.bluesky.backends import COUNTERS, read_outcome  # noqa: E402
 from mpitof.capture.reader import load_sweep  # noqa: E402
 from mpitof.cli.main import main as cli_main  # noqa: E402
 from mpitof.errors import SettingError  # noqa: E402
@@ -154,6 +155,31 @@ def test_count_takes_three_sweeps_whose_documents_point_at_the_files(engine, tmp
         np.testing.assert_array_equal(got["tof-count"], dec["count"])
     readings = [event["data"]["tof-first_layer_depth_m"] for event in documents.of("event")]
     assert np.isfinite(readings).all()  # uncalibrated: the board's delay is in it (the scan test calibrates)
+    assert_outcomes_are_the_files(tof)
+
+
+def assert_outcomes_are_the_files(tof: TofDetector) -> None:
+    """What the detector reported of each sweep (from memory) is what its file reads back."""
+    for outcome in tof.outcomes:
+        stored = read_outcome(outcome.path, {name: outcome.readback[name] for name in COUNTERS})
+        assert (outcome.status, outcome.solved, outcome.shapes) == (stored.status, stored.solved, stored.shapes)
+        assert outcome.first_layer_depth_m == stored.first_layer_depth_m or (
+            np.isnan(outcome.first_layer_depth_m) and np.isnan(stored.first_layer_depth_m))
+        assert outcome.readback.keys() == stored.readback.keys()
+        for name, value in outcome.readback.items():
+            np.testing.assert_array_equal(value, stored.readback[name])
+
+
+def test_a_readout_window_of_the_plan_shapes_the_data_keys_and_the_files(engine, tmp_path):
+    RE, documents = engine
+    documents.clear()
+    tof = detector(engine, DirectBackend(SCENE, tmp_path), frequencies="8,24,40,56,72", solve=False, roi="4:20,2:10")
+    assert RE(bp.count([tof])).exit_status == "success"
+    (descriptor,) = documents.of("descriptor")
+    assert descriptor["data_keys"]["tof-raw"]["shape"] == [1, 5, 4, 8, 16]
+    arrays = stream_arrays(documents)[1]
+    assert arrays["tof-raw"].shape == (5, 4, 8, 16) and load_sweep(arrays["_path"]).roi == (4, 20, 2, 10)
+    assert_outcomes_are_the_files(tof)
 
 
 @pytest.mark.slow  # a multi-second scenario: calibration and five sweeps
@@ -342,3 +368,102 @@ def test_an_adaptive_sweep_per_trigger(engine, tmp_path):
     sweep = load_sweep(arrays["_path"])
     assert sweep.metadata["mode"] == "adaptive" and len(sweep) <= 8
     np.testing.assert_array_equal(arrays["tof-count"], sweep.decomposition["count"])
+
+
+#: The readout window of the windowed daemon's configuration ([sweep] roi): 16 x 8 pixels.
+WINDOW = "4:20,2:10"
+
+
+@pytest.fixture(scope="module")
+def windowed_daemon():
+    """A daemon on a real-time board whose configuration reads out a window ([sweep] roi)."""
+    import shutil
+    import tempfile
+
+    from test_daemon import reap_daemons, running_daemon, write_config
+
+    directory = Path(tempfile.mkdtemp(prefix="mpw-", dir="/tmp"))  # a short socket path
+    config = write_config(directory, device=REALTIME, frequencies=FREQUENCIES, integration_time_us=2000.0,
+                          solve=True, max_components=2)
+    text = config.read_text()
+    config.write_text(text.replace("[solver]", f'roi = "{WINDOW}"\n[solver]', 1))
+    try:
+        with running_daemon(directory, config=config) as running:
+            yield running
+    finally:
+        reap_daemons(directory)
+        shutil.rmtree(directory, ignore_errors=True)
+
+
+@pytest.mark.slow  # a daemon process; the direct window test runs the same shapes
+def test_the_data_keys_follow_the_daemons_window_and_the_plans(engine, windowed_daemon):
+    RE, documents = engine
+    for roi, shape in ((None, [8, 16]), ("0:8,0:6", [6, 8])):
+        documents.clear()
+        tof = detector(engine, DaemonBackend(windowed_daemon.socket, output=f"window-{shape[1]}/"), roi=roi)
+        assert RE(bp.count([tof])).exit_status == "success"
+        (descriptor,) = documents.of("descriptor")
+        keys = descriptor["data_keys"]
+        assert keys["tof-raw"]["shape"] == [1, F, 4, *shape] and keys["tof-count"]["shape"] == [1, *shape]
+        arrays = stream_arrays(documents)[1]
+        assert arrays["tof-raw"].shape == (F, 4, *shape) and arrays["tof-depth"].shape == (2, *shape)
+        np.testing.assert_array_equal(arrays["tof-raw"], load_sweep(arrays["_path"]).raw)
+        assert predicted_shapes(tof) == {key: keys[key]["shape"] for key in keys}
+
+
+def predicted_shapes(tof: TofDetector) -> dict[str, list[int]]:
+    """The data keys' shapes ``describe()`` predicts when staged, before any sweep."""
+    from bluesky.run_engine import call_in_bluesky_event_loop
+
+    async def staged() -> dict[str, Any]:
+        tof.controller.outcomes.clear()  # what it predicts, not what the last file holds
+        await tof.stage()
+        try:
+            return await tof.describe()
+        finally:
+            await tof.unstage()
+
+    return {key: value["shape"] for key, value in call_in_bluesky_event_loop(staged()).items()}
+
+
+@pytest.mark.slow  # a daemon process on a real-time board
+def test_pause_mid_sweep_through_the_daemon_keeps_its_file_and_resume_takes_the_point_again(engine, windowed_daemon):
+    RE, documents = engine
+    documents.clear()
+    tof = detector(engine, DaemonBackend(windowed_daemon.socket, output="paused/"), integration_time_us=20_000.0)
+    pauser = _when(lambda: len(tof.outcomes) == 1 and tof.controller.frames_captured >= F + 2, RE.request_pause)
+    with pytest.raises(RunEngineInterrupted):
+        RE(bp.count([tof], num=2))
+    pauser.join()
+    assert RE.state == "paused"
+    directory = windowed_daemon.data / "paused"
+    interrupted = sorted(directory.glob("*.h5"))[-1]
+    assert load_sweep(interrupted).status == "aborted" and 0 < len(load_sweep(interrupted)) < F
+    result = RE.resume()
+    assert result.exit_status == "success"
+    assert documents.of("stop")[0]["num_events"] == {"primary": 2}
+    referenced = [arrays["_path"] for arrays in stream_arrays(documents).values()]
+    assert interrupted not in referenced and len(referenced) == 2
+    assert all(load_sweep(path).complete for path in referenced)
+    assert len(list(directory.glob("*.h5"))) == 3  # the aborted one is kept
+
+
+@pytest.mark.slow  # a daemon process on a real-time board
+def test_abort_mid_sweep_through_the_daemon_cancels_its_sweep_and_keeps_the_file(engine, windowed_daemon):
+    RE, documents = engine
+    documents.clear()
+    backend = DaemonBackend(windowed_daemon.socket, output="aborted/")
+    tof = detector(engine, backend, integration_time_us=20_000.0)
+    aborter = _when(lambda: tof.controller.frames_captured >= 2, lambda: RE.abort("operator abort"))
+    with pytest.raises(RunEngineInterrupted):
+        RE(bp.count([tof], num=3))
+    aborter.join()
+    assert RE.state == "idle"
+    (stop,) = documents.of("stop")
+    assert stop["exit_status"] == "abort"
+    (path,) = (windowed_daemon.data / "aborted").glob("*.h5")
+    sweep = load_sweep(path)
+    assert sweep.status == "aborted" and 2 <= len(sweep) < F
+    assert documents.of("stream_datum") == []
+    (job,) = [job for job in backend.client.sweeps()["sweeps"] if job["plan"]["output"] == "aborted/"]
+    assert job["state"] == "cancelled" and job["runs"][0]["state"] == "aborted"
