@@ -26,7 +26,14 @@ from bluesky.utils import FailedStatus, RunEngineInterrupted  # noqa: E402
 from event_model import DocumentNames, schema_validators  # noqa: E402
 from ophyd_async.core import init_devices  # noqa: E402
 
-from mpitof.bluesky import DaemonBackend, DirectBackend, SceneMotor, SweepSettings, TofDetector  # noqa: E402
+from mpitof.bluesky import (  # noqa: E402
+    DaemonBackend,
+    DirectBackend,
+    SceneMotor,
+    SweepSettings,
+    TofDetector,
+    abort_reason_wrapper,
+)
 from mpitof.bluesky.backends import COUNTERS, read_outcome  # noqa: E402
 from mpitof.capture.reader import load_sweep  # noqa: E402
 from mpitof.cli.main import main as cli_main  # noqa: E402
@@ -174,7 +181,8 @@ def test_a_readout_window_of_the_plan_shapes_the_data_keys_and_the_files(engine,
     RE, documents = engine
     documents.clear()
     tof = detector(engine, DirectBackend(SCENE, tmp_path), frequencies="8,24,40,56,72", solve=False, roi="4:20,2:10")
-    assert RE(bp.count([tof])).exit_status == "success"
+    assert RE(abort_reason_wrapper(bp.count([tof]), [tof])).exit_status == "success"  # the wrapper leaves it alone
+    assert documents.of("stop")[0]["reason"] == ""
     (descriptor,) = documents.of("descriptor")
     assert descriptor["data_keys"]["tof-raw"]["shape"] == [1, 5, 4, 8, 16]
     arrays = stream_arrays(documents)[1]
@@ -267,21 +275,25 @@ def test_pause_mid_sweep_keeps_the_file_and_resume_finishes_the_count(engine, tm
     assert len(list(tmp_path.glob("sweep-*.h5"))) == 3  # the aborted one is kept
 
 
-def test_abort_mid_sweep_keeps_the_file_marked_aborted_and_the_stop_document_says_so(engine, tmp_path):
+def test_abort_mid_sweep_keeps_the_file_marked_aborted_and_the_stop_document_says_so(engine, tmp_path, caplog):
     RE, documents = engine
     documents.clear()
     tof = detector(engine, DirectBackend(REALTIME, tmp_path), integration_time_us=20_000.0)
     aborter = _when(lambda: tof.controller.frames_captured >= 2, lambda: RE.abort("operator abort"))
     with pytest.raises(RunEngineInterrupted):
-        RE(bp.count([tof], num=3))
+        RE(abort_reason_wrapper(bp.count([tof], num=3), [tof]))
     aborter.join()
     assert RE.state == "idle"
     (stop,) = documents.of("stop")
-    assert stop["exit_status"] == "abort"
+    assert stop["exit_status"] == "abort" and stop["reason"] == f"tof: sweep stopped: {tof.controller.interrupted}"
     (path,) = tmp_path.glob("sweep-*.h5")
     sweep = load_sweep(path)
     assert sweep.status == "aborted" and 2 <= len(sweep) < F
     assert documents.of("stream_datum") == []
+    # What the stop document cannot say: the detector logs the kept file.
+    assert tof.controller.interrupted == f"capture interrupted after {len(sweep)} of {F} frames; " \
+        f"resume with: mpitof capture --resume {path}"
+    assert f"tof: sweep stopped: {tof.controller.interrupted}" in caplog.messages
 
 
 @pytest.fixture(scope="module")
@@ -467,3 +479,4 @@ def test_abort_mid_sweep_through_the_daemon_cancels_its_sweep_and_keeps_the_file
     assert documents.of("stream_datum") == []
     (job,) = [job for job in backend.client.sweeps()["sweeps"] if job["plan"]["output"] == "aborted/"]
     assert job["state"] == "cancelled" and job["runs"][0]["state"] == "aborted"
+    assert tof.controller.interrupted is not None and str(path) in tof.controller.interrupted

@@ -31,7 +31,7 @@ with needs("bluesky", "mpitof.bluesky"):
     import ophyd_async  # noqa: F401
 
 from mpitof.bluesky.backends import DaemonBackend, DirectBackend, SweepOutcome, SweepSettings  # noqa: E402
-from mpitof.bluesky.detector import TofDetector, first_layer_depth  # noqa: E402
+from mpitof.bluesky.detector import TofDetector, abort_reason_wrapper, first_layer_depth  # noqa: E402
 from mpitof.bluesky.motor import SceneMotor  # noqa: E402
 
 __all__ = [
@@ -41,5 +41,6 @@ __all__ = [
     "SweepOutcome",
     "SweepSettings",
     "TofDetector",
+    "abort_reason_wrapper",
     "first_layer_depth",
 ]

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import logging
 import threading
 from collections.abc import AsyncIterator, Sequence
 from pathlib import Path
@@ -30,6 +31,7 @@ from typing import Any
 
 import numpy as np
 from bluesky.protocols import Reading, StreamAsset
+from bluesky.utils import Msg
 from event_model import ComposeStreamResource, DataKey
 from ophyd_async.core import (
     Array1D,
@@ -51,6 +53,8 @@ from mpitof.errors import CaptureInterrupted
 
 #: Seconds a sweep may take beyond its frames' exposure before a trigger times out.
 SWEEP_MARGIN_S = 600.0
+
+log = logging.getLogger("mpitof.bluesky")
 
 
 class Counters(Device):
@@ -96,6 +100,9 @@ class SweepController(DetectorAcquireLogic):
         self.stop_event = threading.Event()
         self.task: asyncio.Task[None] | None = None
         self._sweeps = 1
+        #: Why the last sweep stopped in flight (a pause, an abort or unstage): how many
+        #: frames it kept and where its file is; None while no sweep was stopped.
+        self.interrupted: str | None = None
         #: Frames captured by this detector's sweeps so far (updated by the capture thread).
         self.frames_captured = 0
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpitof-sweep")
@@ -114,6 +121,7 @@ class SweepController(DetectorAcquireLogic):
     async def ensure_ready(self) -> None:
         """Stage: connect, stop anything in flight, check the plan against the board."""
         await self.ensure_stopped()
+        self.interrupted = None
         await self._run(self.backend.connect)
         self.shape = await self._run(self.backend.check, await self.detector.settings())
 
@@ -151,7 +159,12 @@ class SweepController(DetectorAcquireLogic):
         self.stop_event.set()
         try:
             await asyncio.shield(task)
-        except (CaptureInterrupted, asyncio.CancelledError):
+        except CaptureInterrupted as exc:
+            # The RunEngine's stop document cannot carry this (its reason is the one
+            # RE.abort(reason) was given), so it is logged, and kept here.
+            self.interrupted = str(exc)
+            log.warning("%s: sweep stopped: %s", self.detector.name, exc)
+        except asyncio.CancelledError:
             pass
         except Exception:  # noqa: BLE001 - the trigger that ran it has reported it
             pass
@@ -435,3 +448,40 @@ def _frequency_list(spec: str) -> list[int]:
         return [int(n) for n in parse_frequencies(str(spec), max_index=MAX_FREQUENCY_INDEX)]
     except Exception:  # noqa: BLE001 - check() reports a bad specification at staging
         return [0]
+
+
+def abort_reason_wrapper(plan: Any, detectors: Sequence[TofDetector]) -> Any:
+    """Run ``plan`` so that an aborted run's stop document says what became of the sweeps.
+
+    When a plan is aborted (``RE.abort()``), bluesky closes its run with an empty
+    ``reason``.  Wrapped, the close first stops the detectors' sweeps in flight
+    (the RunEngine would do so only later, at unstage) and its ``reason`` becomes,
+    for each detector that stopped one, ``"NAME: sweep stopped: capture interrupted
+    after 2 of 9 frames; resume with: mpitof capture --resume FILE"``: the file is
+    kept, marked ``aborted``.  A reason the plan gave itself is left alone.
+
+    Parameters
+    ----------
+    plan : generator
+        A Bluesky plan (``bp.count([tof], num=3)``).
+    detectors : sequence of TofDetector
+        The detectors whose sweeps the reason reports.
+
+    Returns
+    -------
+    generator
+        The plan, wrapped (``RE(abort_reason_wrapper(bp.count([tof]), [tof]))``).
+    """
+    from bluesky.preprocessors import plan_mutator
+
+    def stop_then_close(msg: Msg) -> Any:
+        yield Msg("wait_for", None, [detector.controller.ensure_stopped for detector in detectors])
+        stopped = [f"{d.name}: sweep stopped: {d.controller.interrupted}" for d in detectors if d.controller.interrupted]
+        return (yield msg._replace(kwargs={**msg.kwargs, "reason": "; ".join(stopped)}))
+
+    def mutate(msg: Msg) -> tuple[Any, Any]:
+        if msg.command == "close_run" and msg.kwargs.get("exit_status") == "abort" and not msg.kwargs.get("reason"):
+            return stop_then_close(msg), None
+        return None, None
+
+    return (yield from plan_mutator(plan, mutate))
