@@ -18,6 +18,12 @@ per-event cost); the same at the paper's 47 ms exposed in real time, as the came
 does; and the whole 160 x 120 sensor with 19 frequencies.  The figure is the
 ratio of the best of ``--repeat`` rounds (the machine is shared and noisy; the
 ratio of the medians is printed beside it).  Goal: at most 1.05.
+
+A second table isolates what the detector adds per event besides the documents:
+building its outcome (status, read-back values, shapes, first-layer depth) by
+reading the sweep file back (``read_outcome``, as the daemon back end does) against
+from the sweep and decomposition still in memory (``outcome_in_memory``, as the
+direct back end does), best of 20 interleaved.
 """
 
 from __future__ import annotations
@@ -93,6 +99,39 @@ def measure(case: tuple[str, str, str], repeat: int, directory: Path) -> dict[st
             "median_ratio": statistics.median(blue) / statistics.median(direct)}
 
 
+def measure_outcome(case: tuple[str, str, str, float], directory: Path, rounds: int = 20) -> dict[str, Any]:
+    """Best times of building one sweep's outcome from its file and from memory."""
+    import threading
+
+    import numpy as np
+
+    from mpitof.bluesky import DirectBackend, SweepSettings
+    from mpitof.bluesky.backends import COUNTERS, outcome_in_memory, read_outcome
+    from mpitof.capture.reader import load_sweep
+
+    label, url, spec, t_us = case
+    backend = DirectBackend(url, directory / f"outcome-{len(spec)}-{t_us:g}")
+    try:
+        settings = SweepSettings(frequencies=spec, integration_time_us=t_us, max_components=2)
+        path = backend.capture(settings, threading.Event(), lambda done, total: None).path
+        sweep = load_sweep(path)
+        record = {name: sweep.decomposition[name] for name in ("depth", "amplitude", "depth_std")}
+        record = {name: np.moveaxis(value, -1, 0) for name, value in record.items()}
+        record["count"] = sweep.decomposition["count"]
+        counters = {name: 0 for name in COUNTERS}
+        from_file, in_memory = [], []
+        for _ in range(rounds):
+            start = time.perf_counter()
+            read_outcome(path, counters)
+            from_file.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            outcome_in_memory(path, sweep, record, counters)
+            in_memory.append(time.perf_counter() - start)
+    finally:
+        backend.close()
+    return {"case": label, "file_ms": min(from_file) * 1e3, "memory_ms": min(in_memory) * 1e3}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the small case only, 3 rounds")
@@ -102,12 +141,18 @@ def main() -> None:
     repeat = 3 if args.quick else args.repeat
     with tempfile.TemporaryDirectory(prefix="mpitof-bluesky-bench-") as tmp:
         rows = [measure(case, repeat, Path(tmp)) for case in cases]
+        outcomes = [measure_outcome(case, Path(tmp)) for case in ([SMALL] if args.quick else [SMALL, FULL])]
     print(f"bp.count([tof], num=3) against three direct sweeps (best of {repeat}; goal <= {GOAL:.2f})")
     print(f"{'case':<22}{'direct [s]':>12}{'bluesky [s]':>13}{'ratio':>8}{'of medians':>12}  goal")
     for row in rows:
         ok = "met" if row["ratio"] <= GOAL else "missed"
         print(f"{row['case']:<22}{row['direct_s']:>12.3f}{row['bluesky_s']:>13.3f}{row['ratio']:>8.3f}"
               f"{row['median_ratio']:>12.3f}  {ok}")
+    print()
+    print("the detector's outcome of one sweep (best of 20)")
+    print(f"{'case':<22}{'file read back [ms]':>21}{'in memory [ms]':>16}")
+    for row in outcomes:
+        print(f"{row['case']:<22}{row['file_ms']:>21.2f}{row['memory_ms']:>16.2f}")
 
 
 if __name__ == "__main__":
