@@ -260,3 +260,35 @@ def test_the_daemon_captures_from_a_replay_url(recorded):
             assert_same_decomposition(recorded, daemon.data / "replayed.h5")
     finally:
         shutil.rmtree(directory, ignore_errors=True)
+
+
+KILLED_WRITER = """
+import os, signal, sys
+import mpitof
+
+def progress(p):
+    if p.done == 4:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+with mpitof.open_camera(sys.argv[2]) as cam:
+    cam.sweep(frequencies=8, integration_time_us=1000.0, path=sys.argv[1], progress=progress)
+"""
+
+
+def test_a_sweep_whose_writer_was_killed_replays_its_captured_frames(tmp_path):
+    """A capture killed mid-sweep leaves its file marked open by its SWMR writer; the
+    readers take it, and so must replay:// (it is not 'not a sweep file')."""
+    import subprocess
+    import sys
+
+    killed = tmp_path / "killed.h5"
+    proc = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(killed), IDEAL],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -9, proc.stderr
+    sweep = mpitof.load_sweep(killed)
+    assert sweep.status == "in_progress" and len(sweep) == 4
+    with mpitof.open_camera(f"replay://{killed}") as camera:
+        assert camera.info.max_frequency_index == 4
+        frame = camera.capture_frame(3)
+    slot = int(np.flatnonzero(sweep.frequency_index == 3)[0])
+    assert np.array_equal(frame.buckets, sweep.raw[slot])

@@ -216,8 +216,8 @@ def _file_kind(path: Path) -> str | None:
                 return "it is a calibration file; give it to --calibration instead"
             if "entry" not in h5:
                 return "HDF5 without /entry"
-    except OSError as exc:
-        return f"HDF5 that cannot be opened: {_one_line(exc)}"
+    except OSError:  # being written, or left by a killed writer: load_sweep opens it or says why
+        return None
     return None
 
 
