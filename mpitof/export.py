@@ -270,6 +270,11 @@ def export_file(
     for target in targets:
         if target.exists() and target.resolve() == path.resolve():
             raise ConfigError(f"-o {target}: that is the sweep file itself; give another name")
+        if target.is_file() and _is_hdf5(target):  # another sweep or a calibration: captured data
+            raise ConfigError(
+                f"-o {target}: an HDF5 file (a sweep or calibration?) is there and is never overwritten; "
+                "give another name"
+            )
     for k, target in zip(wanted, targets, strict=True):
         r = layers.depth[k - 1]
         present = np.isfinite(r)
@@ -295,6 +300,15 @@ def export_file(
         result.layers.append(k)
         result.points.append(int(present.sum()))
     return result
+
+
+def _is_hdf5(path: Path) -> bool:
+    """Whether ``path`` starts with HDF5's signature (a file that cannot be read: False)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError:
+        return False
 
 
 def _targets(path: Path, out: str | Path | None, fmt: str, wanted: list[int]) -> list[Path]:

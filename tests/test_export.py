@@ -172,3 +172,18 @@ def test_a_calibration_s_lens_wins_over_the_file_s(files, tmp_path, capsys):
     set_calibration_lens(path, Lens(fx=22.0, fy=22.0, cx=15.5, cy=11.5))
     assert main(args) == 0
     assert "lens (calibration): fx 22.00" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("fmt", ["ply", "png16", "npy"])
+def test_an_export_never_overwrites_a_sweep_file(files, tmp_path, capsys, fmt):
+    """``-o`` naming another sweep (captured data) is refused, and that file is kept."""
+    other = tmp_path / "other.h5"
+    shutil.copyfile(files / "raw.h5", other)
+    before = other.read_bytes()
+    code = main(["export", str(files / "wall.h5"), "--format", fmt, "--layer", "1", "-o", str(other)])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1
+    assert "other.h5" in err and "HDF5" in err
+    assert other.read_bytes() == before
+    assert len(mpitof.load_sweep(other)) == len(FREQUENCIES)
+
