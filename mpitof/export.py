@@ -293,7 +293,8 @@ def export_file(
             elif fmt == "tiff":
                 _write_tiff(target, z.astype(np.float32))
             else:
-                np.save(target, z.astype(np.float32))
+                with open(target, "wb") as f:  # np.save given a name would add .npy to it
+                    np.save(f, z.astype(np.float32))
         except OSError as exc:
             raise StorageError(f"{target}: cannot write: {exc.strerror or exc}") from exc
         result.files.append(target)

@@ -187,3 +187,10 @@ def test_an_export_never_overwrites_a_sweep_file(files, tmp_path, capsys, fmt):
     assert other.read_bytes() == before
     assert len(mpitof.load_sweep(other)) == len(FREQUENCIES)
 
+
+def test_npy_export_is_written_under_the_name_given_and_reported(files, tmp_path, capsys):
+    target = tmp_path / "depth.dat"
+    assert main(["export", str(files / "wall.h5"), "--format", "npy", "--layer", "1", "-o", str(target)]) == 0
+    assert f"-> {target}" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.dat"]
+    assert np.load(target).shape == (24, 32)
