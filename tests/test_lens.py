@@ -232,3 +232,14 @@ def test_a_replayed_sweep_reports_the_recorded_lens(tmp_path):
         lens = cam.info.lens
     assert lens is not None
     np.testing.assert_allclose(list(lens.to_json().values()), list(LENS.to_json().values()), rtol=1e-7)
+
+
+def test_a_live_scene_change_keeps_the_sensor_s_lens():
+    """A perspective scene set live is seen through the lens the board has (and reports)."""
+    lens = Lens(fx=20.0, fy=22.0, cx=14.0, cy=12.5, k1=-0.3)
+    model = SensorModel(_scene("flat-perspective", distance_m="2.5"), lens=lens)
+    before, _ = model.true_components()
+    model.set_scene(_scene("flat-perspective", distance_m="2.5"))
+    after, _ = model.true_components()
+    np.testing.assert_array_equal(after, before)
+    assert model.lens == lens

@@ -184,7 +184,7 @@ class SensorModel:
                 f"the new scene is {scene.width}x{scene.height} pixels, the sensor {self.width}x{self.height}; "
                 "a live scene change keeps the frame size"
             )
-        returns = SceneReturns.of(scene)
+        returns = SceneReturns.of(scene, self.lens)  # the board's lens, not the default one
         self.scene = scene
         self._returns = returns
         self._windows = {}
