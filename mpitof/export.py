@@ -123,6 +123,8 @@ def calibration_lens(path: str | Path) -> Lens | None:
     ------
     CalibrationError
         If the file is not a calibration.
+    ConfigError
+        If its recorded lens is malformed.
     """
     import h5py
 
@@ -132,7 +134,13 @@ def calibration_lens(path: str | Path) -> Lens | None:
     with h5py.File(path, "r") as h5:
         text = h5["calibration"].attrs.get("lens")
     if text is not None:
-        value = json.loads(text.decode() if isinstance(text, bytes) else str(text))
+        try:
+            value = json.loads(text.decode() if isinstance(text, bytes) else str(text))
+        except ValueError:
+            raise ConfigError(
+                f"{path}: /calibration@lens is not JSON ({str(text)[:60]!r}); record the lens again "
+                "with mpitof.export.set_calibration_lens, or give --lens"
+            ) from None
         return parse_lens(value, name=f"{path}: /calibration@lens")
     lens = (calibration.device or {}).get("lens")
     return parse_lens(lens, name=f"{path}: the device's lens") if lens else None

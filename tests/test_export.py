@@ -194,3 +194,20 @@ def test_npy_export_is_written_under_the_name_given_and_reported(files, tmp_path
     assert f"-> {target}" in capsys.readouterr().out
     assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.dat"]
     assert np.load(target).shape == (24, 32)
+
+
+def test_a_calibration_with_a_malformed_lens_is_refused_in_one_line(files, tmp_path, capsys):
+    import h5py
+
+    from mpitof.calibration import calibrate_sweeps, save_calibration
+    from mpitof.calibration.capture import capture_target
+
+    target = capture_target("emulator://flat?seed=5&width=32&height=24&model=ideal", FREQUENCIES, 47_000.0)
+    calibration, _ = calibrate_sweeps([target], [2.0])
+    path = save_calibration(calibration, tmp_path / "cal.h5").path or tmp_path / "cal.h5"
+    with h5py.File(path, "r+") as h5:
+        h5["calibration"].attrs["lens"] = "fx=22"  # not JSON
+    args = ["export", str(files / "wall.h5"), "--format", "ply", "--calibration", str(path), "-o", str(tmp_path)]
+    assert main(args) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "/calibration@lens" in err and "Traceback" not in err
