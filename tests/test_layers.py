@@ -169,3 +169,19 @@ def test_a_mostly_misfit_layer_says_so_in_its_label():
     ]
     with pytest.raises(ValueError, match="misfit must be"):
         assign_layers(depth, amp, misfit=np.zeros((2, 2), bool))
+
+
+def test_surfaces_closer_than_the_std_based_gap_stay_apart():
+    """Three surfaces 2 m apart, whose paths have a large depth_std (a short sweep): the
+    gap (GAP_STDS times the median std, here 3.2 m) would merge them into one run, in
+    which every pixel has three paths.  One surface gives a pixel one path, so such a
+    run is several surfaces and is split where its depths are furthest apart."""
+    rng = np.random.default_rng(7)
+    depth = np.stack([np.full((H, W), d) + rng.normal(0, 0.15, (H, W)) for d in (18.0, 20.0, 22.0)])
+    amp = np.stack([np.full((H, W), a) for a in (900.0, 1100.0, 1000.0)])
+    std = np.full_like(depth, 0.4)
+    layers = assign_layers(depth, amp, std)
+    assert layers.count == 3
+    np.testing.assert_allclose(layers.centre_m, [18.0, 20.0, 22.0], atol=0.05)
+    assert [layers.pixels(i) for i in range(3)] == [H * W] * 3
+    assert int(layers.unassigned.sum()) == 0

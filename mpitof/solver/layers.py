@@ -14,7 +14,9 @@ and 3.  A figure, a viewer or an export wants the scene's surfaces instead.
    further apart than the gap: a few times the typical ``depth_std``
    (``GAP_STDS``), at least ``min_gap_m``.  A slanted surface has no gap in its
    depths and stays one run; so does a surface whose depth an uncalibrated board
-   bends by some centimetres where the paths in front of it change.
+   bends by some centimetres where the paths in front of it change.  A run that
+   holds two or more paths of most of its pixels is several surfaces (a wide gap
+   merged them) and is split where its depths are furthest apart (``MAX_STACKED``).
 3. **Placement.**  Every pixel's paths, strongest first, go into the run whose
    depth range holds them; a pixel's second path in the same run (the weaker one)
    is left out.
@@ -50,6 +52,10 @@ MIN_COHERENCE = 0.5
 
 #: A layer's median amplitude is at least this share of its pixels' strongest path.
 GHOST_RATIO = 0.12
+
+#: A run in which more than this share of its pixels have two or more paths is
+#: several surfaces (one surface gives a pixel one path): it is split.
+MAX_STACKED = 0.5
 
 
 @dataclass(frozen=True)
@@ -173,7 +179,7 @@ def assign_layers(
     least = max(3, int(np.ceil(min_share * lit)))
     finite_std = std[present & np.isfinite(std)]
     gap = max(min_gap_m, GAP_STDS * float(np.median(finite_std))) if finite_std.size else min_gap_m
-    bounds = _dense_runs(np.sort(depth[present]), gap, least)
+    bounds = _split_stacked(_dense_runs(np.sort(depth[present]), gap, least), depth, present, least, min_gap_m)
     strongest = np.max(np.where(present, amplitude, 0.0), axis=0)
     relative = np.where(present, amplitude / np.where(strongest > 0, strongest, 1.0), 0.0)
     while True:
@@ -223,6 +229,37 @@ def _dense_runs(values: np.ndarray, gap: float, least: int) -> list[tuple[float,
         return []
     cuts = np.flatnonzero(np.diff(dense) > gap) + 1
     return [(float(run[0]), float(run[-1])) for run in np.split(dense, cuts) if run.size >= least]
+
+
+def _split_stacked(
+    bounds: list[tuple[float, float]], depth: np.ndarray, present: np.ndarray, least: int, min_gap_m: float
+) -> list[tuple[float, float]]:
+    """Split each run that holds two or more paths of most of its pixels.
+
+    A wide gap (a large ``depth_std``) can merge surfaces whose depths are further
+    apart than their paths' spread but closer than the gap.  Such a run is split where
+    its depths are furthest apart (at least ``min_gap_m``), again until each part holds
+    mostly one path per pixel; parts with fewer than ``least`` depths are dropped.
+    """
+    out: list[tuple[float, float]] = []
+    todo = list(bounds)
+    while todo:
+        lo, hi = todo.pop(0)
+        inside = present & (depth >= lo) & (depth <= hi)
+        per_pixel = inside.sum(axis=0)
+        pixels = int(np.count_nonzero(per_pixel))
+        values = np.sort(depth[inside])
+        steps = np.diff(values)
+        if not pixels or np.count_nonzero(per_pixel >= 2) <= MAX_STACKED * pixels or not steps.size:
+            out.append((lo, hi))
+            continue
+        cut = int(np.argmax(steps))
+        if steps[cut] < min_gap_m:
+            out.append((lo, hi))
+            continue
+        parts = [values[: cut + 1], values[cut + 1 :]]
+        todo[0:0] = [(float(p[0]), float(p[-1])) for p in parts if p.size >= least]
+    return out
 
 
 def _place(
