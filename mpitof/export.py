@@ -297,9 +297,9 @@ def export_file(
                 assert xyz is not None
                 _write_points(target, fmt, xyz, r, layers.amplitude[k - 1], layers.depth_std[k - 1], origin, ascii)
             elif fmt == "png16":
-                write_png16(target, np.where(present, z, np.nan))
+                write_png16(target, np.where(present, z, np.nan), quantity=result.quantity)
             elif fmt == "tiff":
-                _write_tiff(target, z.astype(np.float32))
+                _write_tiff(target, z.astype(np.float32), result.quantity)
             else:
                 with open(target, "wb") as f:  # np.save given a name would add .npy to it
                     np.save(f, z.astype(np.float32))
@@ -399,12 +399,14 @@ def write_ply(path: str | Path, columns: dict[str, np.ndarray], *, ascii: bool =
     return path
 
 
-def write_png16(path: str | Path, depth_m: np.ndarray) -> Path:
+def write_png16(path: str | Path, depth_m: np.ndarray, *, quantity: str = "z") -> Path:
     """Write depth (metres, NaN: no path) as a 16-bit grey PNG in millimetres, 0 = no path.
 
     Depths are rounded to the millimetre and clipped to 1..65535 mm, as RealSense and
     Kinect tools write depth.  The PNG (colour type 0, bit depth 16, big-endian samples)
-    is written with zlib: no imaging library is needed for this one format.
+    is written with zlib: no imaging library is needed for this one format.  Its
+    ``Description`` text says what the values are: ``quantity`` ``"z"`` (along the
+    optical axis) or ``"range"`` (along each pixel's ray, without a lens).
     """
     depth = np.asarray(depth_m, dtype=np.float64)
     height, width = depth.shape
@@ -415,7 +417,8 @@ def write_png16(path: str | Path, depth_m: np.ndarray) -> Path:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
     header = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
-    text = b"Description\x00depth in millimetres along the optical axis, 0: no path"
+    along = "the range along each pixel's ray" if quantity == "range" else "depth along the optical axis"
+    text = f"Description\x00{along} in millimetres, 0: no path".encode("latin-1")
     data = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"tEXt", text)
     data += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
     path = Path(path)
@@ -452,12 +455,12 @@ def read_png16(path: str | Path) -> np.ndarray:
     return rows[:, 1:].copy().view(">u2").astype(np.uint16)
 
 
-def _write_tiff(path: Path, image: np.ndarray) -> None:
+def _write_tiff(path: Path, image: np.ndarray, quantity: str = "z") -> None:
     from mpitof import extras
 
     with extras.needs("export", "mpitof export --format tiff"):
         import tifffile
-    tifffile.imwrite(path, image, photometric="minisblack", metadata={"unit": "m", "quantity": "depth"})
+    tifffile.imwrite(path, image, photometric="minisblack", metadata={"unit": "m", "quantity": "range" if quantity == "range" else "depth"})
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:

@@ -211,3 +211,31 @@ def test_a_calibration_with_a_malformed_lens_is_refused_in_one_line(files, tmp_p
     assert main(args) != 0
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "/calibration@lens" in err and "Traceback" not in err
+
+
+def _without_lens(files, tmp_path):
+    """A copy of the solved wall whose records hold no lens (a board before protocol 1.3)."""
+    import json
+
+    import h5py
+
+    path = tmp_path / "nolens.h5"
+    shutil.copyfile(files / "wall.h5", path)
+    with h5py.File(path, "r+") as h5:
+        device = json.loads(h5["entry"].attrs["device"])
+        device.pop("lens", None)
+        h5["entry"].attrs["device"] = json.dumps(device)
+    return path
+
+
+def test_depth_images_without_a_lens_say_they_hold_the_range(files, tmp_path, capsys):
+    path = _without_lens(files, tmp_path)
+    assert main(["export", str(path), "--format", "png16", "-o", str(tmp_path)]) == 0
+    assert "hold the range along each ray" in capsys.readouterr().out
+    text = (tmp_path / "nolens-layer1.png").read_bytes()
+    assert b"range along each pixel's ray" in text and b"optical axis" not in text
+    assert main(["export", str(path), "--format", "tiff", "-o", str(tmp_path)]) == 0
+    with tifffile.TiffFile(tmp_path / "nolens-layer1.tiff") as tif:
+        assert tif.shaped_metadata[0]["quantity"] == "range"
+    assert main(["export", str(files / "wall.h5"), "--format", "png16", "-o", str(tmp_path)]) == 0
+    assert b"along the optical axis" in (tmp_path / "wall-layer1.png").read_bytes()
