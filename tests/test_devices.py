@@ -111,3 +111,10 @@ def test_devices_table_and_bad_timeout(ptys):
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "--timeout 'soon': expected seconds" in lines[0]
+
+
+def test_devices_timeout_takes_a_unit_as_other_time_options_do(ptys):
+    _, silent = ptys
+    code, out, err = run_cli("devices", "--no-emulators", "--json", "--port", silent, "--timeout", "200ms")
+    assert code == 0, err
+    assert {"port": silent, "reason": "no answer to IDENTIFY within 0.2 s"} in json.loads(out)["skipped"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from mpitof.config import ascii_float
+from mpitof.config import parse_time_s
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--timeout", default=None, metavar="SECONDS",
-        help="how long each serial port has to answer IDENTIFY (default 0.3 s)",
+        help="how long each serial port has to answer IDENTIFY: 0.5, 0.5s or 500ms (default 0.3 s)",
     )
     p.add_argument("--no-emulators", action="store_true", help="leave the emulator URLs out")
     p.set_defaults(func=run)
@@ -36,11 +36,10 @@ def run(args: argparse.Namespace) -> int:
 
     timeout_s = DEFAULT_PROBE_TIMEOUT_S
     if args.timeout is not None:
-        text = str(args.timeout).strip().removesuffix("s").strip()
-        try:
-            timeout_s = ascii_float(text)
-        except ValueError:
-            raise ConfigError(f"--timeout {args.timeout!r}: expected seconds, e.g. --timeout 0.5") from None
+        try:  # 0.5, 0.5s or 500ms, as the other time options take them
+            timeout_s = parse_time_s(str(args.timeout))
+        except ConfigError:
+            raise ConfigError(f"--timeout {args.timeout!r}: expected seconds, e.g. --timeout 0.5 or 500ms") from None
         if not 0.0 < timeout_s <= 10.0:
             raise ConfigError(f"--timeout {args.timeout!r}: must be > 0 and at most 10 s")
     found = discover(extra_ports=args.port, probe_timeout_s=timeout_s, emulators=not args.no_emulators)
