@@ -248,11 +248,11 @@ def _split_stacked(
         inside = present & (depth >= lo) & (depth <= hi)
         per_pixel = inside.sum(axis=0)
         pixels = int(np.count_nonzero(per_pixel))
-        values = np.sort(depth[inside])
-        steps = np.diff(values)
-        if not pixels or np.count_nonzero(per_pixel >= 2) <= MAX_STACKED * pixels or not steps.size:
+        if not pixels or np.count_nonzero(per_pixel >= 2) <= MAX_STACKED * pixels:
             out.append((lo, hi))
             continue
+        values = np.sort(depth[inside])
+        steps = np.diff(values)
         cut = int(np.argmax(steps))
         if steps[cut] < min_gap_m:
             out.append((lo, hi))
