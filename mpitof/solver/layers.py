@@ -15,8 +15,9 @@ and 3.  A figure, a viewer or an export wants the scene's surfaces instead.
    (``GAP_STDS``), at least ``min_gap_m``.  A slanted surface has no gap in its
    depths and stays one run; so does a surface whose depth an uncalibrated board
    bends by some centimetres where the paths in front of it change.  A run that
-   holds two or more paths of most of its pixels is several surfaces (a wide gap
-   merged them) and is split where its depths are furthest apart (``MAX_STACKED``).
+   holds two or more paths of many of its pixels (``MAX_STACKED``) is several
+   surfaces that a wide gap merged: its depths are split again with half the gap,
+   down to ``min_gap_m``.
 3. **Placement.**  Every pixel's paths, strongest first, go into the run whose
    depth range holds them; a pixel's second path in the same run (the weaker one)
    is left out.
@@ -54,8 +55,10 @@ MIN_COHERENCE = 0.5
 GHOST_RATIO = 0.12
 
 #: A run in which more than this share of its pixels have two or more paths is
-#: several surfaces (one surface gives a pixel one path): it is split.
-MAX_STACKED = 0.5
+#: several surfaces (one surface gives a pixel one path; a surface in front of
+#: part of another, as the paper's left sheet, stacks paths in only that part): it
+#: is split again with a narrower gap.
+MAX_STACKED = 0.1
 
 
 @dataclass(frozen=True)
@@ -179,7 +182,7 @@ def assign_layers(
     least = max(3, int(np.ceil(min_share * lit)))
     finite_std = std[present & np.isfinite(std)]
     gap = max(min_gap_m, GAP_STDS * float(np.median(finite_std))) if finite_std.size else min_gap_m
-    bounds = _split_stacked(_dense_runs(np.sort(depth[present]), gap, least), depth, present, least, min_gap_m)
+    bounds = _split_stacked(_dense_runs(np.sort(depth[present]), gap, least), depth, present, least, gap, min_gap_m)
     strongest = np.max(np.where(present, amplitude, 0.0), axis=0)
     relative = np.where(present, amplitude / np.where(strongest > 0, strongest, 1.0), 0.0)
     while True:
@@ -232,33 +235,36 @@ def _dense_runs(values: np.ndarray, gap: float, least: int) -> list[tuple[float,
 
 
 def _split_stacked(
-    bounds: list[tuple[float, float]], depth: np.ndarray, present: np.ndarray, least: int, min_gap_m: float
+    bounds: list[tuple[float, float]],
+    depth: np.ndarray,
+    present: np.ndarray,
+    least: int,
+    gap: float,
+    min_gap_m: float,
 ) -> list[tuple[float, float]]:
-    """Split each run that holds two or more paths of most of its pixels.
+    """Split each run that holds two or more paths of many of its pixels.
 
     A wide gap (a large ``depth_std``) can merge surfaces whose depths are further
-    apart than their paths' spread but closer than the gap.  Such a run is split where
-    its depths are furthest apart (at least ``min_gap_m``), again until each part holds
-    mostly one path per pixel; parts with fewer than ``least`` depths are dropped.
+    apart than their paths' spread but closer than the gap.  Such a run's depths are
+    split into runs again (:func:`_dense_runs`) with half the gap, and so on down to
+    ``min_gap_m``, until each part holds mostly one path per pixel.
     """
     out: list[tuple[float, float]] = []
-    todo = list(bounds)
+    todo = [(lo, hi, gap) for lo, hi in bounds]
     while todo:
-        lo, hi = todo.pop(0)
+        lo, hi, width = todo.pop(0)
         inside = present & (depth >= lo) & (depth <= hi)
         per_pixel = inside.sum(axis=0)
         pixels = int(np.count_nonzero(per_pixel))
-        if not pixels or np.count_nonzero(per_pixel >= 2) <= MAX_STACKED * pixels:
+        if not pixels or np.count_nonzero(per_pixel >= 2) <= MAX_STACKED * pixels or width <= min_gap_m:
             out.append((lo, hi))
             continue
-        values = np.sort(depth[inside])
-        steps = np.diff(values)
-        cut = int(np.argmax(steps))
-        if steps[cut] < min_gap_m:
+        width = max(min_gap_m, 0.5 * width)
+        parts = _dense_runs(np.sort(depth[inside]), width, least)
+        if not parts:
             out.append((lo, hi))
             continue
-        parts = [values[: cut + 1], values[cut + 1 :]]
-        todo[0:0] = [(float(p[0]), float(p[-1])) for p in parts if p.size >= least]
+        todo[0:0] = [(a, b, width) for a, b in parts]
     return out
 
 
