@@ -172,3 +172,70 @@ def test_a_calibration_s_lens_wins_over_the_file_s(files, tmp_path, capsys):
     set_calibration_lens(path, Lens(fx=22.0, fy=22.0, cx=15.5, cy=11.5))
     assert main(args) == 0
     assert "lens (calibration): fx 22.00" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("fmt", ["ply", "png16", "npy"])
+def test_an_export_never_overwrites_a_sweep_file(files, tmp_path, capsys, fmt):
+    """``-o`` naming another sweep (captured data) is refused, and that file is kept."""
+    other = tmp_path / "other.h5"
+    shutil.copyfile(files / "raw.h5", other)
+    before = other.read_bytes()
+    code = main(["export", str(files / "wall.h5"), "--format", fmt, "--layer", "1", "-o", str(other)])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1
+    assert "other.h5" in err and "HDF5" in err
+    assert other.read_bytes() == before
+    assert len(mpitof.load_sweep(other)) == len(FREQUENCIES)
+
+
+def test_npy_export_is_written_under_the_name_given_and_reported(files, tmp_path, capsys):
+    target = tmp_path / "depth.dat"
+    assert main(["export", str(files / "wall.h5"), "--format", "npy", "--layer", "1", "-o", str(target)]) == 0
+    assert f"-> {target}" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["depth.dat"]
+    assert np.load(target).shape == (24, 32)
+
+
+def test_a_calibration_with_a_malformed_lens_is_refused_in_one_line(files, tmp_path, capsys):
+    import h5py
+
+    from mpitof.calibration import calibrate_sweeps, save_calibration
+    from mpitof.calibration.capture import capture_target
+
+    target = capture_target("emulator://flat?seed=5&width=32&height=24&model=ideal", FREQUENCIES, 47_000.0)
+    calibration, _ = calibrate_sweeps([target], [2.0])
+    path = save_calibration(calibration, tmp_path / "cal.h5").path or tmp_path / "cal.h5"
+    with h5py.File(path, "r+") as h5:
+        h5["calibration"].attrs["lens"] = "fx=22"  # not JSON
+    args = ["export", str(files / "wall.h5"), "--format", "ply", "--calibration", str(path), "-o", str(tmp_path)]
+    assert main(args) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "/calibration@lens" in err and "Traceback" not in err
+
+
+def _without_lens(files, tmp_path):
+    """A copy of the solved wall whose records hold no lens (a board before protocol 1.3)."""
+    import json
+
+    import h5py
+
+    path = tmp_path / "nolens.h5"
+    shutil.copyfile(files / "wall.h5", path)
+    with h5py.File(path, "r+") as h5:
+        device = json.loads(h5["entry"].attrs["device"])
+        device.pop("lens", None)
+        h5["entry"].attrs["device"] = json.dumps(device)
+    return path
+
+
+def test_depth_images_without_a_lens_say_they_hold_the_range(files, tmp_path, capsys):
+    path = _without_lens(files, tmp_path)
+    assert main(["export", str(path), "--format", "png16", "-o", str(tmp_path)]) == 0
+    assert "hold the range along each ray" in capsys.readouterr().out
+    text = (tmp_path / "nolens-layer1.png").read_bytes()
+    assert b"range along each pixel's ray" in text and b"optical axis" not in text
+    assert main(["export", str(path), "--format", "tiff", "-o", str(tmp_path)]) == 0
+    with tifffile.TiffFile(tmp_path / "nolens-layer1.tiff") as tif:
+        assert tif.shaped_metadata[0]["quantity"] == "range"
+    assert main(["export", str(files / "wall.h5"), "--format", "png16", "-o", str(tmp_path)]) == 0
+    assert b"along the optical axis" in (tmp_path / "wall-layer1.png").read_bytes()
