@@ -251,8 +251,11 @@ def export_file(
         raise SolverError(f"{path} has no decomposition to export: run mpitof solve {path} first")
     chosen, source = resolve_lens(sweep.metadata, lens=lens, calibration=calibration, config_lens=config_lens)
     if chosen is None and fmt in POINT_FORMATS:
+        device = sweep.metadata.get("device") or {}
+        problem = device.get("lens_problem") if isinstance(device, dict) else None
+        why = "its board reports none" if not problem else "its board's lens was unusable"
         raise ConfigError(
-            f"{path} records no lens intrinsics (its board reports none): give --lens fx,fy,cx,cy[,k1,k2,k3] "
+            f"{path} records no lens intrinsics ({why}): give --lens fx,fy,cx,cy[,k1,k2,k3] "
             "or a --calibration with a lens to export points"
         )
     moved = {k: np.moveaxis(np.asarray(decomposition[k], dtype=np.float64), -1, 0) for k in ("depth", "amplitude")}

@@ -136,6 +136,25 @@ def test_the_camera_reads_the_lens_and_the_sweep_file_records_it(tmp_path):
     assert Lens.model_validate(sweep.metadata["device"]["lens"]) == lens
 
 
+def test_a_board_with_an_unusable_lens_still_captures_and_its_files_say_why(tmp_path, monkeypatch, caplog):
+    """An unprogrammed lens (all zeros) must not stop a capture: only exports need it."""
+    from mpitof.capture.decompose import decompose_file
+    from mpitof.emulator.core import BoardCore
+    from mpitof.export import export_file
+
+    monkeypatch.setattr(BoardCore, "lens", lambda self: Lens.model_construct(fx=0.0, fy=0.0, cx=0.0, cy=0.0,
+                                                                               k1=0.0, k2=0.0, k3=0.0))
+    with mpitof.open_camera(f"emulator://flat?seed=1&{SMALL}&model=ideal") as cam:
+        assert cam.info.lens is None and "makes no sense" in cam.info.lens_problem
+        cam.sweep(frequencies=[1, 2, 3], integration_time_us=20_000, path=tmp_path / "s.h5")
+    assert any("lens" in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+    device = mpitof.load_sweep(tmp_path / "s.h5").metadata["device"]
+    assert "lens" not in device and "makes no sense" in device["lens_problem"]
+    decompose_file(tmp_path / "s.h5", max_components=1)
+    with pytest.raises(ConfigError, match=r"records no lens intrinsics \(its board's lens was unusable\)"):
+        export_file(tmp_path / "s.h5", "ply", out=tmp_path / "s.ply")
+
+
 # -- perspective rendering --------------------------------------------------------------------
 
 

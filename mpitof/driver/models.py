@@ -59,7 +59,10 @@ class CameraInfo(BaseModel):
     """The board reads out a window of the sensor (protocol 1.2's WINDOW flag)."""
     lens: Lens | None = None
     """The board's lens intrinsics, in sensor pixels (protocol 1.3's LENS registers); None
-    from a board that reports none (firmware before 1.3)."""
+    from a board that reports none (firmware before 1.3) or an unusable one."""
+    lens_problem: str | None = None
+    """Why the lens registers of a board with the LENS flag were not usable (e.g. an
+    unprogrammed lens of zeros); None otherwise.  Such a board still captures."""
 
 
 class BoardStatus(BaseModel):

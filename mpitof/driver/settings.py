@@ -13,6 +13,7 @@ that changed raises :class:`BoardReset`, which :mod:`.recovery` handles.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from typing import Any, TypeVar
@@ -47,6 +48,8 @@ from mpitof.protocol import (
     steps_per_period,
     unpack_float,
 )
+
+log = logging.getLogger(__name__)
 
 #: A read-back modulation frequency further than this from n * f0 is refused,
 #: parts per million (docs/protocol.md, section 9: the PLL lands within 62 ppm).
@@ -129,10 +132,13 @@ class Settings:
             ``url``, ``serial_number``, ``firmware_version``, ``protocol_version``,
             ``source`` (``"emulator"`` or ``"hardware"``, from IDENTIFY's EMULATOR
             flag), ``base_frequency_hz``, ``reference_clock_hz``, ``boot_id``, and
-            ``lens`` (fx, fy, cx, cy, k1, k2, k3) when the board reports one.
+            ``lens`` (fx, fy, cx, cy, k1, k2, k3) when the board reports one, and
+            ``lens_problem`` when its lens registers were unusable.
         """
         info = self.info
-        lens = {} if info.lens is None else {"lens": info.lens.to_json()}
+        lens: dict[str, Any] = {} if info.lens is None else {"lens": info.lens.to_json()}
+        if info.lens_problem is not None:
+            lens["lens_problem"] = info.lens_problem
         return {
             "url": self.url,
             "serial_number": info.serial_number,
@@ -207,7 +213,13 @@ class Settings:
                 f"{self.url}: IDENTIFY reply makes no sense: min_frequency_index is 0 (indices start at 1)"
             )
         if reply.flags & BoardFlag.LENS:
-            info = info.model_copy(update={"lens": self.read_lens()})
+            try:
+                info = info.model_copy(update={"lens": self.read_lens()})
+            except errors.ImplausibleReply as exc:
+                # Only exports need the lens: a board with an unprogrammed or garbled one
+                # still captures, and the files say why they have no lens.
+                log.warning("%s", exc)
+                info = info.model_copy(update={"lens_problem": str(exc)})
         return info
 
     def read_lens(self) -> Lens:
