@@ -292,3 +292,14 @@ def test_a_sweep_whose_writer_was_killed_replays_its_captured_frames(tmp_path):
         frame = camera.capture_frame(3)
     slot = int(np.flatnonzero(sweep.frequency_index == 3)[0])
     assert np.array_equal(frame.buckets, sweep.raw[slot])
+
+
+def test_without_frequencies_or_time_a_replay_takes_the_recordings(tmp_path):
+    original = tmp_path / "subset.h5"
+    capture("--device", IDEAL, "-f", "2,5,9,30", "-t", "20ms", "--no-solve", "-o", str(original))
+    copy = tmp_path / "copy.h5"
+    capture("--device", f"replay://{original}", "--no-solve", "-o", str(copy))
+    one, two = mpitof.load_sweep(original), mpitof.load_sweep(copy)
+    assert list(two.frequency_index) == list(one.frequency_index) == [2, 5, 9, 30]
+    assert set(two.integration_time_us) == {20_000.0}
+    assert np.array_equal(one.raw, two.raw)

@@ -185,6 +185,7 @@ def _capture_and_solve(args, config, solving: bool, calibration, where: dict[str
     from mpitof.capture.reader import load_sweep
     from mpitof.capture.sweep import resume_sweep, run_sweep
 
+    config = _replay_defaults(config)
     k = config.solver.max_components
     with mpitof.open_camera(
         config.device_url, timeout_s=config.device.timeout_s, retries=config.device.retries
@@ -457,6 +458,30 @@ def _after_adaptive(args, config, solving, calibration, path, sweep, captured_no
     if solving:
         _decompose(path, config, _components(config, args, len(sweep)), calibration)
     return 0
+
+
+def _replay_defaults(config):
+    """Over ``replay://``, what the recording did where nothing was configured: its
+    frequencies (in its order) and its integration time, so that
+    ``mpitof capture --device replay://FILE`` replays the whole file.  A value given by a
+    flag, the environment or a config file is kept (and refused by the replay board if the
+    file does not have it)."""
+    if not config.device_url.startswith("replay:"):
+        return config
+    given = config.sweep.model_fields_set
+    update: dict[str, Any] = {}
+    if "frequencies" in given and "integration_time_us" in given:
+        return config
+    from mpitof.driver.urls import replay_path
+    from mpitof.emulator.replay import load_recording
+
+    recording = load_recording(replay_path(config.device_url), url=config.device_url)
+    if "frequencies" not in given:
+        update["frequencies"] = ",".join(str(n) for n in dict.fromkeys(int(n) for n in recording.frequency_index))
+    times = {float(t) for t in recording.integration_time_us}
+    if "integration_time_us" not in given and len(times) == 1:
+        update["integration_time_us"] = times.pop()
+    return config.model_copy(update={"sweep": config.sweep.model_copy(update=update)})
 
 
 def _components(config, args: argparse.Namespace, n_frequencies: int) -> int:
