@@ -258,13 +258,19 @@ def test_pause_mid_sweep_keeps_the_file_and_resume_finishes_the_count(engine, tm
     RE, documents = engine
     documents.clear()
     tof = detector(engine, DirectBackend(REALTIME, tmp_path), integration_time_us=20_000.0)
+    _pause_in_the_second_sweep_then_resume(RE, documents, tof, tmp_path, "sweep-*.h5")
+
+
+def _pause_in_the_second_sweep_then_resume(RE, documents, tof, directory: Path, pattern: str) -> None:
+    """``bp.count([tof], num=2)`` paused in its second sweep, then resumed: the
+    interrupted file is kept (aborted) and the point is taken again in a new one."""
     # Pause during the second sweep: one sweep done, the second one's frames coming in.
     pauser = _when(lambda: len(tof.outcomes) == 1 and tof.controller.frames_captured >= F + 2, RE.request_pause)
     with pytest.raises(RunEngineInterrupted):
         RE(bp.count([tof], num=2))
     pauser.join()
     assert RE.state == "paused"
-    interrupted = sorted(tmp_path.glob("sweep-*.h5"))[-1]
+    interrupted = sorted(directory.glob(pattern))[-1]
     assert load_sweep(interrupted).status == "aborted" and 0 < len(load_sweep(interrupted)) < F
     result = RE.resume()
     assert result.exit_status == "success"
@@ -272,7 +278,7 @@ def test_pause_mid_sweep_keeps_the_file_and_resume_finishes_the_count(engine, tm
     referenced = [arrays["_path"] for arrays in stream_arrays(documents).values()]
     assert interrupted not in referenced and len(referenced) == 2
     assert all(load_sweep(path).complete for path in referenced)
-    assert len(list(tmp_path.glob("sweep-*.h5"))) == 3  # the aborted one is kept
+    assert len(list(directory.glob(pattern))) == 3  # the aborted one is kept
 
 
 def test_abort_mid_sweep_keeps_the_file_marked_aborted_and_the_stop_document_says_so(engine, tmp_path, caplog):
@@ -443,21 +449,7 @@ def test_pause_mid_sweep_through_the_daemon_keeps_its_file_and_resume_takes_the_
     RE, documents = engine
     documents.clear()
     tof = detector(engine, DaemonBackend(windowed_daemon.socket, output="paused/"), integration_time_us=20_000.0)
-    pauser = _when(lambda: len(tof.outcomes) == 1 and tof.controller.frames_captured >= F + 2, RE.request_pause)
-    with pytest.raises(RunEngineInterrupted):
-        RE(bp.count([tof], num=2))
-    pauser.join()
-    assert RE.state == "paused"
-    directory = windowed_daemon.data / "paused"
-    interrupted = sorted(directory.glob("*.h5"))[-1]
-    assert load_sweep(interrupted).status == "aborted" and 0 < len(load_sweep(interrupted)) < F
-    result = RE.resume()
-    assert result.exit_status == "success"
-    assert documents.of("stop")[0]["num_events"] == {"primary": 2}
-    referenced = [arrays["_path"] for arrays in stream_arrays(documents).values()]
-    assert interrupted not in referenced and len(referenced) == 2
-    assert all(load_sweep(path).complete for path in referenced)
-    assert len(list(directory.glob("*.h5"))) == 3  # the aborted one is kept
+    _pause_in_the_second_sweep_then_resume(RE, documents, tof, windowed_daemon.data / "paused", "*.h5")
 
 
 @pytest.mark.slow  # a daemon process on a real-time board
